@@ -1,0 +1,116 @@
+"""The one channel table: every LCM channel of the system, its type, publisher and expected rate.
+
+The logger, monitor, replay, staleness checks and docs/channels.md all read this table, so a
+channel is named in exactly one place. `python -m gentlegrasp.channels` prints the markdown table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gentlegrasp_msgs as msgs
+
+FINGERS: tuple[str, ...] = ("thumb", "index", "middle", "ring", "little")
+
+
+@dataclass(frozen=True)
+class Channel:
+    name: str
+    type: type
+    publisher: str
+    rate_hz: float  # expected rate; 0 = on event
+    logged: bool = True
+    sim_only: bool = False  # ground truth: no control process may subscribe
+
+    @property
+    def type_name(self) -> str:
+        """Full LCM type name, package.type."""
+        return f"gentlegrasp_msgs.{self.type.__name__}"
+
+
+def tactile_channel(finger: str | int) -> str:
+    """TACTILE_<FINGER> for a finger name or index (0 thumb .. 4 little)."""
+    name = FINGERS[finger] if isinstance(finger, int) else finger
+    if name not in FINGERS:
+        raise ValueError(f"unknown finger {finger!r}; expected one of {', '.join(FINGERS)}")
+    return f"TACTILE_{name.upper()}"
+
+
+def preview_channel(finger: str | int) -> str:
+    return tactile_channel(finger).replace("TACTILE_", "TACTILE_PREVIEW_")
+
+
+TACTILE_THUMB, TACTILE_INDEX, TACTILE_MIDDLE, TACTILE_RING, TACTILE_LITTLE = (
+    tactile_channel(f) for f in FINGERS
+)
+TACTILE_CHANNELS: tuple[str, ...] = tuple(tactile_channel(f) for f in FINGERS)
+TACTILE_REREFERENCE = "TACTILE_REREFERENCE"
+HAND_STATE = "HAND_STATE"
+HAND_COMMAND = "HAND_COMMAND"
+GRASP_STATE = "GRASP_STATE"
+GRASP_REQUEST = "GRASP_REQUEST"
+ARUCO_MARKERS = "ARUCO_MARKERS"
+HANDOVER_TARGET = "HANDOVER_TARGET"
+ARM_STATE = "ARM_STATE"
+HANDOVER_STATUS = "HANDOVER_STATUS"
+HEARTBEAT = "HEARTBEAT"
+ESTOP = "ESTOP"
+PROCESS_TABLE = "PROCESS_TABLE"
+SIM_CONTACT = "SIM_CONTACT"
+SIM_OBJECT = "SIM_OBJECT"
+SIM_EVENT = "SIM_EVENT"
+SIM_MARKERS = "SIM_MARKERS"
+
+_TABLE: list[Channel] = [
+    *(Channel(tactile_channel(f), msgs.tactile_state_t, f"tactile_{f}", 30.0) for f in FINGERS),
+    *(Channel(preview_channel(f), msgs.tactile_preview_t, f"tactile_{f}", 2.0) for f in FINGERS),
+    Channel(TACTILE_REREFERENCE, msgs.tactile_rereference_t, "any (operator, executive)", 0),
+    Channel(HAND_STATE, msgs.hand_state_t, "hand_driver", 500.0),
+    Channel(HAND_COMMAND, msgs.hand_command_t, "grasp_controller", 1000.0),
+    Channel(GRASP_STATE, msgs.grasp_state_t, "grasp_controller", 1000.0),
+    Channel(GRASP_REQUEST, msgs.grasp_request_t, "executive (or operator)", 0),
+    Channel(ARUCO_MARKERS, msgs.aruco_markers_t, "aruco_tracker", 30.0),
+    Channel(HANDOVER_TARGET, msgs.handover_target_t, "aruco_tracker", 30.0),
+    Channel(ARM_STATE, msgs.arm_state_t, "executive", 100.0),
+    Channel(HANDOVER_STATUS, msgs.handover_status_t, "executive", 10.0),
+    Channel(HEARTBEAT, msgs.heartbeat_t, "every process", 2.0),
+    Channel(ESTOP, msgs.estop_t, "any (operator, supervisor)", 0),
+    Channel(PROCESS_TABLE, msgs.process_table_t, "launch.py", 1.0),
+    Channel(SIM_CONTACT, msgs.sim_contact_t, "sim_world", 100.0, sim_only=True),
+    Channel(SIM_OBJECT, msgs.sim_object_t, "sim_world", 50.0, sim_only=True),
+    Channel(SIM_EVENT, msgs.sim_event_t, "sim_world", 0, sim_only=True),
+    Channel(SIM_MARKERS, msgs.sim_markers_t, "sim_world", 30.0, sim_only=True),
+]
+
+CHANNELS: dict[str, Channel] = {c.name: c for c in _TABLE}
+
+# Every generated type by full name, and by packed fingerprint (to decode unknown channels).
+TYPES_BY_NAME: dict[str, type] = {
+    f"gentlegrasp_msgs.{n}": getattr(msgs, n) for n in dir(msgs) if n.endswith("_t")
+}
+TYPES_BY_FINGERPRINT: dict[bytes, type] = {t._get_packed_fingerprint(): t for t in TYPES_BY_NAME.values()}
+
+
+def channel(name: str) -> Channel:
+    try:
+        return CHANNELS[name]
+    except KeyError:
+        raise KeyError(f"unknown channel {name!r}; see gentlegrasp/channels.py") from None
+
+
+def type_for_data(data: bytes) -> type | None:
+    """The generated type whose fingerprint starts this encoded message, or None."""
+    return TYPES_BY_FINGERPRINT.get(bytes(data[:8]))
+
+
+def markdown_table() -> str:
+    rows = ["| channel | type | publisher | rate (Hz) | logged |", "|---|---|---|---|---|"]
+    for c in _TABLE:
+        rate = f"{c.rate_hz:g}" if c.rate_hz else "on event"
+        note = " (ground truth; sim only)" if c.sim_only else ""
+        rows.append(f"| `{c.name}` | `{c.type_name}` | {c.publisher}{note} | {rate} | {'yes' if c.logged else 'no'} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    print(markdown_table())

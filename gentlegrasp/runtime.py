@@ -1,0 +1,180 @@
+"""What every process shell shares: signal-driven stop, heartbeat, a fixed-rate loop keeper."""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import logging
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Sequence
+
+import gentlegrasp_msgs as msgs
+
+from .bus import Bus, now_utime
+from .channels import HEARTBEAT
+
+STATE_NAMES = {
+    msgs.heartbeat_t.STARTING: "starting",
+    msgs.heartbeat_t.OK: "ok",
+    msgs.heartbeat_t.DEGRADED: "degraded",
+    msgs.heartbeat_t.FAULT: "fault",
+    msgs.heartbeat_t.STOPPING: "stopping",
+}
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM so loops end cleanly; a second signal exits at once."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signum: int | None = None
+
+    def install(self) -> StopFlag:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, self._on_signal)
+        return self
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        if self.event.is_set():
+            os._exit(128 + signum)
+        self.signum = signum
+        self.event.set()
+
+    def __bool__(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self.event.wait(timeout)
+
+
+class Heartbeat:
+    """A process's heartbeat on HEARTBEAT: name, pid, state, counters. Call poll() from the main loop,
+
+    so that a stuck loop stops the heartbeat and the supervisor notices."""
+
+    def __init__(self, bus: Bus, name: str, rate_hz: float = 4.0) -> None:
+        self.bus = bus
+        self.name = name
+        self.period_us = int(1e6 / rate_hz)
+        self.state = msgs.heartbeat_t.STARTING
+        self.detail = ""
+        self.counters: dict[str, int] = {}
+        self.errors = 0
+        self._next = 0
+        self._host = socket.gethostname()
+
+    def set(self, state: int, detail: str = "") -> None:
+        changed = state != self.state
+        self.state, self.detail = state, detail
+        if changed:
+            self.send()
+
+    def error(self, detail: str) -> None:
+        self.errors += 1
+        self.detail = detail
+
+    def poll(self, now: int | None = None) -> None:
+        now = now_utime() if now is None else now
+        if now >= self._next:
+            self.send(now)
+
+    def send(self, now: int | None = None) -> None:
+        now = now_utime() if now is None else now
+        self._next = now + self.period_us
+        hb = msgs.heartbeat_t()
+        hb.utime = now
+        hb.name = self.name
+        hb.host = self._host
+        hb.pid = os.getpid()
+        hb.state = self.state
+        hb.detail = self.detail[:200]
+        counters = dict(self.counters)
+        counters["undecodable"] = self.bus.undecodable
+        hb.num_counters = len(counters)
+        hb.counter_names = list(counters)
+        hb.counter_values = [int(v) for v in counters.values()]
+        hb.errors = self.errors
+        self.bus.publish(HEARTBEAT, hb)
+
+
+class RateKeeper:
+    """Holds a fixed loop period: sleeps most of it, spins the last bit; measures period jitter."""
+
+    def __init__(self, rate_hz: float, spin_s: float = 0.0003) -> None:
+        self.period = 1.0 / rate_hz
+        self.spin_s = spin_s
+        self._next = time.perf_counter() + self.period
+        self._last = time.perf_counter()
+        self.last_period = self.period
+        self.lagging = 0  # cycles that started more than one period late
+        self.cycles = 0
+
+    def wait(self) -> float:
+        """Block until the next cycle starts; returns the measured period of the cycle that ended."""
+        target = self._next
+        remaining = target - time.perf_counter()
+        if remaining > self.spin_s:
+            time.sleep(remaining - self.spin_s)
+        while time.perf_counter() < target:
+            pass
+        now = time.perf_counter()
+        self.last_period = now - self._last
+        self._last = now
+        self._next += self.period
+        if now - self._next > self.period:  # fell behind by a whole cycle: do not try to catch up
+            self.lagging += 1
+            self._next = now + self.period
+        self.cycles += 1
+        return self.last_period
+
+
+def realtime_setup(priority: int = 0, cpu: int | None = None) -> str:
+    """Best-effort: disable the cyclic GC in the loop, ask for SCHED_FIFO and a core. Returns notes."""
+    notes = []
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    notes.append("gc off")
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            notes.append(f"SCHED_FIFO {priority}")
+        except (PermissionError, OSError) as exc:
+            notes.append(f"no SCHED_FIFO ({exc.strerror})")
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            notes.append(f"cpu {cpu}")
+        except OSError as exc:
+            notes.append(f"no affinity ({exc.strerror})")
+    return ", ".join(notes)
+
+
+def base_parser(description: str, name: str) -> argparse.ArgumentParser:
+    """Options every process shell takes: its name, the LCM URL, log level."""
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--name", default=name, help="process name (heartbeat, logs)")
+    ap.add_argument("--lcm-url", default=None, help="LCM URL (default: $LCM_DEFAULT_URL or LCM's default)")
+    ap.add_argument("--log-level", default="INFO")
+    return ap
+
+
+def setup_logging(level: str, name: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format=f"%(asctime)s {name} %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def parse_kv(items: Sequence[str]) -> dict[str, str]:
+    out = {}
+    for it in items:
+        k, _, v = it.partition("=")
+        out[k] = v
+    return out
