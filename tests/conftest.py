@@ -1,0 +1,72 @@
+"""Shared fixtures: every test gets its own LCM URL (own multicast port, ttl=0) so runs never hear
+each other, and a way to start real processes that are always cleaned up."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+_ports = itertools.count(20000 + (os.getpid() * 37) % 20000)
+
+
+def fresh_lcm_url() -> str:
+    return f"udpm://239.255.76.67:{next(_ports)}?ttl=0"
+
+
+@pytest.fixture
+def lcm_url(monkeypatch: pytest.MonkeyPatch) -> str:
+    """A private LCM URL for this test, also set as LCM_DEFAULT_URL for child processes."""
+    url = fresh_lcm_url()
+    monkeypatch.setenv("LCM_DEFAULT_URL", url)
+    return url
+
+
+class Procs:
+    """Start processes of this repository; all are killed (with their groups) at teardown."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, *args: str, env: dict[str, str] | None = None, **kw) -> subprocess.Popen:
+        e = dict(os.environ, LCM_DEFAULT_URL=self.url, PYTHONUNBUFFERED="1")
+        e.update(env or {})
+        p = subprocess.Popen(
+            [sys.executable, *args], cwd=ROOT, env=e, start_new_session=True,
+            stdout=kw.pop("stdout", subprocess.PIPE), stderr=kw.pop("stderr", subprocess.STDOUT), **kw,
+        )
+        self.procs.append(p)
+        return p
+
+    def stop_all(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + 5
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait()
+
+
+@pytest.fixture
+def procs(lcm_url: str):
+    p = Procs(lcm_url)
+    yield p
+    p.stop_all()
