@@ -60,6 +60,7 @@ SIM_CONTACT = "SIM_CONTACT"
 SIM_OBJECT = "SIM_OBJECT"
 SIM_EVENT = "SIM_EVENT"
 SIM_MARKERS = "SIM_MARKERS"
+SIM_ARM = "SIM_ARM"
 
 _TABLE: list[Channel] = [
     *(Channel(tactile_channel(f), msgs.tactile_state_t, f"tactile_{f}", 30.0) for f in FINGERS),
@@ -80,6 +81,7 @@ _TABLE: list[Channel] = [
     Channel(SIM_OBJECT, msgs.sim_object_t, "sim_world", 50.0, sim_only=True),
     Channel(SIM_EVENT, msgs.sim_event_t, "sim_world", 0, sim_only=True),
     Channel(SIM_MARKERS, msgs.sim_markers_t, "sim_world", 30.0, sim_only=True),
+    Channel(SIM_ARM, msgs.sim_arm_t, "ur_emulator (sim)", 125.0, sim_only=True),
 ]
 
 CHANNELS: dict[str, Channel] = {c.name: c for c in _TABLE}

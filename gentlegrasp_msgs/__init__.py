@@ -25,3 +25,4 @@ from .sim_contact_t import sim_contact_t as sim_contact_t
 from .sim_object_t import sim_object_t as sim_object_t
 from .sim_event_t import sim_event_t as sim_event_t
 from .sim_markers_t import sim_markers_t as sim_markers_t
+from .sim_arm_t import sim_arm_t as sim_arm_t

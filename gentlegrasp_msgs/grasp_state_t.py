@@ -10,11 +10,11 @@ import struct
 class grasp_state_t(object):
     """ Grasp controller state, one per control cycle (channel GRASP_STATE). """
 
-    __slots__ = ["utime", "seq", "tactile_utime", "mode", "epsilon", "mu", "setpoint", "error", "integral", "deformation", "command", "position", "stable", "settle_time_s", "loop_period_us", "safety", "current_ma"]
+    __slots__ = ["utime", "seq", "tactile_utime", "mode", "epsilon", "mu", "setpoint", "error", "integral", "deformation", "command", "position", "stable", "settle_time_s", "loop_period_us", "safety", "current_ma", "tactile_utimes", "hand_utime", "estop"]
 
-    __typenames__ = ["int64_t", "int64_t", "int64_t", "int8_t", "int8_t", "double", "double", "double", "double", "double", "double", "double", "boolean", "double", "double", "int8_t", "int32_t"]
+    __typenames__ = ["int64_t", "int64_t", "int64_t", "int8_t", "int8_t", "double", "double", "double", "double", "double", "double", "double", "boolean", "double", "double", "int8_t", "int32_t", "int64_t", "int64_t", "boolean"]
 
-    __dimensions__ = [None, None, None, None, None, None, None, None, None, [5], None, None, None, None, None, None, None]
+    __dimensions__ = [None, None, None, None, None, None, None, None, None, [5], None, None, None, None, None, None, None, [5], None, None]
 
     def __init__(self):
         self.utime = 0
@@ -107,6 +107,25 @@ class grasp_state_t(object):
         LCM Type: int32_t
         """
 
+        self.tactile_utimes = [ 0 for dim0 in range(5) ]
+        """
+        hand motor current used by the over-current check
+        The cycle's complete inputs, so that replay can re-run the controller exactly:
+        LCM Type: int64_t[5]
+        """
+
+        self.hand_utime = 0
+        """
+        capture utime of each finger's newest frame (0 = none yet)
+        LCM Type: int64_t
+        """
+
+        self.estop = False
+        """
+        utime of the HAND_STATE used
+        LCM Type: boolean
+        """
+
 
     def encode(self):
         buf = BytesIO()
@@ -118,6 +137,8 @@ class grasp_state_t(object):
         buf.write(struct.pack(">qqqbbdddd", self.utime, self.seq, self.tactile_utime, self.mode, self.epsilon, self.mu, self.setpoint, self.error, self.integral))
         buf.write(struct.pack('>5d', *self.deformation[:5]))
         buf.write(struct.pack(">ddbddbi", self.command, self.position, self.stable, self.settle_time_s, self.loop_period_us, self.safety, self.current_ma))
+        buf.write(struct.pack('>5q', *self.tactile_utimes[:5]))
+        buf.write(struct.pack(">qb", self.hand_utime, self.estop))
 
     @staticmethod
     def decode(data: bytes):
@@ -137,12 +158,15 @@ class grasp_state_t(object):
         self.command, self.position = struct.unpack(">dd", buf.read(16))
         self.stable = bool(struct.unpack('b', buf.read(1))[0])
         self.settle_time_s, self.loop_period_us, self.safety, self.current_ma = struct.unpack(">ddbi", buf.read(21))
+        self.tactile_utimes = struct.unpack('>5q', buf.read(40))
+        self.hand_utime = struct.unpack(">q", buf.read(8))[0]
+        self.estop = bool(struct.unpack('b', buf.read(1))[0])
         return self
 
     @staticmethod
     def _get_hash_recursive(parents):
         if grasp_state_t in parents: return 0
-        tmphash = (0xd1e917abd60dcc99) & 0xffffffffffffffff
+        tmphash = (0xcea9c53dce7f2301) & 0xffffffffffffffff
         tmphash  = (((tmphash<<1)&0xffffffffffffffff) + (tmphash>>63)) & 0xffffffffffffffff
         return tmphash
     _packed_fingerprint = None
