@@ -146,13 +146,18 @@ class Bus:
 
     # -- handling ---------------------------------------------------------------------------
     def handle(self, timeout_s: float = 0.0) -> bool:
-        """Handle at most one message, waiting up to timeout_s; True if one was handled."""
-        return self.lc.handle_timeout(max(0, int(timeout_s * 1000))) > 0
+        """Handle at most one message, waiting up to timeout_s; True if one was handled.
+
+        A signal arriving during the wait (EINTR) is not an error: it returns False."""
+        try:
+            return self.lc.handle_timeout(max(0, int(timeout_s * 1000))) > 0
+        except OSError:
+            return False
 
     def drain(self, limit: int = 1000) -> int:
         """Handle every message already waiting (never blocks); returns how many."""
         n = 0
-        while n < limit and self.lc.handle_timeout(0) > 0:
+        while n < limit and self.handle(0):
             n += 1
         return n
 
@@ -166,7 +171,7 @@ class Bus:
 
         def run() -> None:
             while not self._stop.is_set():
-                self.lc.handle_timeout(50)
+                self.handle(0.05)
 
         self._thread = threading.Thread(target=run, name=f"lcm-{self.name}", daemon=True)
         self._thread.start()

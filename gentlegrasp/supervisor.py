@@ -1,0 +1,332 @@
+"""The process supervisor's mechanism: start, watch, restart and stop the processes of a profile.
+
+Mirrors procman/ROS 2 launch habits: own process group per child, output lines prefixed with the
+process name, restart policies with a doubling backoff and a crash-loop limit, heartbeat health,
+required processes, and an ordered stop (SIGINT, then SIGTERM, then SIGKILL). No process is left.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gentlegrasp_msgs as msgs
+
+from .bus import Bus, now_utime
+from .channels import GRASP_REQUEST, HEARTBEAT, PROCESS_TABLE
+from .profile import Profile, ProcessSpec, expand
+
+ROOT = Path(__file__).resolve().parent.parent
+_CLK = os.sysconf("SC_CLK_TCK")
+_PAGE = os.sysconf("SC_PAGE_SIZE")
+COLOURS = [31, 32, 33, 34, 35, 36, 91, 92, 93, 94, 95, 96]
+
+
+@dataclass
+class ManagedProcess:
+    spec: ProcessSpec
+    argv: list[str]
+    state: str = "stopped"  # starting, running, unhealthy, backoff, exited, failed, stopped
+    popen: subprocess.Popen | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    exit_code: int = 0
+    backoff_s: float = 0.0
+    next_start: float = 0.0
+    deaths: deque = field(default_factory=deque)  # monotonic times of recent deaths
+    last_heartbeat: float = 0.0  # monotonic, 0 = none yet
+    cpu_percent: float = 0.0
+    rss_bytes: int = 0
+    _cpu_prev: tuple[float, float] = (0.0, 0.0)
+    stopping: bool = False
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid if self.popen and self.popen.poll() is None else 0
+
+    def heartbeat_age(self, now: float) -> float:
+        return now - self.last_heartbeat if self.last_heartbeat else -1.0
+
+
+def _proc_usage(pid: int) -> tuple[float, int]:
+    """(cpu seconds, rss bytes) of a pid from /proc; zeros when it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            parts = f.read().rsplit(")", 1)[1].split()
+        cpu = (int(parts[11]) + int(parts[12])) / _CLK
+        rss = int(parts[21]) * _PAGE
+        return cpu, rss
+    except (OSError, IndexError, ValueError):
+        return 0.0, 0
+
+
+class Supervisor:
+    def __init__(
+        self,
+        profile: Profile,
+        variables: dict[str, str],
+        bus: Bus | None,
+        out: Callable[[str], None] | None = None,
+        colour: bool | None = None,
+    ) -> None:
+        self.profile = profile
+        self.bus = bus
+        self.out = out or (lambda s: print(s, flush=True))
+        self.colour = sys.stdout.isatty() if colour is None else colour
+        self.procs: dict[str, ManagedProcess] = {}
+        self.failed_required: str | None = None
+        self._lock = threading.Lock()
+        self._table_next = 0.0
+        self._table_dirty = True
+        self.host = socket.gethostname()
+        width = max((len(p.name) for p in profile.processes), default=8)
+        self._width = width
+        for spec in profile.processes:
+            argv = [expand(a, variables) for a in spec.cmd]
+            if argv[0].endswith(".py"):
+                script = Path(argv[0])
+                argv = [sys.executable, "-u", str(script if script.is_absolute() else ROOT / script), *argv[1:]]
+            self.procs[spec.name] = ManagedProcess(spec=spec, argv=argv)
+        if bus:
+            bus.subscribe(HEARTBEAT, msgs.heartbeat_t, self._on_heartbeat)
+
+    # -- output ------------------------------------------------------------------------------
+    def _prefix(self, name: str) -> str:
+        tag = f"[{name}]".ljust(self._width + 2)
+        if not self.colour:
+            return tag
+        c = COLOURS[hash(name) % len(COLOURS)]
+        return f"\x1b[{c}m{tag}\x1b[0m"
+
+    def say(self, text: str) -> None:
+        self.out(f"{self._prefix('launch')} {text}")
+
+    def _pump(self, name: str, stream) -> None:
+        prefix = self._prefix(name)
+        for raw in iter(stream.readline, b""):
+            self.out(f"{prefix} {raw.decode(errors='replace').rstrip()}")
+        stream.close()
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self, mp: ManagedProcess) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **mp.spec.env)
+        if self.bus:
+            env["LCM_DEFAULT_URL"] = self.bus.url
+        try:
+            mp.popen = subprocess.Popen(
+                mp.argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL, start_new_session=True,
+            )
+        except OSError as exc:
+            self.say(f"{mp.spec.name}: cannot start {mp.argv[0]}: {exc.strerror}")
+            self._died(mp, 127, time.monotonic())
+            return
+        mp.state = "starting" if mp.spec.heartbeat else "running"
+        mp.started_at = time.monotonic()
+        mp.last_heartbeat = 0.0
+        mp._cpu_prev = (0.0, mp.started_at)
+        self._table_dirty = True
+        threading.Thread(target=self._pump, args=(mp.spec.name, mp.popen.stdout), daemon=True).start()
+
+    def start_all(self, stop: threading.Event) -> None:
+        for mp in self.procs.values():
+            if stop.is_set():
+                return
+            if mp.spec.start_delay_s:
+                stop.wait(mp.spec.start_delay_s)
+            self.start(mp)
+
+    def _died(self, mp: ManagedProcess, code: int, now: float) -> None:
+        if mp.popen is not None:
+            _kill_group(mp.popen, signal.SIGKILL)  # its own children die with it, never orphaned
+        mp.exit_code = code
+        mp.popen = None
+        self._table_dirty = True
+        if mp.stopping:
+            mp.state = "stopped"
+            return
+        spec = mp.spec
+        ran = now - mp.started_at
+        failure = code != 0
+        self.say(f"{spec.name} exited with {_describe(code)} after {ran:.2f} s")
+        if spec.restart == "never" or (spec.restart == "on-failure" and not failure):
+            mp.state = "exited"
+            if spec.required:
+                self.failed_required = f"required process {spec.name} exited ({_describe(code)})"
+            return
+        mp.deaths.append(now)
+        while mp.deaths and now - mp.deaths[0] > spec.restart_window_s:
+            mp.deaths.popleft()
+        if len(mp.deaths) > spec.max_restarts:
+            mp.state = "failed"
+            self.say(f"{spec.name} FAILED: {len(mp.deaths)} deaths within {spec.restart_window_s:g} s")
+            if spec.required:
+                self.failed_required = f"required process {spec.name} failed"
+            return
+        # Backoff doubles while the process dies quickly, and resets once it has run a while.
+        mp.backoff_s = spec.backoff_initial_s if ran > 1.0 or mp.backoff_s == 0 else min(
+            spec.backoff_max_s, mp.backoff_s * 2)
+        mp.next_start = now + mp.backoff_s
+        mp.state = "backoff"
+
+    def poll(self) -> None:
+        """One supervision step: reap, restart, check health, publish the process table."""
+        now = time.monotonic()
+        with self._lock:
+            for mp in self.procs.values():
+                if mp.popen is not None:
+                    code = mp.popen.poll()
+                    if code is not None:
+                        self._died(mp, code, now)
+                        continue
+                    self._health(mp, now)
+                elif mp.state == "backoff" and now >= mp.next_start:
+                    mp.restarts += 1
+                    self.start(mp)
+        if self.bus:
+            self.bus.drain()
+            if now >= self._table_next or self._table_dirty:
+                self.publish_table(now)
+
+    def _health(self, mp: ManagedProcess, now: float) -> None:
+        spec = mp.spec
+        if not spec.heartbeat:
+            return
+        age = mp.heartbeat_age(now)
+        if age < 0:
+            if now - mp.started_at > max(10.0, spec.heartbeat_timeout_s) and mp.state == "starting":
+                mp.state = "unhealthy"
+                self._table_dirty = True
+                self.say(f"{spec.name} unhealthy: no heartbeat since start")
+            return
+        if age > spec.heartbeat_timeout_s and mp.state != "unhealthy":
+            mp.state = "unhealthy"
+            self._table_dirty = True
+            self.say(f"{spec.name} unhealthy: heartbeat silent for {age:.1f} s")
+            if spec.restart_on_unhealthy and mp.popen:
+                self.say(f"{spec.name}: restarting (restart_on_unhealthy)")
+                _kill_group(mp.popen, signal.SIGKILL)
+
+    def _on_heartbeat(self, msg: msgs.heartbeat_t, _ch: str, _recv: int) -> None:
+        mp = self.procs.get(msg.name)
+        if mp is None or mp.popen is None:
+            return
+        mp.last_heartbeat = time.monotonic()
+        if mp.state in ("starting", "unhealthy"):
+            mp.state = "running"
+            self._table_dirty = True
+
+    # -- process table -----------------------------------------------------------------------
+    def table(self, now: float | None = None) -> msgs.process_table_t:
+        now = time.monotonic() if now is None else now
+        t = msgs.process_table_t()
+        t.utime = now_utime()
+        t.host = self.host
+        t.profile = self.profile.name
+        for mp in self.procs.values():
+            info = msgs.process_info_t()
+            info.name = mp.spec.name
+            info.state = mp.state
+            info.pid = mp.pid
+            info.restarts = mp.restarts
+            info.exit_code = mp.exit_code
+            info.required = mp.spec.required
+            info.heartbeat_age_s = mp.heartbeat_age(now) if mp.popen else -1.0
+            if mp.pid:
+                cpu, rss = _proc_usage(mp.pid)
+                prev_cpu, prev_t = mp._cpu_prev
+                if now > prev_t:
+                    mp.cpu_percent = 100.0 * (cpu - prev_cpu) / (now - prev_t) if prev_cpu else 0.0
+                mp._cpu_prev = (cpu, now)
+                mp.rss_bytes = rss
+            info.cpu_percent = mp.cpu_percent if mp.pid else 0.0
+            info.rss_bytes = mp.rss_bytes if mp.pid else 0
+            info.uptime_s = now - mp.started_at if mp.pid else 0.0
+            t.processes.append(info)
+        t.num_processes = len(t.processes)
+        return t
+
+    def publish_table(self, now: float) -> None:
+        self._table_next = now + 1.0
+        self._table_dirty = False
+        if self.bus:
+            self.bus.publish(PROCESS_TABLE, self.table(now))
+
+    # -- stopping ----------------------------------------------------------------------------
+    def release_hand(self) -> None:
+        """Ask the controller to open the hand before the driver goes, and give it time to."""
+        driver = [mp for mp in self.procs.values() if mp.spec.hand_driver and mp.pid]
+        if not driver or not self.bus:
+            return
+        req = msgs.grasp_request_t()
+        req.utime = now_utime()
+        req.mode = msgs.grasp_request_t.OPEN
+        req.source = "launch (shutdown)"
+        self.say(f"releasing the hand before stopping ({self.profile.release_wait_s:g} s)")
+        end = time.monotonic() + self.profile.release_wait_s
+        while time.monotonic() < end:
+            self.bus.publish(GRASP_REQUEST, req)
+            time.sleep(0.1)
+            self.poll()
+
+    def stop_all(self) -> None:
+        """Ordered stop: by stop_priority (then reverse start order); SIGINT, SIGTERM, SIGKILL."""
+        self.release_hand()
+        order = sorted(
+            enumerate(self.procs.values()), key=lambda im: (im[1].spec.stop_priority, -im[0])
+        )
+        groups: dict[int, list[ManagedProcess]] = {}
+        for _, mp in order:
+            groups.setdefault(mp.spec.stop_priority, []).append(mp)
+        for _, group in sorted(groups.items()):
+            self._stop_group(group)
+
+    def _stop_group(self, group: list[ManagedProcess]) -> None:
+        live = [mp for mp in group if mp.popen and mp.popen.poll() is None]
+        for mp in group:
+            mp.stopping = True
+            if mp.state == "backoff":
+                mp.state = "stopped"
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            if not live:
+                break
+            for mp in live:
+                _kill_group(mp.popen, sig)
+            deadline = time.monotonic() + (max(mp.spec.stop_timeout_s for mp in live) if sig != signal.SIGKILL else 5)
+            while live and time.monotonic() < deadline:
+                time.sleep(0.01)
+                live = [mp for mp in live if mp.popen.poll() is None]
+            if live and sig != signal.SIGKILL:
+                self.say(f"{', '.join(m.spec.name for m in live)} still running after {sig.name}")
+        for mp in group:
+            if mp.popen:
+                code = mp.popen.poll()
+                # Reap the rest of the group too: a child's own children must not outlive it.
+                _kill_group(mp.popen, signal.SIGKILL)
+                self._died(mp, code if code is not None else -9, time.monotonic())
+            mp.state = "stopped"
+
+
+def _kill_group(p: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(p.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _describe(code: int) -> str:
+    if code < 0:
+        try:
+            return f"signal {signal.Signals(-code).name}"
+        except ValueError:
+            return f"signal {-code}"
+    return f"code {code}"

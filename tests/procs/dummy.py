@@ -1,0 +1,50 @@
+"""A small real process for supervisor tests: heartbeats, then behaves as told."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from gentlegrasp.bus import Bus
+from gentlegrasp.runtime import Heartbeat, StopFlag
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--name", required=True)
+    ap.add_argument("--crash-after", type=float, default=None, help="exit 1 after S seconds")
+    ap.add_argument("--silent-after", type=float, default=None, help="stop heartbeating after S seconds")
+    ap.add_argument("--ignore-sigint", action="store_true")
+    ap.add_argument("--subscribe-estop", action="store_true", help="typed ESTOP subscription")
+    ap.add_argument("--spawn-child", action="store_true", help="start a grandchild that sleeps")
+    args = ap.parse_args()
+    stop = StopFlag().install()
+    if args.ignore_sigint:
+        import signal
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if args.spawn_child:
+        import subprocess
+        subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+    bus = Bus(name=args.name)
+    hb = Heartbeat(bus, args.name, rate_hz=10)
+    if args.subscribe_estop:
+        import gentlegrasp_msgs as msgs
+        from gentlegrasp.channels import ESTOP
+        bus.subscribe(ESTOP, msgs.estop_t, lambda m, c, t: None)
+    t0 = time.monotonic()
+    print(f"{args.name} started", flush=True)
+    while not stop:
+        t = time.monotonic() - t0
+        if args.crash_after is not None and t > args.crash_after:
+            print(f"{args.name} crashing", flush=True)
+            return 1
+        if args.silent_after is None or t < args.silent_after:
+            hb.poll()
+        bus.handle(0.02)
+    print(f"{args.name} stopping cleanly", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

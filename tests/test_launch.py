@@ -1,0 +1,222 @@
+"""The supervisor, with small real processes: restart after SIGKILL, crash-loop limit, clean stop."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gentlegrasp_msgs as msgs
+import pytest
+
+from gentlegrasp.bus import Bus
+from gentlegrasp.channels import ESTOP, HEARTBEAT, PROCESS_TABLE
+from gentlegrasp.profile import ProfileError, load_profile, parse_profile
+
+ROOT = Path(__file__).resolve().parent.parent
+
+PROFILE = """
+[profile]
+name = "test"
+release_wait_s = 0.0
+
+[defaults]
+heartbeat_timeout_s = 1.0
+stop_timeout_s = 2.0
+
+[[process]]
+name = "steady"
+cmd = ["tests/procs/dummy.py", "--name", "steady", "--spawn-child"]
+restart = "always"
+
+[[process]]
+name = "crasher"
+cmd = ["tests/procs/dummy.py", "--name", "crasher", "--crash-after", "0.05"]
+restart = "on-failure"
+max_restarts = 3
+restart_window_s = 30
+
+[[process]]
+name = "stubborn"
+cmd = ["tests/procs/dummy.py", "--name", "stubborn", "--ignore-sigint"]
+stop_timeout_s = 0.5
+"""
+
+
+class TableWatch:
+    def __init__(self, url: str) -> None:
+        self.bus = Bus(url)
+        self.table: dict[str, msgs.process_info_t] = {}
+        self.heartbeats: dict[str, msgs.heartbeat_t] = {}
+        self.bus.subscribe(PROCESS_TABLE, msgs.process_table_t, self._on_table)
+        self.bus.subscribe(HEARTBEAT, msgs.heartbeat_t, lambda m, c, t: self.heartbeats.__setitem__(m.name, m))
+
+    def _on_table(self, msg: msgs.process_table_t, _c: str, _t: int) -> None:
+        self.table = {p.name: p for p in msg.processes}
+
+    def wait_for(self, pred, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.bus.handle(0.02)
+            if pred():
+                return True
+        return False
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is dead for our purposes
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _descendants(pid: int) -> set[int]:
+    out = subprocess.run(["ps", "-e", "-o", "pid=,ppid="], capture_output=True, text=True).stdout
+    children: dict[int, list[int]] = {}
+    for line in out.split("\n"):
+        if line.strip():
+            p, pp = map(int, line.split())
+            children.setdefault(pp, []).append(p)
+    found, todo = set(), [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            found.add(c)
+            todo.append(c)
+    return found
+
+
+def test_supervisor_restart_crashloop_and_clean_stop(tmp_path: Path, lcm_url: str) -> None:
+    prof = tmp_path / "p.toml"
+    prof.write_text(PROFILE)
+    watch = TableWatch(lcm_url)
+    launch = subprocess.Popen(
+        [sys.executable, "launch.py", "--profile", str(prof), "--no-colour"], cwd=ROOT,
+        env=dict(os.environ, LCM_DEFAULT_URL=lcm_url), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    try:
+        assert watch.wait_for(lambda: watch.table.get("steady") and watch.table["steady"].state == "running", 10)
+        # A crash-looping process is marked failed after its limit.
+        assert watch.wait_for(lambda: watch.table.get("crasher") and watch.table["crasher"].state == "failed", 10)
+        assert watch.table["crasher"].restarts == 3
+        # SIGKILL the steady one: it is back (new pid, running) within 1 s; its orphan dies.
+        old = watch.table["steady"].pid
+        orphan = _descendants(old)
+        assert orphan
+        os.kill(old, signal.SIGKILL)
+        t0 = time.monotonic()
+        assert watch.wait_for(lambda: watch.table["steady"].pid not in (0, old), 1.0)
+        assert time.monotonic() - t0 < 1.0
+        assert watch.table["steady"].restarts == 1
+        time.sleep(0.2)
+        assert not [p for p in orphan if _alive(p)]
+        assert watch.wait_for(lambda: len(_descendants(launch.pid)) >= 3, 5)
+        everything = _descendants(launch.pid)
+        assert len(everything) >= 3  # steady, its grandchild, stubborn
+        # Ctrl-C: everything ends, no process left, even one that ignores SIGINT and a grandchild.
+        os.kill(launch.pid, signal.SIGINT)
+        out, _ = launch.communicate(timeout=20)
+        text = out.decode()
+        assert launch.returncode == 0, text
+        assert "[steady" in text and "steady stopping cleanly" in text
+        time.sleep(0.2)
+        left = [p for p in everything if _alive(p)]
+        assert not left, f"left behind: {left}\n{text}"
+    finally:
+        if launch.poll() is None:
+            os.killpg(launch.pid, signal.SIGKILL)
+            launch.wait()
+
+
+def test_required_process_failure_ends_the_run(tmp_path: Path, lcm_url: str) -> None:
+    prof = tmp_path / "p.toml"
+    prof.write_text("""
+[[process]]
+name = "must"
+cmd = ["tests/procs/dummy.py", "--name", "must", "--crash-after", "0.2"]
+restart = "never"
+required = true
+[[process]]
+name = "other"
+cmd = ["tests/procs/dummy.py", "--name", "other"]
+""")
+    r = subprocess.run([sys.executable, "launch.py", "--profile", str(prof), "--no-colour"], cwd=ROOT,
+                       env=dict(os.environ, LCM_DEFAULT_URL=lcm_url), capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1
+    assert "required process must exited" in r.stdout
+
+
+def test_duration_only_without_and_list(tmp_path: Path, lcm_url: str) -> None:
+    prof = tmp_path / "p.toml"
+    prof.write_text(PROFILE)
+    r = subprocess.run([sys.executable, "launch.py", "--profile", str(prof), "--list"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0 and "steady" in r.stdout and "crasher" in r.stdout
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "launch.py", "--profile", str(prof), "--only", "steady", "--duration", "1.5",
+                        "--no-colour"], cwd=ROOT, env=dict(os.environ, LCM_DEFAULT_URL=lcm_url),
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stdout
+    assert 1.5 <= time.monotonic() - t0 < 15
+    assert "[steady" in r.stdout and "[crasher" not in r.stdout
+    r = subprocess.run([sys.executable, "launch.py", "--profile", str(prof), "--without", "nosuch"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "nosuch" in r.stderr
+
+
+@pytest.mark.parametrize(
+    "body, line, field",
+    [
+        ('[[process]]\nname = "a"\ncmd = ["x.py"]\nrestart = "sometimes"\n', 4, "a.restart"),
+        ('[[process]]\nname = "a"\ncmd = ["x.py"]\n[[process]]\nname = "b"\ncmd = "y.py"\n', 6, "b.cmd"),
+        ('[[process]]\nname = "a"\ncmd = ["x.py"]\nmax_restarts = "3"\n', 4, "a.max_restarts"),
+        ('[[process]]\nname = "a"\ncmd = ["x.py"]\ncolour = true\n', 4, "a.colour"),
+        ('[[process]]\nname = "a"\ncmd = ["x.py"\n', 3, "syntax"),
+        ('[[process]]\nname = "a"\ncmd = ["x.py"]\n[[process]]\nname = "a"\ncmd = ["x.py"]\n', 5, "process[1].name"),
+    ],
+)
+def test_malformed_profile_names_file_line_field(tmp_path: Path, body: str, line: int, field: str) -> None:
+    p = tmp_path / "bad.toml"
+    p.write_text(body)
+    with pytest.raises(ProfileError) as e:
+        load_profile(p)
+    assert e.value.line == line and e.value.field == field
+    assert str(e.value).startswith(f"{p}:{line}: {field}:")
+    r = subprocess.run([sys.executable, "launch.py", "--profile", str(p)], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 2 and f"{p}:{line}: {field}" in r.stderr
+
+
+def test_shipped_profiles_parse() -> None:
+    for p in (ROOT / "profiles").glob("*.toml"):
+        prof = load_profile(p)
+        assert prof.processes, p
+
+
+def test_wrong_fingerprint_is_counted_and_the_process_goes_on(lcm_url: str, procs) -> None:
+    """A process with a typed ESTOP subscription counts garbage and keeps heartbeating."""
+    watch = TableWatch(lcm_url)
+    procs.start("tests/procs/dummy.py", "--name", "typed", "--subscribe-estop")
+    assert watch.wait_for(lambda: "typed" in watch.heartbeats, 10)
+    wrong = msgs.hand_command_t().encode()  # a valid message of the wrong type
+    for _ in range(5):
+        watch.bus.publish_raw(ESTOP, wrong)
+        watch.bus.publish_raw(ESTOP, b"\x01\x02")  # truncated
+    def counted() -> bool:
+        hb = watch.heartbeats.get("typed")
+        return hb is not None and dict(zip(hb.counter_names, hb.counter_values, strict=True)).get("undecodable") == 10
+    assert watch.wait_for(counted, 5)
+    first = watch.heartbeats["typed"].utime
+    assert watch.wait_for(lambda: watch.heartbeats["typed"].utime > first, 2)
+
+
+def test_parse_profile_defaults_apply() -> None:
+    prof = parse_profile('[defaults]\nrestart = "always"\n[[process]]\nname = "a"\ncmd = ["a.py"]\n')
+    assert prof.process("a").restart == "always"
