@@ -92,7 +92,9 @@ class Supervisor:
         self._width = width
         for spec in profile.processes:
             argv = [expand(a, variables) for a in spec.cmd]
-            if argv[0].endswith(".py"):
+            if argv[0] == "-m":
+                argv = [sys.executable, "-u", *argv]
+            elif argv[0].endswith(".py"):
                 script = Path(argv[0])
                 argv = [sys.executable, "-u", str(script if script.is_absolute() else ROOT / script), *argv[1:]]
             self.procs[spec.name] = ManagedProcess(spec=spec, argv=argv)

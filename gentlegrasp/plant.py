@@ -1,0 +1,313 @@
+"""The Pisa/IIT SoftHand as a plant: one motor, five fingers on an adaptive synergy, elastic links.
+
+Pure and deterministic (no I/O, no randomness): the firmware emulator steps it behind the serial pty,
+the batch world steps it on a simulated clock, and the controller tests drive it directly.
+
+Model (see docs/physics.md):
+- The firmware runs a position loop on the motor: speed = gain x (reference - position), limited to the
+  speed that closes the hand in about a second, slowed by load (DC motor torque-speed line), with a
+  finite acceleration.
+- Motor closure s = position / max_ticks in 0..1. Each finger i is pulled towards s through its own
+  elastic link of stiffness k_link (N per unit closure). A free finger follows s; a finger blocked by
+  the object stops at closure q_i where the link force k_link (s - q_i) balances the contact force
+  F_i(q_i) given by the ContactModel. The motor can keep going while the links stretch.
+- Motor current = idle + friction (when moving) + return-elastic load, which grows steeply with finger
+  closure (the elastic ligaments extend as the hand closes: the paper's explanation of higher peak
+  currents on small objects) + tendon load proportional to the summed link forces. The firmware
+  current limit caps it: the motor stalls where the load current reaches the limit (and yields back
+  if the load rises above it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+NUM_FINGERS = 5
+FINGER_NAMES: tuple[str, ...] = ("thumb", "index", "middle", "ring", "little")
+
+
+@dataclass
+class SoftHandParams:
+    """SoftHand plant parameters. [ref] = from the reference facts (qb protocol notes, paper);
+    [assumed] = not published, chosen to be plausible and to reproduce the paper's observations."""
+
+    # [ref] closure range in encoder ticks, 0 open .. 19000 closed (qb tests, pySoftHand).
+    max_ticks: int = 19000
+    # [assumed] time for a full 0 -> max_ticks closure at the speed limit ("about a second").
+    closure_time_s: float = 1.0
+    # [assumed] firmware position loop, as a proportional speed command (1/s): speed = gain x error.
+    # The firmware's PID [0.04, 0, 0.06] acts on PWM; 60/s gives a ~17 ms time constant near the target.
+    position_gain_per_s: float = 60.0
+    # [assumed] motor+gearbox acceleration limit, ticks/s^2 (full speed in ~30 ms).
+    max_accel_ticks_s2: float = 6.0e5
+    # [ref] firmware current limit, mA (qbrobotics default 750; NMMI builds 1500).
+    current_limit_ma: float = 750.0
+    # [assumed] current at which the motor would stall at full PWM (torque-speed line): load slows it.
+    stall_current_ma: float = 1500.0
+    # [assumed] current drawn when active and still, no load (electronics/holding), mA.
+    idle_current_ma: float = 6.0
+    # [assumed] friction current while moving: coulomb part + viscous part at full speed, mA.
+    # No-load closing current stays small (~40-60 mA until the hand is nearly closed).
+    coulomb_current_ma: float = 18.0
+    viscous_current_ma: float = 22.0
+    # [assumed] return-elastic (ligament) load: current to hold the fingers at closure q with no object
+    # is return_current_ma x mean(q)^return_exponent (steep near full closure; "greater extension of the
+    # elastic links when the hand is near closed", paper Sec. IV-A).
+    return_current_ma: float = 190.0
+    return_exponent: float = 4.0
+    # [assumed] elastic link stiffness per finger, N of fingertip force per unit of closure difference
+    # (motor closure - finger closure). 40 N/unit with ~110 mm fingertip travel = 0.36 N/mm.
+    link_stiffness_n: float = 40.0
+    # [assumed] tendon load: motor current per newton of summed link (fingertip) force, mA/N.
+    # With link_stiffness_n: a gentle grasp (~2 N per finger) adds ~90 mA; a full squeeze on a rigid
+    # object runs into the 750 mA limit.
+    current_per_newton_ma: float = 9.0
+    # [assumed] adaptive synergy: free closure of finger i = min(1, synergy[i] x s). Thumb slightly slower.
+    synergy: tuple[float, ...] = (0.92, 1.0, 1.0, 1.0, 1.0)
+    # [assumed] encoder 2 reads the motor shaft through a slightly different gearing (+0.2 %), and
+    # encoder 3 the mean finger closure after the elastic links (synergy position), both in ticks.
+    encoder2_scale: float = 1.002
+    # [assumed] time constant of the firmware's current estimate (second current channel), s.
+    current_estimate_tau_s: float = 0.02
+    # Integration substep (the firmware loop runs at 5 kHz; 1 ms is stable for the gains above).
+    max_substep_s: float = 0.001
+    synergy_arr: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.max_ticks <= 0 or self.closure_time_s <= 0:
+            raise ValueError("max_ticks and closure_time_s must be positive")
+        if self.current_limit_ma <= 0 or self.link_stiffness_n <= 0:
+            raise ValueError("current_limit_ma and link_stiffness_n must be positive")
+        if len(self.synergy) != NUM_FINGERS:
+            raise ValueError(f"synergy needs {NUM_FINGERS} values, got {len(self.synergy)}")
+        self.synergy_arr = np.asarray(self.synergy, dtype=float)
+
+    @property
+    def max_speed_ticks_s(self) -> float:
+        """Speed limit: full closure in closure_time_s."""
+        return self.max_ticks / self.closure_time_s
+
+
+@runtime_checkable
+class ContactModel(Protocol):
+    """How finger closure meets an object.
+
+    finger_forces(closure) gives the normal contact force (N) at each fingertip when the five fingers
+    are at `closure` ((5,) array, 0 open .. 1 closed; thumb, index, middle, ring, little). It must be
+    zero for a finger not touching and non-decreasing in that finger's own closure (the plant solves
+    the link equilibrium per finger by a bracketed search that relies on this). It may depend on the
+    model's own state (object pose, external load), which its owner updates between plant steps.
+    """
+
+    def finger_forces(self, closure: np.ndarray) -> np.ndarray: ...
+
+
+class NoObject:
+    """Empty hand: no finger ever touches anything."""
+
+    def finger_forces(self, closure: np.ndarray) -> np.ndarray:
+        return np.zeros(NUM_FINGERS)
+
+
+# [assumed] fingertip travel along its arc per unit of finger closure, mm (SoftHand finger ~100 mm long,
+# flexing ~90 degrees over the closure range).
+FINGERTIP_TRAVEL_MM = 110.0
+
+
+class ScriptedObject:
+    """A test object: finger i touches at closure contact_closure[i] (None = never touches) and then
+    pushes back linearly, F = stiffness x (q - contact) x travel_mm (a lumped skin+object spring)."""
+
+    def __init__(
+        self,
+        contact_closure: Sequence[float | None],
+        stiffness_n_per_mm: float = 2.0,
+        travel_mm: float = FINGERTIP_TRAVEL_MM,
+    ) -> None:
+        if len(contact_closure) != NUM_FINGERS:
+            raise ValueError(f"contact_closure needs {NUM_FINGERS} entries, got {len(contact_closure)}")
+        if stiffness_n_per_mm <= 0:
+            raise ValueError("stiffness_n_per_mm must be positive")
+        self.touches = np.array([c is not None for c in contact_closure])
+        self.contact_closure = np.array([np.inf if c is None else float(c) for c in contact_closure])
+        self.stiffness_n_per_mm = float(stiffness_n_per_mm)
+        self.travel_mm = float(travel_mm)
+
+    def penetration_mm(self, closure: np.ndarray) -> np.ndarray:
+        return np.where(self.touches, np.maximum(0.0, closure - self.contact_closure), 0.0) * self.travel_mm
+
+    def finger_forces(self, closure: np.ndarray) -> np.ndarray:
+        return self.stiffness_n_per_mm * self.penetration_mm(np.asarray(closure, dtype=float))
+
+
+def solve_link_equilibrium(
+    free_closure: np.ndarray, link_stiffness_n: float, contact: ContactModel, iters: int = 40
+) -> tuple[np.ndarray, np.ndarray]:
+    """Finger closures q in [0, free] with k (free - q) = F(q) for every finger, and the forces F(q).
+
+    A vectorised bisection: k (free - q) - F(q) is decreasing in q, so each finger has one root. 40
+    halvings resolve the closure to ~1e-12 (far below a tick); fingers that do not touch at their free
+    closure are detected first so an empty hand costs a single contact evaluation.
+    """
+    free = np.asarray(free_closure, dtype=float)
+    f_free = np.asarray(contact.finger_forces(free), dtype=float)
+    if not np.any(f_free > 0.0):
+        return free.copy(), np.zeros(NUM_FINGERS)
+    blocked = f_free > 0.0
+    lo = np.zeros(NUM_FINGERS)
+    hi = free.copy()
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        g = link_stiffness_n * (free - mid) - np.asarray(contact.finger_forces(mid), dtype=float)
+        up = g > 0.0
+        lo = np.where(up, mid, lo)
+        hi = np.where(up, hi, mid)
+    q = np.where(blocked, 0.5 * (lo + hi), free)
+    force = np.asarray(contact.finger_forces(q), dtype=float)
+    return q, force
+
+
+class SoftHandPlant:
+    """SoftHand motor + synergy + elastic links + contact, stepped in simulated time."""
+
+    def __init__(self, params: SoftHandParams | None = None, contact: ContactModel | None = None) -> None:
+        self.params = params or SoftHandParams()
+        self.contact: ContactModel = contact if contact is not None else NoObject()
+        self.active = False
+        self.reference = 0.0
+        self.motor_position = 0.0
+        self.motor_velocity = 0.0  # ticks/s
+        self.finger_closure = np.zeros(NUM_FINGERS)
+        self.finger_force = np.zeros(NUM_FINGERS)
+        self.current_ma = 0.0
+        self.current_estimate_ma = 0.0
+        self.stalled = False  # the current limit stopped the motor on the last substep
+        self.time_s = 0.0
+
+    # -- commands ---------------------------------------------------------------------------------
+    def activate(self, on: bool) -> None:
+        """Motor on/off. Like the firmware, switching on sets the reference to the current position."""
+        if on and not self.active:
+            self.reference = self.motor_position
+        self.active = bool(on)
+        if not self.active:
+            self.motor_velocity = 0.0
+
+    def set_reference(self, ticks: float) -> None:
+        """Position reference, clipped to the hand's range (as the firmware does)."""
+        self.reference = float(np.clip(float(ticks), 0.0, float(self.params.max_ticks)))
+
+    def set_contact(self, contact: ContactModel | None) -> None:
+        """Swap the object model (e.g. the object was taken out of the hand)."""
+        self.contact = contact if contact is not None else NoObject()
+        self._update_fingers()
+
+    # -- physics ----------------------------------------------------------------------------------
+    def _fingers_at(self, motor_ticks: float) -> tuple[np.ndarray, np.ndarray]:
+        p = self.params
+        s = motor_ticks / p.max_ticks
+        free = np.minimum(1.0, p.synergy_arr * s)
+        return solve_link_equilibrium(free, p.link_stiffness_n, self.contact)
+
+    def _load_current(self, q: np.ndarray, force: np.ndarray) -> float:
+        """Current needed to hold the motor still against the ligaments and the link forces."""
+        p = self.params
+        ret = p.return_current_ma * float(np.mean(q)) ** p.return_exponent
+        return ret + p.current_per_newton_ma * float(np.sum(force))
+
+    def load_current_at(self, motor_ticks: float) -> float:
+        """Static load current (mA, idle included) if the motor were at motor_ticks, object as now."""
+        q, f = self._fingers_at(motor_ticks)
+        return self.params.idle_current_ma + self._load_current(q, f)
+
+    def _update_fingers(self) -> None:
+        self.finger_closure, self.finger_force = self._fingers_at(self.motor_position)
+
+    def step(self, dt: float) -> None:
+        """Advance dt seconds: firmware position loop, motor limits, link equilibrium, current."""
+        if dt < 0:
+            raise ValueError("dt must be >= 0")
+        n = max(1, int(np.ceil(dt / self.params.max_substep_s - 1e-9)))
+        h = dt / n
+        for _ in range(n):
+            self._substep(h)
+        self.time_s += dt
+
+    def _substep(self, h: float) -> None:
+        p = self.params
+        m0 = self.motor_position
+        q0, f0 = self.finger_closure, self.finger_force
+        load0 = p.idle_current_ma + self._load_current(q0, f0)
+        self.stalled = False
+        if not self.active or h == 0.0:
+            # Motor off: the high-ratio gearbox holds the position; the fingers still respond to the object.
+            self.motor_velocity = 0.0
+            self._update_fingers()
+            self.current_ma = 0.0
+            self._filter_estimate(h)
+            return
+        vmax = p.max_speed_ticks_s
+        v_cmd = float(np.clip(p.position_gain_per_s * (self.reference - m0), -vmax, vmax))
+        if v_cmd > 0.0:  # closing works against the load: torque-speed line
+            v_cmd *= max(0.0, 1.0 - load0 / p.stall_current_ma)
+        dv = float(np.clip(v_cmd - self.motor_velocity, -p.max_accel_ticks_s2 * h, p.max_accel_ticks_s2 * h))
+        v = self.motor_velocity + dv
+        m1 = float(np.clip(m0 + v * h, 0.0, float(p.max_ticks)))
+        q1, f1 = self._fingers_at(m1)
+        load1 = p.idle_current_ma + self._load_current(q1, f1)
+        if load1 > p.current_limit_ma and m1 >= m0:
+            # Current limit: the motor cannot hold more load; it stops (or is back-driven) where the load
+            # current equals the limit, at most at the speed limit.
+            m_lo = max(0.0, m0 - vmax * h) if load0 > p.current_limit_ma else m0
+            lo, hi = m_lo, m1
+            if self.load_current_at(lo) > p.current_limit_ma:
+                m1 = lo
+            else:
+                for _ in range(30):
+                    mid = 0.5 * (lo + hi)
+                    if self.load_current_at(mid) > p.current_limit_ma:
+                        hi = mid
+                    else:
+                        lo = mid
+                m1 = lo
+            q1, f1 = self._fingers_at(m1)
+            load1 = p.idle_current_ma + self._load_current(q1, f1)
+            self.stalled = True
+        v = (m1 - m0) / h
+        self.motor_position = m1
+        self.motor_velocity = v
+        self.finger_closure, self.finger_force = q1, f1
+        speed = abs(v) / vmax
+        fric = (p.coulomb_current_ma + p.viscous_current_ma * speed) if abs(v) > 1e-6 * vmax else 0.0
+        if v >= 0.0:
+            cur = load1 + fric
+        else:  # opening: the ligaments and links help, friction opposes
+            cur = max(p.idle_current_ma, load1 - fric)
+        self.current_ma = min(cur, p.current_limit_ma)
+        self._filter_estimate(h)
+
+    def _filter_estimate(self, h: float) -> None:
+        a = 1.0 - np.exp(-h / self.params.current_estimate_tau_s) if h > 0 else 0.0
+        self.current_estimate_ma += a * (self.current_ma - self.current_estimate_ma)
+
+    # -- measurements ---------------------------------------------------------------------------
+    def encoders(self) -> tuple[int, int, int]:
+        """Three encoder readings, ticks: motor, motor through a second gearing, synergy (mean finger)."""
+        p = self.params
+        m = self.motor_position
+        e2 = min(m * p.encoder2_scale, float(p.max_ticks))
+        e3 = float(np.mean(self.finger_closure)) * p.max_ticks
+        return int(round(m)), int(round(e2)), int(round(e3))
+
+    def currents_ma(self) -> tuple[int, int]:
+        """Motor current and the firmware's (lagged) estimate, mA."""
+        return int(round(self.current_ma)), int(round(self.current_estimate_ma))
+
+    @property
+    def motor_closure(self) -> float:
+        """Motor closure s, 0..1."""
+        return self.motor_position / self.params.max_ticks
