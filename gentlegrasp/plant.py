@@ -144,29 +144,50 @@ class ScriptedObject:
         return self.stiffness_n_per_mm * self.penetration_mm(np.asarray(closure, dtype=float))
 
 
+def _illinois(g, lo: np.ndarray, hi: np.ndarray, g_lo: np.ndarray, g_hi: np.ndarray, tol: float,
+              iters: int = 60) -> np.ndarray:
+    """Vectorised Illinois (modified regula falsi) root finder for a function decreasing in x with
+    g(lo) >= 0 >= g(hi). Converges superlinearly on the smooth contact laws, and never leaves the
+    bracket, so kinks (the moment of touching) cannot throw it off."""
+    lo, hi, g_lo, g_hi = lo.copy(), hi.copy(), g_lo.copy(), g_hi.copy()
+    side = np.zeros(lo.shape, dtype=int)
+    x = 0.5 * (lo + hi)
+    for _ in range(iters):
+        denom = g_lo - g_hi
+        x = np.where(denom > 0.0, lo + g_lo * (hi - lo) / np.where(denom > 0.0, denom, 1.0), 0.5 * (lo + hi))
+        gx = g(x)
+        if np.all((np.abs(gx) < tol) | (hi - lo < 1e-13)):
+            break
+        pos = gx > 0.0
+        lo = np.where(pos, x, lo)
+        g_lo = np.where(pos, gx, np.where(side == -1, 0.5 * g_lo, g_lo))
+        hi = np.where(pos, hi, x)
+        g_hi = np.where(pos, np.where(side == 1, 0.5 * g_hi, g_hi), gx)
+        side = np.where(pos, 1, -1)
+    return x
+
+
 def solve_link_equilibrium(
-    free_closure: np.ndarray, link_stiffness_n: float, contact: ContactModel, iters: int = 40
+    free_closure: np.ndarray, link_stiffness_n: float, contact: ContactModel
 ) -> tuple[np.ndarray, np.ndarray]:
     """Finger closures q in [0, free] with k (free - q) = F(q) for every finger, and the forces F(q).
 
-    A vectorised bisection: k (free - q) - F(q) is decreasing in q, so each finger has one root. 40
-    halvings resolve the closure to ~1e-12 (far below a tick); fingers that do not touch at their free
-    closure are detected first so an empty hand costs a single contact evaluation.
+    k (free - q) - F(q) is decreasing in q, so each finger has one root, found to 1e-9 N. Fingers
+    that do not touch at their free closure are detected first, so an empty hand costs a single
+    contact evaluation.
     """
     free = np.asarray(free_closure, dtype=float)
     f_free = np.asarray(contact.finger_forces(free), dtype=float)
     if not np.any(f_free > 0.0):
         return free.copy(), np.zeros(NUM_FINGERS)
     blocked = f_free > 0.0
+
+    def g(q: np.ndarray) -> np.ndarray:
+        return link_stiffness_n * (free - q) - np.asarray(contact.finger_forces(q), dtype=float)
+
     lo = np.zeros(NUM_FINGERS)
-    hi = free.copy()
-    for _ in range(iters):
-        mid = 0.5 * (lo + hi)
-        g = link_stiffness_n * (free - mid) - np.asarray(contact.finger_forces(mid), dtype=float)
-        up = g > 0.0
-        lo = np.where(up, mid, lo)
-        hi = np.where(up, hi, mid)
-    q = np.where(blocked, 0.5 * (lo + hi), free)
+    q = _illinois(g, lo, free, g(lo), -f_free, tol=1e-9)
+    q = np.where(blocked, q, free)
     force = np.asarray(contact.finger_forces(q), dtype=float)
     return q, force
 
@@ -263,17 +284,17 @@ class SoftHandPlant:
             # Current limit: the motor cannot hold more load; it stops (or is back-driven) where the load
             # current equals the limit, at most at the speed limit.
             m_lo = max(0.0, m0 - vmax * h) if load0 > p.current_limit_ma else m0
-            lo, hi = m_lo, m1
-            if self.load_current_at(lo) > p.current_limit_ma:
-                m1 = lo
+            lim = p.current_limit_ma
+            h_lo = self.load_current_at(m_lo) - lim
+            if h_lo > 0.0:
+                m1 = m_lo
             else:
-                for _ in range(30):
-                    mid = 0.5 * (lo + hi)
-                    if self.load_current_at(mid) > p.current_limit_ma:
-                        hi = mid
-                    else:
-                        lo = mid
-                m1 = lo
+
+                def over(m: np.ndarray) -> np.ndarray:
+                    return np.array([lim - self.load_current_at(float(m[0]))])
+
+                m1 = float(_illinois(over, np.array([m_lo]), np.array([m1]), np.array([-h_lo]),
+                                     np.array([lim - load1]), tol=1e-3, iters=40)[0])
             q1, f1 = self._fingers_at(m1)
             load1 = p.idle_current_ma + self._load_current(q1, f1)
             self.stalled = True
