@@ -68,8 +68,8 @@ class ControllerConfig:
     # -- contact switch and PI on mu ------------------------------------------------------------
     contact_threshold: float = 0.05  # epsilon = 1 when any Delta_n > this. Paper: 0.05 (same)
     setpoint: float = 0.5  # mu setpoint unless a GRASP_REQUEST sets one. Paper: 0.5 (same)
-    kp_mu: float = 3000.0  # PI proportional gain, ticks per unit of mu error. Paper: not given
-    ki_mu: float = 6000.0  # PI integral gain, ticks/s per unit of mu error. Paper: not given
+    kp_mu: float = 1500.0  # PI proportional gain, ticks per unit of mu error. Paper: not given
+    ki_mu: float = 15000.0  # PI integral gain, ticks/s per unit of mu error. Paper: not given
     # -- approach (epsilon = 0): P on the encoder position u --------------------------------------
     close_target: float = 19000.0  # u setpoint, ticks. Paper: "maximum closure" (19000 here)
     approach_gain: float = 4.0  # command rate per tick of (close_target - u), 1/s. Paper: not given
