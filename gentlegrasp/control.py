@@ -87,7 +87,7 @@ class ControllerConfig:
     tactile_stale_s: float = 0.100  # a finger frame older than this holds the grasp (no closing)
     hand_stale_s: float = 0.100  # a HAND_STATE older than this holds the grasp (no closing)
     clock_tolerance_s: float = 0.020  # a utime this far in the future is implausible (clock skew)
-    estop_action: str = "hold"  # on ESTOP: "hold" (freeze, may open) or "open" (release)
+    estop_action: str = "hold"  # on ESTOP: "hold" (freeze the command) or "open" (at rate_open)
     current_limit_ma: float = 500.0  # hard limit: above it the command backs off. Qb FW: 750 mA
     current_warning_ma: float = 350.0  # warning only. Paper: 350 mA "gentle grasp" (Mura 2018)
     backoff_rate: float = 3000.0  # command reduction rate while over the hard limit, ticks/s
@@ -289,7 +289,7 @@ class GraspController:
         if SAFE_ESTOP in flags:
             pi_in_force = False
             if c.estop_action == "open":
-                demand, path, down = c.ref_min, "estop", max(down, c.release_rate)
+                demand, path, down = c.ref_min, "estop", c.rate_open  # open fast: free a trapped hand
             else:
                 demand, path = cmd, "estop"  # hold: the command freezes (over-current may still back off)
         if SAFE_OVER_CURRENT in flags:  # back off at a rate until the current is below the limit
