@@ -23,7 +23,7 @@ import gentlegrasp_msgs as msgs
 
 from .bus import Bus, now_utime
 from .channels import GRASP_REQUEST, HEARTBEAT, PROCESS_TABLE
-from .profile import Profile, ProcessSpec, expand
+from .profile import ProcessSpec, Profile, expand
 
 ROOT = Path(__file__).resolve().parent.parent
 _CLK = os.sysconf("SC_CLK_TCK")

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import time
 
-import gentlegrasp_msgs as msgs
 import pytest
 
+import gentlegrasp_msgs as msgs
 from gentlegrasp.bus import Bus, BusError, Latest, age_s, decode, now_utime, resolve_url
 from gentlegrasp.channels import HAND_COMMAND, channel, tactile_channel, type_for_data
 

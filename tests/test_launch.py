@@ -9,9 +9,9 @@ import sys
 import time
 from pathlib import Path
 
-import gentlegrasp_msgs as msgs
 import pytest
 
+import gentlegrasp_msgs as msgs
 from gentlegrasp.bus import Bus
 from gentlegrasp.channels import ESTOP, HEARTBEAT, PROCESS_TABLE
 from gentlegrasp.profile import ProfileError, load_profile, parse_profile

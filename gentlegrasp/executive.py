@@ -1,0 +1,253 @@
+"""The handover task as a pure state machine (no I/O): inputs in, motion and grasp actions out.
+
+Phases (the paper's handover): move to the operator (translation only, palm up, two stages so the
+last stretch near the person is slow), wait for the object (tactile contact), grasp until stable,
+carry to the bin while turning palm-down with the controller still running, release, return home.
+Safety: every target is checked against workspace bounds, no motion on a stale or implausible
+handover target, stop on ESTOP, a protective stop or stale arm state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import gentlegrasp_msgs as msgs
+
+S = msgs.handover_status_t
+PHASE_NAMES = {
+    S.IDLE: "idle", S.APPROACH: "approach", S.WAIT_OBJECT: "wait_object", S.GRASP: "grasp",
+    S.CARRY: "carry", S.RELEASE: "release", S.RETURN: "return", S.DONE: "done", S.ABORTED: "aborted",
+}
+PALM_UP = (0.0, 0.0, 0.0)  # tool z (the palm normal) along base +z
+PALM_DOWN = (np.pi, 0.0, 0.0)  # turned 180 degrees about base x
+
+
+@dataclass
+class ExecutiveConfig:
+    home: tuple[float, ...] = (0.40, -0.25, 0.35, *PALM_UP)  # TCP pose, base frame (m, axis-angle)
+    bin: tuple[float, ...] = (0.25, -0.50, 0.30, *PALM_DOWN)  # above the bin, palm down
+    approach_offset: tuple[float, float, float] = (0.0, 0.0, -0.08)  # hand stops below the operator's palm D
+    workspace_min: tuple[float, float, float] = (-0.15, -0.75, 0.05)  # base-frame box every target must be in
+    workspace_max: tuple[float, float, float] = (0.80, 0.45, 0.80)
+    max_approach_m: float = 0.80  # longer than this is implausible for one handover
+    target_stale_s: float = 0.30  # HANDOVER_TARGET older than this is not moved on
+    target_min_quality: float = 0.3
+    arm_stale_s: float = 0.10  # arm state older than this: stop
+    grasp_stale_s: float = 0.20  # GRASP_STATE older than this during grasp or carry: abort
+    fast_speed: float = 0.25  # m/s away from the operator
+    near_speed: float = 0.06  # m/s for the last stretch near the operator
+    near_distance_m: float = 0.15  # the last stretch starts this far from the goal
+    accel: float = 0.5  # m/s^2
+    wait_object_timeout_s: float = 15.0
+    grasp_timeout_s: float = 8.0
+    release_time_s: float = 1.5
+    release_open_ticks: float = 1500.0  # hand considered open below this
+    contact_lost_s: float = 0.30  # no contact this long during carry = object lost
+    start_delay_s: float = 0.5
+
+
+@dataclass
+class Inputs:
+    now: int  # utime
+    tcp_pose: np.ndarray | None = None  # (6,)
+    arm_utime: int = 0
+    arm_fault: str = ""  # protective stop, emergency stop, disconnected ("" = fine)
+    motion_done: bool = True
+    target_bd: np.ndarray | None = None  # BD in the base frame (3,)
+    target_valid: bool = False
+    target_quality: float = 0.0
+    target_utime: int = 0
+    contact: bool = False  # GRASP_STATE.epsilon
+    stable: bool = False
+    settle_time_s: float = -1.0
+    grasp_utime: int = 0
+    hand_position: float = 0.0
+    current_ma: int = 0
+    estop: bool = False
+
+
+@dataclass
+class Move:
+    pose: tuple[float, ...]
+    speed: float
+    accel: float
+
+
+@dataclass
+class Stop:
+    reason: str
+
+
+@dataclass
+class Grasp:
+    mode: int  # grasp_request_t mode
+
+
+@dataclass
+class Executive:
+    cfg: ExecutiveConfig = field(default_factory=ExecutiveConfig)
+    trial: int = 1
+    phase: int = S.IDLE
+    outcome: int = S.OUTCOME_NONE
+    detail: str = ""
+    phase_since: int = 0
+    started: int = 0
+    goal: tuple[float, ...] | None = None
+    stage: int = 0
+    peak_current_ma: int = 0
+    settle_time_s: float = -1.0
+    target_utime_used: int = 0
+    _no_contact_since: int = 0
+    _lost: bool = False
+
+    def _enter(self, phase: int, now: int, detail: str = "") -> None:
+        self.phase, self.phase_since, self.detail = phase, now, detail or self.detail
+
+    def _elapsed(self, now: int) -> float:
+        return (now - self.phase_since) * 1e-6
+
+    def check_target(self, pose: tuple[float, ...]) -> str:
+        """'' if a TCP target is inside the workspace box, else why not."""
+        p = np.asarray(pose[:3])
+        if np.any(~np.isfinite(np.asarray(pose))):
+            return "target not finite"
+        if np.any(p < self.cfg.workspace_min) or np.any(p > self.cfg.workspace_max):
+            return f"target {np.round(p, 3).tolist()} outside workspace"
+        return ""
+
+    def _abort(self, now: int, why: str) -> list:
+        self.outcome = S.OUTCOME_FAILURE
+        self._enter(S.ABORTED, now, why)
+        return [Stop(why), Grasp(msgs.grasp_request_t.HOLD)]
+
+    def _move(self, now: int, pose: tuple[float, ...], speed: float) -> list:
+        why = self.check_target(pose)
+        if why:
+            return self._abort(now, why)
+        self.goal = pose
+        return [Move(pose, speed, self.cfg.accel)]
+
+    def step(self, x: Inputs) -> list:
+        """Advance the task by one tick; returns the actions to carry out now."""
+        cfg, now = self.cfg, x.now
+        if self.started == 0:
+            self.started = now
+            self.phase_since = now
+        if self.phase in (S.DONE, S.ABORTED):
+            return []
+        if x.estop:
+            return self._abort(now, "ESTOP engaged")
+        if x.arm_fault:
+            return self._abort(now, f"arm: {x.arm_fault}")
+        if x.tcp_pose is None or (now - x.arm_utime) * 1e-6 > cfg.arm_stale_s:
+            if self.phase == S.IDLE:
+                return []  # not started yet: wait for the arm
+            return self._abort(now, "arm state stale")
+        if self.phase in (S.GRASP, S.CARRY):
+            self.peak_current_ma = max(self.peak_current_ma, x.current_ma)
+            if (now - x.grasp_utime) * 1e-6 > cfg.grasp_stale_s:
+                return self._abort(now, "grasp controller silent")
+
+        if self.phase == S.IDLE:
+            if (now - self.started) * 1e-6 < cfg.start_delay_s:
+                return []
+            self._enter(S.APPROACH, now, "moving to the operator")
+            self.stage = 0
+            return self._approach_stage(x)
+        if self.phase == S.APPROACH:
+            if not x.motion_done:
+                return []
+            if self.stage == 1:
+                return self._approach_stage(x)
+            self._enter(S.WAIT_OBJECT, now, "waiting for the object")
+            return []
+        if self.phase == S.WAIT_OBJECT:
+            if x.contact:
+                self._enter(S.GRASP, now, "grasping")
+                return [Grasp(msgs.grasp_request_t.GRASP)]
+            if self._elapsed(now) > cfg.wait_object_timeout_s:
+                self.outcome = S.OUTCOME_FAILURE
+                self._enter(S.RETURN, now, "no object offered")
+                return self._move(now, cfg.home, cfg.fast_speed)
+            return []
+        if self.phase == S.GRASP:
+            if x.stable:
+                self.settle_time_s = x.settle_time_s
+                self._enter(S.CARRY, now, "carrying to the bin")
+                self._no_contact_since = 0
+                return self._move(now, cfg.bin, cfg.fast_speed)
+            if self._elapsed(now) > cfg.grasp_timeout_s:
+                self.outcome = S.OUTCOME_FAILURE
+                self._enter(S.RELEASE, now, "grasp did not stabilise")
+                return [Grasp(msgs.grasp_request_t.RELEASE)]
+            return []
+        if self.phase == S.CARRY:
+            if x.contact:
+                self._no_contact_since = 0
+            elif self._no_contact_since == 0:
+                self._no_contact_since = now
+            elif (now - self._no_contact_since) * 1e-6 > cfg.contact_lost_s and not self._lost:
+                self._lost = True
+                self.detail = "contact lost while carrying"
+            if not x.motion_done:
+                return []
+            self.outcome = S.OUTCOME_FAILURE if self._lost else S.OUTCOME_SUCCESS
+            self._enter(S.RELEASE, now, "releasing into the bin")
+            return [Grasp(msgs.grasp_request_t.RELEASE)]
+        if self.phase == S.RELEASE:
+            if x.hand_position < cfg.release_open_ticks or self._elapsed(now) > cfg.release_time_s:
+                self._enter(S.RETURN, now, "returning home")
+                return self._move(now, cfg.home, cfg.fast_speed)
+            return []
+        if self.phase == S.RETURN:
+            if x.motion_done:
+                self._enter(S.DONE, now, self.detail if self.outcome != S.OUTCOME_SUCCESS else "object deposited")
+                return [Grasp(msgs.grasp_request_t.OPEN)]
+            return []
+        return []
+
+    def _approach_stage(self, x: Inputs) -> list:
+        """Plan the next approach stage from a fresh, plausible target only."""
+        cfg, now = self.cfg, x.now
+        if not x.target_valid or x.target_bd is None:
+            if self._elapsed(now) > cfg.wait_object_timeout_s:
+                return self._abort(now, "no valid handover target")
+            self.detail = "waiting for a valid handover target"
+            return []
+        age = (now - x.target_utime) * 1e-6
+        if age > cfg.target_stale_s or age < -cfg.target_stale_s:
+            self.detail = f"handover target stale ({age:.2f} s)"
+            return []
+        if x.target_quality < cfg.target_min_quality:
+            self.detail = f"handover target quality {x.target_quality:.2f} too low"
+            return []
+        bd = np.asarray(x.target_bd, dtype=float)
+        if np.linalg.norm(bd) > cfg.max_approach_m:
+            return self._abort(now, f"handover target implausible: |BD| = {np.linalg.norm(bd):.2f} m")
+        b = np.asarray(x.tcp_pose[:3])
+        goal = b + bd + np.asarray(cfg.approach_offset)
+        self.target_utime_used = x.target_utime
+        delta = goal - b
+        dist = float(np.linalg.norm(delta))
+        pose_goal = (*goal.tolist(), *PALM_UP)
+        if self.stage == 0 and dist > cfg.near_distance_m:
+            self.stage = 1
+            pre = b + delta * (1 - cfg.near_distance_m / dist)
+            return self._move(now, (*pre.tolist(), *PALM_UP), cfg.fast_speed)
+        self.stage = 2
+        return self._move(now, pose_goal, cfg.near_speed)
+
+    def status(self, now: int) -> msgs.handover_status_t:
+        m = msgs.handover_status_t()
+        m.utime = now
+        m.trial = self.trial
+        m.phase = self.phase
+        m.phase_name = PHASE_NAMES[self.phase]
+        m.outcome = self.outcome
+        m.detail = self.detail
+        m.settle_time_s = self.settle_time_s
+        m.peak_current_ma = self.peak_current_ma
+        m.target_utime = self.target_utime_used
+        return m

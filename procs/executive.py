@@ -1,0 +1,177 @@
+"""UR5 executive: runs the handover state machine (gentlegrasp.executive) against a UR controller with ur_rtde.
+
+The same code drives the emulated controller in simulation (127.0.0.1) and a real UR5 (its address from
+the profile). ESTOP is handled in the main loop's bus wait, so the arm is stopped within one bus wakeup.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+
+import numpy as np
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp.bus import Bus, BusError, Latest, now_utime
+from gentlegrasp.channels import (
+    ARM_STATE,
+    ESTOP,
+    GRASP_REQUEST,
+    GRASP_STATE,
+    HAND_STATE,
+    HANDOVER_STATUS,
+    HANDOVER_TARGET,
+)
+from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, Stop
+from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, setup_logging
+
+log = logging.getLogger("executive")
+HB = msgs.heartbeat_t
+
+
+def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float):
+    """Connect ur_rtde receive + control interfaces, retrying until timeout; clear error otherwise."""
+    import rtde_control
+    import rtde_receive
+
+    end = time.monotonic() + timeout_s
+    last = ""
+    while not stop and time.monotonic() < end:
+        try:
+            rcv = rtde_receive.RTDEReceiveInterface(host)
+            ctl = rtde_control.RTDEControlInterface(host)
+            return rcv, ctl
+        except RuntimeError as exc:
+            last = str(exc)
+            hb.set(HB.STARTING, f"waiting for UR controller at {host}: {last}")
+            hb.poll()
+            stop.wait(0.5)
+    raise SystemExit(f"executive: cannot connect to a UR controller at {host}: {last or 'stopped'}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = base_parser(__doc__, "executive")
+    ap.add_argument("--robot-host", default="127.0.0.1", help="UR controller address")
+    ap.add_argument("--connect-timeout", type=float, default=20.0)
+    ap.add_argument("--trials", type=int, default=1, help="handovers to run, then stay idle")
+    ap.add_argument("--rate", type=float, default=200.0, help="loop rate, Hz")
+    ap.add_argument("--stop-decel", type=float, default=2.0, help="stopL deceleration, m/s^2")
+    args = ap.parse_args(argv)
+    setup_logging(args.log_level, args.name)
+    stop = StopFlag().install()
+    try:
+        bus = Bus(args.lcm_url, name=args.name)
+    except BusError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    hb = Heartbeat(bus, args.name)
+    latest = Latest(bus)
+    latest.track(HANDOVER_TARGET, msgs.handover_target_t).track(GRASP_STATE, msgs.grasp_state_t)
+    latest.track(HAND_STATE, msgs.hand_state_t)
+    estop = {"engaged": False}
+    rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout)
+
+    def on_estop(m: msgs.estop_t, _c: str, _t: int) -> None:
+        if m.engaged and not estop["engaged"]:
+            ctl.stopL(10.0, False)  # stop at once, in this thread: no wait for the next tick
+            log.warning("ESTOP from %s: %s; arm stopped", m.source, m.reason)
+        estop["engaged"] = m.engaged
+
+    bus.subscribe(ESTOP, msgs.estop_t, on_estop)
+    hb.set(HB.OK, f"connected to {args.robot_host}")
+    trial = 1
+    exe = Executive(ExecutiveConfig(), trial=trial)
+    period = 1.0 / args.rate
+    next_status = 0
+    last_phase = -1
+    moving = False
+    while not stop:
+        t_end = time.monotonic() + period
+        while True:  # wait on the bus for the rest of the period: ESTOP is acted on as it arrives
+            left = t_end - time.monotonic()
+            if left <= 0 or not bus.handle(left):
+                if time.monotonic() >= t_end:
+                    break
+        now = now_utime()
+        x = Inputs(now=now)
+        try:
+            if not rcv.isConnected():
+                rcv.reconnect()
+            x.tcp_pose = np.asarray(rcv.getActualTCPPose())
+            x.arm_utime = now
+            if rcv.isProtectiveStopped():
+                x.arm_fault = "protective stop"
+            elif rcv.isEmergencyStopped():
+                x.arm_fault = "emergency stop"
+            x.motion_done = (not moving) or ctl.getAsyncOperationProgress() < 0
+            if x.motion_done:
+                moving = False
+            publish_arm(bus, rcv, now, x)
+        except RuntimeError as exc:
+            x.arm_fault = f"RTDE error: {exc}"
+        tgt, _ = latest.get(HANDOVER_TARGET)
+        if tgt is not None:
+            x.target_bd = np.asarray(tgt.bd_base)
+            x.target_valid, x.target_quality, x.target_utime = tgt.valid, tgt.quality, tgt.utime
+        gs, grecv = latest.get(GRASP_STATE)
+        if gs is not None:
+            x.contact, x.stable, x.settle_time_s = bool(gs.epsilon), gs.stable, gs.settle_time_s
+            x.grasp_utime = grecv
+        hs, _ = latest.get(HAND_STATE)
+        if hs is not None:
+            x.hand_position, x.current_ma = float(hs.position[0]), int(hs.current_ma[0])
+        x.estop = estop["engaged"]
+        for act in exe.step(x):
+            if isinstance(act, Move):
+                ok = ctl.moveL(list(act.pose), act.speed, act.accel, True)
+                moving = bool(ok)
+                if not ok:
+                    exe.step(Inputs(now=now, arm_fault="move refused by the controller", tcp_pose=x.tcp_pose,
+                                    arm_utime=now))
+                    ctl.stopL(args.stop_decel, False)
+            elif isinstance(act, Stop):
+                ctl.stopL(args.stop_decel, False)
+                moving = False
+                log.warning("arm stopped: %s", act.reason)
+            elif isinstance(act, Grasp):
+                req = msgs.grasp_request_t()
+                req.utime, req.mode, req.source = now, act.mode, args.name
+                bus.publish(GRASP_REQUEST, req)
+        if exe.phase != last_phase or now >= next_status:
+            if exe.phase != last_phase:
+                log.info("phase %s: %s", exe.status(now).phase_name, exe.detail)
+            last_phase = exe.phase
+            next_status = now + 100_000
+            bus.publish(HANDOVER_STATUS, exe.status(now))
+        if exe.phase in (msgs.handover_status_t.DONE, msgs.handover_status_t.ABORTED) and trial < args.trials:
+            trial += 1
+            exe = Executive(ExecutiveConfig(), trial=trial)
+        hb.counters["trial"] = trial
+        hb.counters["phase"] = exe.phase
+        hb.poll(now)
+    try:
+        ctl.stopL(args.stop_decel, False)
+        ctl.stopScript()
+    except RuntimeError:
+        pass
+    return 0
+
+
+def publish_arm(bus: Bus, rcv, now: int, x: Inputs) -> None:
+    m = msgs.arm_state_t()
+    m.utime = now
+    m.tcp_pose = list(x.tcp_pose)
+    m.q = list(rcv.getActualQ())
+    m.tcp_speed = list(rcv.getActualTCPSpeed())
+    m.protective_stop = x.arm_fault == "protective stop"
+    m.emergency_stop = x.arm_fault == "emergency stop"
+    m.connected = True
+    m.robot_mode = int(rcv.getRobotMode())
+    m.safety_mode = int(rcv.getSafetyMode())
+    m.runtime_state = int(rcv.getRuntimeState())
+    bus.publish(ARM_STATE, m)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
