@@ -1,0 +1,217 @@
+"""Grasp controller process: the switching tactile controller at a fixed rate (default 1 kHz).
+
+Each cycle: drain the bus (never block), take the newest sample of every input (five tactile
+fingers, hand state, grasp request, e-stop), step gentlegrasp.control.GraspController, publish
+HAND_COMMAND (once the first hand state has set the command) and GRASP_STATE (the cycle's complete
+inputs and outputs, for replay). The loop rate is independent of the 30 Hz tactile frames.
+
+Starts in OPEN mode: the hand opens (from wherever it is, at the open rate) until a GRASP_REQUEST
+says otherwise. Every ControllerConfig field is a flag, e.g. --kp-mu 1500 --tactile-stale-s 0.1.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp import channels
+from gentlegrasp.bus import Bus, BusError, now_utime
+from gentlegrasp.control import (
+    MODE_NAMES,
+    N_FINGERS,
+    OPEN,
+    SAFE_ESTOP,
+    SAFE_MISSING_SENSOR,
+    SAFE_OK,
+    SAFE_OVER_CURRENT,
+    SAFE_STALE_HAND,
+    SAFE_STALE_TACTILE,
+    SAFETY_NAMES,
+    ConfigError,
+    ControlInputs,
+    ControllerConfig,
+    GraspController,
+    command_message,
+    state_message,
+)
+from gentlegrasp.runtime import Heartbeat, RateKeeper, StopFlag, base_parser, realtime_setup, setup_logging
+
+log = logging.getLogger("grasp_controller")
+
+SAFETY_COUNTERS = {
+    SAFE_STALE_TACTILE: "stale_tactile_events",
+    SAFE_MISSING_SENSOR: "missing_sensor_events",
+    SAFE_ESTOP: "estop_events",
+    SAFE_OVER_CURRENT: "over_current_events",
+    SAFE_STALE_HAND: "stale_hand_events",
+}
+
+
+class InputCache:
+    """The newest sample of each input, filled by bus callbacks (the main loop drains the bus)."""
+
+    def __init__(self) -> None:
+        self.deformation = [0.0] * N_FINGERS
+        self.tactile_utimes = [0] * N_FINGERS
+        self.position = 0.0
+        self.hand_utime = 0
+        self.current_ma = 0
+        self.mode = OPEN
+        self.setpoint: float | None = None
+        self.estop = False
+        self.counters = {"tactile_frames": 0, "hand_states": 0, "requests": 0, "rejected": 0}
+
+    def _reject(self, what: str) -> None:
+        self.counters["rejected"] += 1
+        log.warning("rejected %s", what)
+
+    def on_tactile(self, msg, channel: str, _recv: int) -> None:
+        i = channels.TACTILE_CHANNELS.index(channel)
+        if msg.finger != i:
+            return self._reject(f"{channel} frame claiming finger {msg.finger}")
+        if not math.isfinite(msg.deformation):
+            return self._reject(f"{channel} frame with deformation {msg.deformation}")
+        if msg.utime < self.tactile_utimes[i]:
+            return  # an older frame arriving late: keep the newest
+        self.deformation[i] = float(msg.deformation)
+        self.tactile_utimes[i] = int(msg.utime)
+        self.counters["tactile_frames"] += 1
+
+    def on_hand(self, msg, _channel: str, _recv: int) -> None:
+        if msg.utime < self.hand_utime:
+            return
+        self.position = float(msg.position[0])
+        self.current_ma = int(msg.current_ma[0])
+        self.hand_utime = int(msg.utime)
+        self.counters["hand_states"] += 1
+
+    def on_request(self, msg, _channel: str, _recv: int) -> None:
+        if msg.mode not in MODE_NAMES:
+            return self._reject(f"grasp request with unknown mode {msg.mode} from {msg.source!r}")
+        if msg.has_setpoint and not (math.isfinite(msg.setpoint) and 0.0 < msg.setpoint < 1.0):
+            return self._reject(f"grasp request with setpoint {msg.setpoint} from {msg.source!r}")
+        self.mode = int(msg.mode)
+        self.setpoint = float(msg.setpoint) if msg.has_setpoint else None
+        self.counters["requests"] += 1
+        log.info("mode %s%s (from %r)", MODE_NAMES[self.mode],
+                 f", setpoint {self.setpoint:g}" if self.setpoint is not None else "", msg.source)
+
+    def on_estop(self, msg, _channel: str, _recv: int) -> None:
+        if bool(msg.engaged) != self.estop:
+            what = "engaged" if msg.engaged else "released"
+            log.warning("ESTOP %s by %r: %s", what, msg.source, msg.reason)
+        self.estop = bool(msg.engaged)
+
+    def inputs(self, now: int) -> ControlInputs:
+        return ControlInputs(
+            now_utime=now, deformation=tuple(self.deformation), tactile_utimes=tuple(self.tactile_utimes),
+            position=self.position, hand_utime=self.hand_utime, current_ma=self.current_ma,
+            mode=self.mode, setpoint=self.setpoint, estop=self.estop,
+        )
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_config_flags(ap) -> None:
+    """One flag per ControllerConfig field (default: the config's), so launch profiles can tune it."""
+    g = ap.add_argument_group("controller settings (gentlegrasp.control.ControllerConfig)")
+    defaults = ControllerConfig()
+    for f in fields(ControllerConfig):
+        d = getattr(defaults, f.name)
+        g.add_argument(_flag(f.name), dest=f"cfg_{f.name}", type=type(d), default=None,
+                       metavar=type(d).__name__.upper(), help=f"default {d}")
+
+
+def config_from_args(args) -> ControllerConfig:
+    kw = {f.name: getattr(args, f"cfg_{f.name}") for f in fields(ControllerConfig)}
+    return ControllerConfig().with_overrides(**{k: v for k, v in kw.items() if v is not None})
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = base_parser(__doc__.splitlines()[0], "grasp_controller")
+    ap.add_argument("--rate", type=float, default=1000.0, help="control loop rate, Hz")
+    ap.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0 = normal scheduling)")
+    ap.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    ap.add_argument("--max-cycles", type=int, default=0,
+                    help="stop after this many cycles (0 = run until signal)")
+    add_config_flags(ap)
+    args = ap.parse_args(argv)
+    setup_logging(args.log_level, args.name)
+    if not (math.isfinite(args.rate) and 1.0 <= args.rate <= 10000.0):
+        log.error("--rate must be between 1 and 10000 Hz, got %s", args.rate)
+        return 2
+    try:
+        cfg = config_from_args(args)
+    except ConfigError as exc:
+        log.error("bad controller setting: %s", exc)
+        return 2
+    try:
+        bus = Bus(args.lcm_url, name=args.name)
+    except BusError as exc:
+        log.error("%s", exc)
+        return 1
+
+    stop = StopFlag().install()
+    cache = InputCache()
+    for ch in channels.TACTILE_CHANNELS:
+        bus.subscribe(ch, msgs.tactile_state_t, cache.on_tactile)
+    bus.subscribe(channels.HAND_STATE, msgs.hand_state_t, cache.on_hand, queue=100)
+    bus.subscribe(channels.GRASP_REQUEST, msgs.grasp_request_t, cache.on_request)
+    bus.subscribe(channels.ESTOP, msgs.estop_t, cache.on_estop)
+
+    ctl = GraspController(cfg)
+    hb = Heartbeat(bus, args.name)
+    notes = realtime_setup(args.priority, args.cpu)
+    log.info("running at %g Hz (%s); mode open until a GRASP_REQUEST", args.rate, notes)
+    counters = hb.counters
+    counters.update(cycles=0, lagging=0, commands=0, **{v: 0 for v in SAFETY_COUNTERS.values()})
+    rk = RateKeeper(args.rate)
+    seq = 0
+    prev_flags: frozenset[int] = frozenset()
+    hb.set(msgs.heartbeat_t.OK, "mode open")
+    try:
+        while not stop:
+            period_s = rk.wait()
+            bus.drain()
+            now = now_utime()
+            x = cache.inputs(now)
+            y = ctl.step(x)
+            if y.initialized:
+                bus.publish(channels.HAND_COMMAND, command_message(y, now))
+                counters["commands"] += 1
+            bus.publish(channels.GRASP_STATE, state_message(x, y, seq, period_s * 1e6))
+            seq += 1
+            for code in y.safety_flags - prev_flags:  # count each condition's onsets
+                counters[SAFETY_COUNTERS[code]] += 1
+            prev_flags = y.safety_flags
+            counters["cycles"] = rk.cycles
+            counters["lagging"] = rk.lagging
+            counters.update(cache.counters)
+            if y.safety == SAFE_OK:
+                state, detail = msgs.heartbeat_t.OK, f"mode {MODE_NAMES[x.mode]}"
+            else:
+                state = msgs.heartbeat_t.DEGRADED
+                detail = f"mode {MODE_NAMES[x.mode]}: {SAFETY_NAMES[y.safety]}"
+            if state != hb.state or detail != hb.detail:
+                hb.set(state, detail)
+            hb.poll(now)
+            if args.max_cycles and seq >= args.max_cycles:
+                break
+    finally:
+        hb.set(msgs.heartbeat_t.STOPPING, "stopping")
+        log.info("stopped after %d cycles (%d lagging)", rk.cycles, rk.lagging)
+        bus.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

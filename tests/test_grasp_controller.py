@@ -1,0 +1,186 @@
+"""procs/grasp_controller.py as a process: its input cache, config flags, start in OPEN, mode requests,
+stale-data hold, e-stop, heartbeat counters, clean exit."""
+
+from __future__ import annotations
+
+import importlib.util
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp import channels
+from gentlegrasp.bus import Bus, now_utime
+from gentlegrasp.control import GRASP, HOLD, OPEN, SAFE_ESTOP, SAFE_OK, SAFE_STALE_TACTILE
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = "procs/grasp_controller.py"
+
+
+def load_proc():
+    spec = importlib.util.spec_from_file_location("grasp_controller_proc", ROOT / SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def tactile(finger: int, utime: int, d: float) -> msgs.tactile_state_t:
+    m = msgs.tactile_state_t()
+    m.utime, m.finger, m.deformation, m.contact = utime, finger, d, d > 0.05
+    return m
+
+
+# -- the input cache (no bus) -----------------------------------------------------------------------
+def test_cache_keeps_newest_and_rejects_bad_frames():
+    mod = load_proc()
+    c = mod.InputCache()
+    ch = channels.TACTILE_CHANNELS
+    c.on_tactile(tactile(2, 2000, 0.3), ch[2], 0)
+    c.on_tactile(tactile(2, 1000, 0.9), ch[2], 0)  # older, arriving late: ignored
+    assert c.deformation[2] == 0.3 and c.tactile_utimes[2] == 2000
+    c.on_tactile(tactile(1, 3000, 0.5), ch[2], 0)  # finger does not match its channel
+    c.on_tactile(tactile(2, 3000, float("nan")), ch[2], 0)
+    assert c.deformation[2] == 0.3 and c.counters["rejected"] == 2
+    r = msgs.grasp_request_t()
+    r.mode, r.has_setpoint, r.setpoint = 9, False, 0.0
+    c.on_request(r, channels.GRASP_REQUEST, 0)
+    r.mode, r.has_setpoint, r.setpoint = GRASP, True, 1.7
+    c.on_request(r, channels.GRASP_REQUEST, 0)
+    assert c.mode == OPEN and c.counters["rejected"] == 4
+    r.setpoint = 0.4
+    c.on_request(r, channels.GRASP_REQUEST, 0)
+    assert c.mode == GRASP and c.setpoint == 0.4
+    r.mode, r.has_setpoint = HOLD, False
+    c.on_request(r, channels.GRASP_REQUEST, 0)
+    assert c.mode == HOLD and c.setpoint is None
+    x = c.inputs(5000)
+    assert x.tactile_utimes == (0, 0, 2000, 0, 0) and x.mode == HOLD
+
+
+def test_every_config_field_is_a_flag():
+    mod = load_proc()
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    mod.add_config_flags(ap)
+    cfg = mod.config_from_args(ap.parse_args(["--kp-mu", "1234", "--estop-action", "open"]))
+    assert cfg.kp_mu == 1234.0 and cfg.estop_action == "open"
+
+
+def test_bad_config_is_a_clear_error(lcm_url):
+    r = subprocess.run([sys.executable, SCRIPT, "--tactile-stale-s", "-1"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 2
+    assert "tactile_stale_s must be a positive number" in r.stderr and "Traceback" not in r.stderr
+
+
+# -- the running process -------------------------------------------------------------------------------
+class Rig:
+    """Plays hand driver (500 Hz) and five tactile sensors (30 Hz) on the bus; collects outputs."""
+
+    def __init__(self, url: str) -> None:
+        self.bus = Bus(url)
+        self.states: list = []
+        self.commands: list = []
+        self.heartbeats: list = []
+        self.position = 3000
+        self.defs = [0.0] * 5
+        self.tactile_on = True
+        self.bus.subscribe(channels.GRASP_STATE, msgs.grasp_state_t, lambda m, c, r: self.states.append(m),
+                           queue=5000)
+        self.bus.subscribe(channels.HAND_COMMAND, msgs.hand_command_t, lambda m, c, r: self.commands.append(m),
+                           queue=5000)
+        self.bus.subscribe(channels.HEARTBEAT, msgs.heartbeat_t, lambda m, c, r: self.heartbeats.append(m))
+        self._next_hand = self._next_tactile = 0
+        self.last_tactile_utime = 0
+
+    def pump(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            now = now_utime()
+            if now >= self._next_hand:
+                h = msgs.hand_state_t()
+                h.utime, h.position, h.current_ma, h.active = now, [self.position] * 3, [40, 40], True
+                self.bus.publish(channels.HAND_STATE, h)
+                self._next_hand = now + 2000
+            if now >= self._next_tactile and self.tactile_on:
+                for i, ch in enumerate(channels.TACTILE_CHANNELS):
+                    self.bus.publish(ch, tactile(i, now, self.defs[i]))
+                self.last_tactile_utime = now
+                self._next_tactile = now + 33_333
+            self.bus.handle(0.0005)
+
+    def request(self, mode: int, setpoint: float | None = None) -> None:
+        r = msgs.grasp_request_t()
+        r.utime, r.mode, r.source = now_utime(), mode, "test"
+        r.has_setpoint, r.setpoint = setpoint is not None, setpoint or 0.0
+        self.bus.publish(channels.GRASP_REQUEST, r)
+
+    def estop(self, engaged: bool) -> None:
+        e = msgs.estop_t()
+        e.utime, e.engaged, e.source, e.reason = now_utime(), engaged, "test", "test"
+        self.bus.publish(channels.ESTOP, e)
+
+    def wait_for(self, pred, timeout: float = 3.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.pump(0.02)
+            if self.states and pred(self.states[-1]):
+                return self.states[-1]
+        raise AssertionError(f"timed out; last state {self.states[-1] if self.states else None}")
+
+
+def test_process_runs_modes_safety_and_heartbeat(procs, lcm_url):
+    rig = Rig(lcm_url)
+    p = procs.start(SCRIPT, "--rate", "500", "--tactile-stale-s", "0.1", "--log-level", "WARNING")
+    # starts in OPEN: opens from where the hand is
+    s = rig.wait_for(lambda s: s.safety == SAFE_OK and s.command == 0.0, timeout=10.0)
+    assert s.mode == OPEN and rig.commands and rig.commands[0].reference <= 3000
+    n0 = len(rig.states)
+    rig.pump(0.5)
+    assert 150 <= len(rig.states) - n0 <= 300  # ~500 Hz (loosely: a loaded 2-core machine)
+    seqs = [m.seq for m in rig.states[n0:]]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    # GRASP: approach closes; the command carries the newest tactile capture utime
+    rig.request(GRASP)
+    s = rig.wait_for(lambda s: s.mode == GRASP and s.command > 500)
+    assert s.epsilon == 0 and s.safety == SAFE_OK
+    cmd = rig.commands[-1]
+    assert 0 < cmd.tactile_utime <= cmd.utime and cmd.tactile_utime >= rig.last_tactile_utime - 40_000
+    # tactile stops: stale, no further closing
+    rig.tactile_on = False
+    s = rig.wait_for(lambda s: s.safety == SAFE_STALE_TACTILE)
+    rig.pump(0.2)
+    held = [m.command for m in rig.states if m.utime > s.utime]
+    assert held and max(held) <= s.command and rig.states[-1].safety == SAFE_STALE_TACTILE
+    rig.tactile_on = True
+    rig.wait_for(lambda s: s.safety == SAFE_OK)
+    # e-stop holds
+    rig.estop(True)
+    s = rig.wait_for(lambda s: s.safety == SAFE_ESTOP and s.estop)
+    rig.pump(0.1)
+    assert {m.command for m in rig.states if m.utime >= s.utime} == {s.command}
+    rig.estop(False)
+    rig.wait_for(lambda s: s.safety == SAFE_OK)
+    hb = [h for h in rig.heartbeats if h.name == "grasp_controller"]
+    assert hb
+    counters = dict(zip(hb[-1].counter_names, hb[-1].counter_values, strict=True))
+    assert counters["cycles"] > 500 and counters["stale_tactile_events"] >= 1 and counters["estop_events"] == 1
+    assert counters["requests"] == 1
+    p.send_signal(signal.SIGTERM)
+    out, _ = p.communicate(timeout=5)
+    assert p.returncode == 0, out
+    assert b"Traceback" not in out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT])
+def test_clean_exit_on_signal_without_inputs(procs, sig):
+    p = procs.start(SCRIPT, "--log-level", "INFO")
+    time.sleep(1.5)
+    p.send_signal(sig)
+    out, _ = p.communicate(timeout=5)
+    assert p.returncode == 0 and b"stopped after" in out
