@@ -157,10 +157,10 @@ class Executive:
             self.stage = 0
             return self._approach_stage(x)
         if self.phase == S.APPROACH:
+            if self.stage < 2 and (self.stage == 0 or x.motion_done):
+                return self._approach_stage(x)  # 0: no move yet; 1: fast stage done, plan the slow one
             if not x.motion_done:
                 return []
-            if self.stage == 1:
-                return self._approach_stage(x)
             self._enter(S.WAIT_OBJECT, now, "waiting for the object")
             return []
         if self.phase == S.WAIT_OBJECT:

@@ -1,0 +1,127 @@
+"""The handover state machine: phases in order, safety stops, no motion on stale or implausible targets."""
+
+from __future__ import annotations
+
+import numpy as np
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp.executive import PALM_DOWN, Executive, ExecutiveConfig, Grasp, Inputs, Move, Stop
+
+S = msgs.handover_status_t
+R = msgs.grasp_request_t
+HOME = np.array([0.40, -0.25, 0.35, 0, 0, 0])
+
+
+class World:
+    """Feeds the executive plausible inputs; advances time in 10 ms ticks."""
+
+    def __init__(self) -> None:
+        self.t = 1_000_000_000_000
+        self.tcp = HOME.copy()
+        self.bd = np.array([0.20, 0.10, 0.15])
+        self.contact = self.stable = False
+        self.moves: list[Move] = []
+        self.actions: list = []
+
+    def inputs(self, **kw) -> Inputs:
+        x = Inputs(now=self.t, tcp_pose=self.tcp.copy(), arm_utime=self.t, motion_done=True,
+                   target_bd=self.bd.copy(), target_valid=True, target_quality=0.9, target_utime=self.t - 30_000,
+                   contact=self.contact, stable=self.stable, grasp_utime=self.t, settle_time_s=1.4,
+                   hand_position=8000.0, current_ma=200)
+        for k, v in kw.items():
+            setattr(x, k, v)
+        return x
+
+    def run(self, exe: Executive, ticks: int, **kw) -> list:
+        out = []
+        for _ in range(ticks):
+            self.t += 10_000
+            acts = exe.step(self.inputs(**kw))
+            for a in acts:
+                if isinstance(a, Move):
+                    self.moves.append(a)
+                    self.bd = self.bd - (np.asarray(a.pose[:3]) - self.tcp[:3])  # the operator stays put
+                    self.tcp[:] = a.pose  # the move completes by the next tick
+            out.extend(acts)
+        return out
+
+
+def test_full_handover_in_order() -> None:
+    w, exe = World(), Executive()
+    start = w.tcp[:3].copy()
+    goal = start + w.bd + np.asarray(exe.cfg.approach_offset)
+    w.run(exe, 60)
+    assert exe.phase == S.WAIT_OBJECT
+    assert len(w.moves) == 2  # fast, then slow near the operator
+    assert w.moves[0].speed == exe.cfg.fast_speed and w.moves[1].speed == exe.cfg.near_speed
+    np.testing.assert_allclose(w.moves[1].pose[:3], goal, atol=1e-9)
+    assert w.moves[1].pose[3:] == (0.0, 0.0, 0.0)  # palm up, translation only
+    w.contact = True
+    acts = w.run(exe, 1)
+    assert exe.phase == S.GRASP and any(isinstance(a, Grasp) and a.mode == R.GRASP for a in acts)
+    w.stable = True
+    w.run(exe, 1)
+    assert exe.phase == S.CARRY and w.moves[-1].pose[3:] == PALM_DOWN
+    acts = w.run(exe, 1)
+    assert exe.phase == S.RELEASE and any(isinstance(a, Grasp) and a.mode == R.RELEASE for a in acts)
+    w.run(exe, 1, hand_position=100.0)
+    assert exe.phase == S.RETURN
+    w.run(exe, 1)
+    assert exe.phase == S.DONE and exe.outcome == S.OUTCOME_SUCCESS
+    assert exe.settle_time_s == 1.4 and exe.peak_current_ma == 200
+
+
+def test_no_motion_on_stale_target() -> None:
+    w, exe = World(), Executive()
+    acts = w.run(exe, 100, target_utime=0)
+    assert not any(isinstance(a, Move) for a in acts) and exe.phase == S.APPROACH
+    assert "stale" in exe.detail
+
+
+def test_no_motion_on_invalid_or_poor_target() -> None:
+    w, exe = World(), Executive()
+    assert not any(isinstance(a, Move) for a in w.run(exe, 100, target_valid=False))
+    w2, exe2 = World(), Executive()
+    assert not any(isinstance(a, Move) for a in w2.run(exe2, 100, target_quality=0.1))
+
+
+def test_implausible_or_out_of_workspace_target_aborts() -> None:
+    w, exe = World(), Executive()
+    w.bd = np.array([2.0, 0, 0])
+    acts = w.run(exe, 60)
+    assert exe.phase == S.ABORTED and not any(isinstance(a, Move) for a in acts)
+    w, exe = World(), Executive(ExecutiveConfig(workspace_max=(0.5, 0.45, 0.8)))
+    w.bd = np.array([0.3, 0.0, 0.0])
+    acts = w.run(exe, 60)
+    assert exe.phase == S.ABORTED and "outside workspace" in exe.detail
+    assert not any(isinstance(a, Move) for a in acts)
+
+
+def test_estop_and_protective_stop_stop_the_arm() -> None:
+    for kw in ({"estop": True}, {"arm_fault": "protective stop"}):
+        w, exe = World(), Executive()
+        w.run(exe, 55)
+        acts = w.run(exe, 1, **kw)
+        assert exe.phase == S.ABORTED and any(isinstance(a, Stop) for a in acts)
+        assert not w.run(exe, 10)  # nothing more once aborted
+
+
+def test_stale_arm_state_stops() -> None:
+    w, exe = World(), Executive()
+    w.run(exe, 55)
+    acts = w.run(exe, 1, arm_utime=0)
+    assert exe.phase == S.ABORTED and any(isinstance(a, Stop) for a in acts)
+
+
+def test_contact_lost_while_carrying_is_a_failure() -> None:
+    w, exe = World(), Executive()
+    w.run(exe, 60)
+    w.contact = True
+    w.run(exe, 1)
+    w.stable = True
+    w.run(exe, 1)
+    assert exe.phase == S.CARRY
+    w.contact = False
+    w.run(exe, 40, motion_done=False)
+    w.run(exe, 1)
+    assert exe.phase == S.RELEASE and exe.outcome == S.OUTCOME_FAILURE
