@@ -1,0 +1,549 @@
+"""SoftHand driver: the qbrobotics serial link <-> LCM (HAND_COMMAND in, HAND_STATE out).
+
+Opens the port with pyserial (a real FTDI /dev/ttyUSB* or the emulator's pty link), pings, activates,
+then loops as fast as the link allows: one write carries SET_INPUTS (the reference decided from the
+previous measurement) and GET_CURR_AND_MEAS; the reply is the next measurement, and HAND_STATE goes out
+every round trip. The reference always passes gentlegrasp.handsafety (range clip, current limits,
+hold on stale commands, ESTOP/shutdown open or hold).
+
+Why one thread polling the bus, not a bus thread: the serial round trip is the critical path, and in
+CPython a second thread competes for the GIL (a thread that wakes for an LCM packet can hold the
+interpreter for up to the 5 ms switch interval while the serial reply waits). Here the loop selects on
+the serial fd and the LCM fd together while a reply is in flight: serial bytes are always served first,
+and LCM messages are handled one at a time (handle_timeout(0)) only in the dead time of the round
+trip, so receiving costs the serial path at most one message's handling. No locks, no shared state.
+
+Link loss (I/O error, EOF when the emulator dies, or several timeouts in a row) closes the port and
+reopens port PATH until it answers a PING again (the emulator recreates its link when it restarts).
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import select
+import sys
+import time
+from dataclasses import dataclass
+
+import serial
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp import qbproto as qb
+from gentlegrasp.bus import Bus, BusError, now_utime
+from gentlegrasp.channels import ESTOP, HAND_COMMAND, HAND_STATE
+from gentlegrasp.handsafety import STOP_MODES, Decision, HandSafety, HandSafetyConfig
+from gentlegrasp.qbproto import Cmd
+from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, setup_logging
+
+log = logging.getLogger("hand_driver")
+HB = msgs.heartbeat_t
+
+
+class LinkLost(Exception):
+    """The port failed (I/O error, device gone, peer closed); reopen it."""
+
+
+class Link:
+    """An open serial port with its frame parser; request/reply with the bus served while waiting."""
+
+    def __init__(self, port: str, baud: int, device_id: int, bus: Bus, counters: dict[str, int]) -> None:
+        self.port, self.baud, self.device_id = port, baud, device_id
+        self.bus = bus
+        self.counters = counters
+        self.parser = qb.FrameParser()
+        self.ser: serial.Serial | None = None
+        self.fd = -1
+        self._bus_fd = bus.fileno()
+
+    def open(self) -> None:
+        self.close()
+        try:
+            ser = serial.Serial(
+                self.port, self.baud, bytesize=8, parity="N", stopbits=1, timeout=0,
+                xonxoff=False, rtscts=False, dsrdtr=False, exclusive=True,
+            )
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkLost(f"cannot open {self.port}: {exc}") from exc
+        try:  # FTDI: 1 ms latency timer instead of 16 ms; a pty has no such setting
+            ser.set_low_latency_mode(True)
+        except (OSError, ValueError, AttributeError, NotImplementedError):
+            pass
+        self.ser, self.fd = ser, ser.fileno()
+        self.parser.reset()
+        self.discard_input()
+
+    def close(self) -> None:
+        if self.ser is not None:
+            try:
+                self.ser.close()
+            except (serial.SerialException, OSError):
+                pass
+        self.ser, self.fd = None, -1
+
+    def write(self, data: bytes) -> None:
+        if self.fd < 0:
+            raise LinkLost("port not open")
+        try:
+            view = memoryview(data)
+            while view:
+                try:
+                    n = os.write(self.fd, view)
+                except BlockingIOError:
+                    select.select([], [self.fd], [], 0.01)
+                    continue
+                view = view[n:]
+        except OSError as exc:
+            raise LinkLost(f"write to {self.port} failed: {exc.strerror or exc}") from exc
+
+    def _read_some(self) -> bytes:
+        try:
+            data = os.read(self.fd, 4096)
+        except BlockingIOError:
+            return b""
+        except OSError as exc:
+            if exc.errno == errno.EAGAIN:
+                return b""
+            raise LinkLost(f"read from {self.port} failed: {exc.strerror or exc}") from exc
+        if not data:
+            raise LinkLost(f"{self.port}: device closed the link")
+        return data
+
+    def discard_input(self) -> int:
+        """Drop whatever is waiting (late replies of timed-out requests), so replies stay in step."""
+        n = 0
+        while True:
+            r, _, _ = select.select([self.fd], [], [], 0)
+            if not r:
+                break
+            data = self._read_some()
+            if not data:
+                break
+            n += len(self.parser.feed(data))
+        if n:
+            self.counters["stale_replies"] += n
+        return n
+
+    def wait_reply(self, expect: int, timeout_s: float) -> qb.Frame | None:
+        """The next frame with command `expect` from our device, serving the bus meanwhile; None on timeout."""
+        deadline = time.perf_counter() + timeout_s
+        fds = [self.fd, self._bus_fd]
+        while True:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                for f in self.parser.expire():  # a false header may have held the reply back
+                    if self._matches(f, expect):
+                        return f
+                return None
+            try:
+                r, _, _ = select.select(fds, [], [], remaining)
+            except InterruptedError:
+                continue
+            if self.fd in r:
+                for f in self.parser.feed(self._read_some()):
+                    if self._matches(f, expect):
+                        return f
+            elif r:
+                self.bus.handle(0.0)
+
+    def _matches(self, f: qb.Frame, expect: int) -> bool:
+        if f.command == expect and f.device_id == self.device_id:
+            return True
+        self.counters["unexpected_frames"] += 1
+        return False
+
+    def request(self, req: bytes, expect: int, timeout_s: float, attempts: int = 1) -> qb.Frame | None:
+        for _ in range(attempts):
+            self.discard_input()
+            self.write(req)
+            f = self.wait_reply(expect, timeout_s)
+            if f is not None:
+                return f
+            self.counters["timeouts"] += 1
+        return None
+
+    def read_raw(self, quiet_s: float, max_s: float) -> bytes:
+        """Unframed bytes (GET_INFO text) until quiet_s of silence or max_s."""
+        out = bytearray()
+        end = time.perf_counter() + max_s
+        while time.perf_counter() < end:
+            r, _, _ = select.select([self.fd], [], [], quiet_s)
+            if not r:
+                break
+            out += self._read_some()
+        return bytes(out)
+
+
+@dataclass
+class Measurement:
+    utime: int
+    positions: tuple[int, ...]
+    currents: tuple[int, int]
+    round_trip_us: float
+
+
+class HandDriver:
+    def __init__(self, args, bus: Bus, hb: Heartbeat, stop: StopFlag) -> None:
+        self.args = args
+        self.bus, self.hb, self.stop = bus, hb, stop
+        self.cfg = HandSafetyConfig(
+            max_ticks=args.max_ticks,
+            warn_current_ma=args.warn_current_ma,
+            hard_current_ma=args.hard_current_ma,
+            firmware_limit_ma=args.firmware_current_limit_ma,
+            command_timeout_s=args.command_timeout_ms / 1000.0,
+            overcurrent_backoff_ticks=args.overcurrent_backoff_ticks,
+        )
+        self.safety = HandSafety(self.cfg)
+        self.counters = hb.counters
+        for k in (
+            "round_trips", "timeouts", "bad_frames", "reconnects", "commands", "overcurrent_limited",
+            "warning_cycles", "stale_hold_cycles", "estop_cycles", "stale_replies", "unexpected_frames",
+            "activations",
+        ):
+            self.counters[k] = 0
+        self.link = Link(args.port, args.baud, args.device_id, bus, self.counters)
+        self.timeout_s = args.reply_timeout_ms / 1000.0
+        self.command: msgs.hand_command_t | None = None
+        self.command_rx = 0.0  # monotonic receive time of self.command
+        self.estop = False
+        self.active = False
+        self.want_active = True
+        self.seq = 0
+        self.last_ref: int | None = None
+        self.last_cmd_utime = 0
+        self.last_tactile_utime = 0
+        self.meas: Measurement | None = None
+        self.connected = False
+        self.ever_connected = False
+        self._bad_base = 0
+        self._last_warn_log = 0.0
+        bus.subscribe(HAND_COMMAND, msgs.hand_command_t, self._on_command)
+        bus.subscribe(ESTOP, msgs.estop_t, self._on_estop)
+
+    # -- bus callbacks ------------------------------------------------------------------------------
+    def _on_command(self, msg: msgs.hand_command_t, _ch: str, _recv: int) -> None:
+        self.command, self.command_rx = msg, time.monotonic()
+        self.counters["commands"] += 1
+
+    def _on_estop(self, msg: msgs.estop_t, _ch: str, _recv: int) -> None:
+        if msg.engaged != self.estop:
+            log.warning("ESTOP %s by %s: %s", "engaged" if msg.engaged else "released", msg.source, msg.reason)
+        self.estop = bool(msg.engaged)
+
+    # -- connection ---------------------------------------------------------------------------------
+    def connect(self) -> bool:
+        """Open, ping, identify, activate, first measurement. False (and the reason logged) on failure."""
+        a, link = self.args, self.link
+        try:
+            link.open()
+            pong = link.request(qb.ping(a.device_id), Cmd.PING, self.timeout_s * 3, attempts=3)
+            if pong is None:
+                raise LinkLost(
+                    f"no answer to PING from device id {a.device_id} on {a.port} at {a.baud} baud "
+                    "(hand powered off, wrong port, id or baud rate?)"
+                )
+            link.write(qb.get_info(a.device_id))
+            info = qb.decode_info(link.read_raw(0.02, 0.5))
+            log.info("connected to %s: %s", a.port, info.replace("\r\n", " | ")[:300] or "(no info text)")
+            link.parser.reset()
+            link.write(qb.set_watchdog(a.device_id, a.watchdog_ms // 10))
+            self.safety.reset()
+            self.meas = None
+            if not self._set_active(self.want_active):
+                raise LinkLost(f"device {a.device_id} on {a.port} did not confirm activation")
+            if not self._measure():
+                raise LinkLost(f"device {a.device_id} on {a.port} answers PING but not GET_CURR_AND_MEAS")
+        except LinkLost as exc:
+            link.close()
+            self.connected = False
+            self.hb.set(HB.FAULT, str(exc))
+            return False
+        self.connected = True
+        self.hb.set(HB.OK, f"connected to {a.port}")
+        return True
+
+    def _set_active(self, on: bool) -> bool:
+        dev = self.args.device_id
+        for _ in range(3):
+            self.link.write(qb.activate(dev, on))
+            f = self.link.request(qb.get_activate(dev), Cmd.GET_ACTIVATE, self.timeout_s, attempts=2)
+            if f is not None and qb.decode_activate(f) == on:
+                self.active = on
+                self.counters["activations"] += 1
+                log.info("motor %s", "activated" if on else "deactivated")
+                return True
+        return False
+
+    # -- one round trip -------------------------------------------------------------------------------
+    def _measure(self) -> bool:
+        """GET_CURR_AND_MEAS round trip into self.meas (the bus is served while the reply is in flight).
+        False, and no measurement, on timeout: a decision is never made on an aging measurement."""
+        self.link.discard_input()
+        t0 = time.perf_counter()
+        self.link.write(qb.get_curr_and_meas(self.args.device_id))
+        f = self.link.wait_reply(Cmd.GET_CURR_AND_MEAS, self.timeout_s)
+        self.meas = None
+        if f is None:
+            self.counters["timeouts"] += 1
+            self.link.parser.reset()
+            return False
+        t1 = time.perf_counter()
+        utime = now_utime()
+        try:
+            cm = qb.decode_curr_and_meas(f)
+        except qb.ProtocolError:
+            self.counters["unexpected_frames"] += 1
+            return False
+        self.meas = Measurement(utime, cm.positions, cm.currents_ma, (t1 - t0) * 1e6)
+        self.counters["round_trips"] += 1
+        return True
+
+    def _stop_mode(self, shutting_down: str | None) -> str | None:
+        if shutting_down is not None:
+            return shutting_down
+        return self.args.on_estop if self.estop else None
+
+    def cycle(self, shutting_down: str | None = None) -> bool:
+        """Measure; decide the reference from that measurement and write it at once; publish. False on
+        timeout (then nothing is written)."""
+        a = self.args
+        cmd = self.command
+        age = time.monotonic() - self.command_rx if cmd is not None else None
+        fresh = cmd is not None and age is not None and age <= self.cfg.command_timeout_s
+        # A fresh command may switch the motor; a stop or a stale command never changes activation.
+        if fresh and shutting_down is None and not self.estop and bool(cmd.activate) != self.active:
+            self.want_active = bool(cmd.activate)
+            if not self._set_active(self.want_active):
+                self.hb.error(f"activation {'on' if self.want_active else 'off'} not confirmed")
+        if not self._measure():
+            return False
+        m = self.meas
+        cmd = self.command  # the newest, possibly received while the reply was in flight
+        age = time.monotonic() - self.command_rx if cmd is not None else None
+        d = self.safety.decide(
+            position=m.positions[0],
+            current_ma=m.currents[0],
+            command_ref=float(cmd.reference) if cmd is not None else None,
+            command_age_s=age,
+            stop=self._stop_mode(shutting_down),
+        )
+        self.link.write(qb.set_inputs(a.device_id, d.reference, 0))
+        self.last_ref = d.reference
+        if d.source == "command":
+            self.last_cmd_utime, self.last_tactile_utime = cmd.utime, cmd.tactile_utime
+        self._publish(m, d)
+        self._count(d, m)
+        return True
+
+    def _count(self, d: Decision, m: Measurement) -> None:
+        c = self.counters
+        if d.limited:
+            c["overcurrent_limited"] += 1
+        if d.level == 1:
+            c["warning_cycles"] += 1
+        if d.source == "hold-stale":
+            c["stale_hold_cycles"] += 1
+        if self.estop:
+            c["estop_cycles"] += 1
+        if d.level > 0:
+            now = time.monotonic()
+            if now - self._last_warn_log > 1.0:
+                self._last_warn_log = now
+                log.warning(
+                    "motor current %d mA above the %s (%g mA); reference %d",
+                    m.currents[0],
+                    "hard limit" if d.level == 2 else "warning level",
+                    self.cfg.hard_current_ma if d.level == 2 else self.cfg.warn_current_ma,
+                    d.reference,
+                )
+
+    def _publish(self, m: Measurement, d: Decision) -> None:
+        s = msgs.hand_state_t()
+        s.utime = m.utime
+        s.seq = self.seq
+        self.seq += 1
+        s.position = list((list(m.positions) + [0, 0, 0])[:3])
+        s.current_ma = list(m.currents)
+        s.active = self.active
+        s.reference = int(d.reference)
+        s.command_utime = self.last_cmd_utime if d.source == "command" else 0
+        s.tactile_utime = self.last_tactile_utime if d.source == "command" else 0
+        s.current_level = d.level
+        s.command_fresh = d.fresh
+        s.timeouts = self.counters["timeouts"]
+        s.bad_frames = self.link.parser.bad_frames + self._bad_base
+        s.round_trip_us = m.round_trip_us
+        self.counters["bad_frames"] = s.bad_frames
+        self.bus.publish(HAND_STATE, s)
+
+    # -- main loop ---------------------------------------------------------------------------------
+    def run(self) -> int:
+        a = self.args
+        period = 1.0 / a.max_rate_hz if a.max_rate_hz > 0 else 0.0
+        next_t = time.perf_counter()
+        misses = 0
+        last_fail_log = 0.0
+        give_up = time.monotonic() + a.give_up_s if a.give_up_s > 0 else None
+        while not self.stop:
+            self.hb.poll()
+            if not self.connected:
+                if self.connect():
+                    if self.ever_connected:
+                        self.counters["reconnects"] += 1
+                    self.ever_connected = True
+                    log.info("link up on %s", a.port)
+                    misses = 0
+                    give_up = None
+                    continue
+                now = time.monotonic()
+                if now - last_fail_log > 5.0:
+                    last_fail_log = now
+                    log.error("%s; retrying every %.1f s", self.hb.detail, a.retry_s)
+                if give_up is not None and now > give_up:
+                    log.error("giving up after %.0f s without a working link", a.give_up_s)
+                    return 1
+                self._serve_bus(a.retry_s)
+                continue
+            try:
+                ok = self.cycle()
+            except LinkLost as exc:
+                self._link_lost(str(exc))
+                continue
+            if ok:
+                if misses:
+                    self.hb.set(HB.OK, f"connected to {a.port}")
+                misses = 0
+            else:
+                misses += 1
+                self.hb.set(HB.DEGRADED, f"{misses} reply timeouts in a row on {a.port}")
+                if misses >= a.max_timeouts:
+                    self._link_lost(f"{misses} reply timeouts in a row")
+                    continue
+            if period:
+                next_t += period
+                wait = next_t - time.perf_counter()
+                if wait > 0:
+                    self._serve_bus(wait)
+                else:
+                    next_t = time.perf_counter()
+        return self.shutdown()
+
+    def _link_lost(self, why: str) -> None:
+        log.error("link lost: %s", why)
+        self._bad_base += self.link.parser.bad_frames
+        self.link.parser = qb.FrameParser()
+        self.link.close()
+        self.connected = False
+        self.meas = None
+        self.hb.set(HB.FAULT, f"link lost: {why}")
+
+    def _serve_bus(self, duration_s: float) -> None:
+        """Handle bus messages for duration_s (sub-millisecond waits included: select takes seconds)."""
+        end = time.perf_counter() + duration_s
+        fd = self.bus.fileno()
+        while not self.stop:
+            remaining = end - time.perf_counter()
+            if remaining <= 0:
+                break
+            r, _, _ = select.select([fd], [], [], min(remaining, 0.05))
+            if r:
+                self.bus.handle(0.0)
+            self.hb.poll()
+
+    def shutdown(self) -> int:
+        """Open or hold the hand as configured before exiting (a lost link has nothing to do)."""
+        a = self.args
+        self.hb.set(HB.STOPPING, f"shutdown: {a.on_shutdown}")
+        if not self.connected:
+            return 0
+        try:
+            if a.on_shutdown == "open":
+                end = time.monotonic() + a.shutdown_timeout_s
+                while time.monotonic() < end:
+                    if self.cycle(shutting_down="open") and self.meas.positions[0] <= a.open_tolerance_ticks:
+                        break
+                    time.sleep(0.001)
+                log.info("shutdown: hand opened to %s", self.meas.positions[0] if self.meas else "?")
+            else:
+                for _ in range(3):
+                    if self.cycle(shutting_down="hold"):
+                        break
+                log.info("shutdown: holding at %s", self.last_ref)
+        except LinkLost as exc:
+            log.error("shutdown: %s", exc)
+        finally:
+            self.link.close()
+            self.hb.send()
+        return 0
+
+
+def build_parser():
+    ap = base_parser("SoftHand driver: qbrobotics serial protocol <-> HAND_COMMAND / HAND_STATE", "hand_driver")
+    ap.add_argument("--port", required=True, help="serial port (/dev/ttyUSB0) or the emulator's pty link")
+    ap.add_argument("--baud", type=int, default=2000000)
+    ap.add_argument("--device-id", type=int, default=qb.DEFAULT_ID)
+    ap.add_argument("--reply-timeout-ms", type=float, default=30.0, help="serial reply timeout")
+    ap.add_argument("--max-timeouts", type=int, default=5, help="timeouts in a row before reconnecting")
+    ap.add_argument("--retry-s", type=float, default=0.5, help="pause between connection attempts")
+    ap.add_argument("--give-up-s", type=float, default=0.0, help="exit 1 if no link for this long (0: never)")
+    ap.add_argument(
+        "--max-rate-hz", type=float, default=1000.0,
+        help="cap the round-trip rate (0: as fast as the link; the emulator allows ~5 kHz, which would "
+        "only flood the bus and the 2-core machine: the controller runs at 1 kHz)",
+    )
+    ap.add_argument("--max-ticks", type=int, default=qb.MAX_TICKS, help="closure limit, ticks")
+    ap.add_argument("--warn-current-ma", type=float, default=350.0, help="warning level (paper: 350 mA)")
+    ap.add_argument("--hard-current-ma", type=float, default=500.0, help="never close further above this")
+    ap.add_argument("--firmware-current-limit-ma", type=float, default=750.0, help="the hand's own limit")
+    ap.add_argument("--overcurrent-backoff-ticks", type=int, default=200)
+    ap.add_argument("--command-timeout-ms", type=float, default=200.0, help="hold when no fresh command")
+    ap.add_argument("--on-estop", choices=STOP_MODES, default="hold")
+    ap.add_argument("--on-shutdown", choices=STOP_MODES, default="open")
+    ap.add_argument("--shutdown-timeout-s", type=float, default=1.5, help="time allowed to open on shutdown")
+    ap.add_argument("--open-tolerance-ticks", type=int, default=300, help="counts as open on shutdown")
+    ap.add_argument("--watchdog-ms", type=int, default=0, help="firmware watchdog (0 off, max 5000)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level, args.name)
+    problems = []
+    if not 0 <= args.watchdog_ms <= qb.MAX_WATCHDOG_CS * 10:
+        problems.append(f"--watchdog-ms {args.watchdog_ms} outside 0..{qb.MAX_WATCHDOG_CS * 10}")
+    if not 1 <= args.device_id <= 255:
+        problems.append(f"--device-id {args.device_id} outside 1..255")
+    if args.reply_timeout_ms <= 0 or args.max_timeouts < 1:
+        problems.append("--reply-timeout-ms must be > 0 and --max-timeouts >= 1")
+    if not 0 < args.max_ticks <= qb.INT16_MAX:
+        problems.append(f"--max-ticks {args.max_ticks} outside 1..{qb.INT16_MAX}")
+    try:
+        HandSafetyConfig(
+            max_ticks=args.max_ticks, warn_current_ma=args.warn_current_ma, hard_current_ma=args.hard_current_ma,
+            firmware_limit_ma=args.firmware_current_limit_ma, command_timeout_s=args.command_timeout_ms / 1000.0,
+            overcurrent_backoff_ticks=args.overcurrent_backoff_ticks,
+        ).validate()
+    except ValueError as exc:
+        problems.append(str(exc))
+    if problems:
+        for p in problems:
+            print(f"{args.name}: {p}", file=sys.stderr)
+        return 2
+    stop = StopFlag().install()
+    try:
+        bus = Bus(args.lcm_url, name=args.name)
+    except BusError as exc:
+        print(f"{args.name}: {exc}", file=sys.stderr)
+        return 2
+    hb = Heartbeat(bus, args.name)
+    hb.set(HB.STARTING, f"opening {args.port}")
+    driver = HandDriver(args, bus, hb, stop)
+    rc = driver.run()
+    log.info("stopped: %s", ", ".join(f"{k}={v}" for k, v in hb.counters.items()))
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
