@@ -203,6 +203,23 @@ class GraspController:
     def reset(self) -> None:
         self._s = _State()
 
+    def can_resume_from(self, msg: Any) -> bool:
+        """True when a recorded grasp_state_t fixes this controller's whole state, so that replay can
+        start (or re-start after a gap) right after it: an OPEN or RELEASE cycle (no grasp episode in
+        progress) whose hand state was fresh (so the command had been initialised)."""
+        x = inputs_from_state(msg)
+        fresh = _fresh(x.hand_utime, x.now_utime, self.cfg.hand_stale_s, self.cfg.clock_tolerance_s)
+        return x.mode in (OPEN, RELEASE) and fresh
+
+    def resume_from(self, msg: Any) -> None:
+        """Take the state a recorded cycle ended in (see can_resume_from); the next step continues it."""
+        if not self.can_resume_from(msg):
+            raise ValueError("can only resume from an OPEN/RELEASE cycle with a fresh hand state")
+        self._s = _State(
+            initialized=True, command=float(msg.command), integral=float(msg.integral),
+            last_utime=int(msg.utime), last_mode=int(msg.mode), settle_time_s=float(msg.settle_time_s),
+        )
+
     # -- helpers ------------------------------------------------------------------------------
     def _safety(self, x: ControlInputs) -> set[int]:
         c = self.cfg
@@ -349,6 +366,23 @@ class GraspController:
             tactile_utime=max(x.tactile_utimes),
             path=path,
         )
+
+
+# -- command-line flags (shared by the process shell and the replay tool) --------------------------
+def add_config_flags(ap: Any) -> None:
+    """One argparse flag per ControllerConfig field (--kp-mu ...), default None = the config's value."""
+    g = ap.add_argument_group("controller settings (gentlegrasp.control.ControllerConfig)")
+    defaults = ControllerConfig()
+    for f in fields(ControllerConfig):
+        d = getattr(defaults, f.name)
+        g.add_argument("--" + f.name.replace("_", "-"), dest=f"cfg_{f.name}", type=type(d), default=None,
+                       metavar=type(d).__name__.upper(), help=f"default {d}")
+
+
+def config_from_args(args: Any) -> ControllerConfig:
+    """The ControllerConfig the flags of add_config_flags ask for (validated; ConfigError if not)."""
+    kw = {f.name: getattr(args, f"cfg_{f.name}", None) for f in fields(ControllerConfig)}
+    return ControllerConfig().with_overrides(**{k: v for k, v in kw.items() if v is not None})
 
 
 # -- grasp_state_t <-> inputs/outputs (for the process shell and replay) --------------------------

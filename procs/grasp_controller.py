@@ -14,7 +14,6 @@ from __future__ import annotations
 import logging
 import math
 import sys
-from dataclasses import fields
 from pathlib import Path
 
 if __package__ in (None, ""):  # run as a script: make the repository importable
@@ -36,9 +35,10 @@ from gentlegrasp.control import (
     SAFETY_NAMES,
     ConfigError,
     ControlInputs,
-    ControllerConfig,
     GraspController,
+    add_config_flags,
     command_message,
+    config_from_args,
     state_message,
 )
 from gentlegrasp.runtime import Heartbeat, RateKeeper, StopFlag, base_parser, realtime_setup, setup_logging
@@ -115,25 +115,6 @@ class InputCache:
             position=self.position, hand_utime=self.hand_utime, current_ma=self.current_ma,
             mode=self.mode, setpoint=self.setpoint, estop=self.estop,
         )
-
-
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def add_config_flags(ap) -> None:
-    """One flag per ControllerConfig field (default: the config's), so launch profiles can tune it."""
-    g = ap.add_argument_group("controller settings (gentlegrasp.control.ControllerConfig)")
-    defaults = ControllerConfig()
-    for f in fields(ControllerConfig):
-        d = getattr(defaults, f.name)
-        g.add_argument(_flag(f.name), dest=f"cfg_{f.name}", type=type(d), default=None,
-                       metavar=type(d).__name__.upper(), help=f"default {d}")
-
-
-def config_from_args(args) -> ControllerConfig:
-    kw = {f.name: getattr(args, f"cfg_{f.name}") for f in fields(ControllerConfig)}
-    return ControllerConfig().with_overrides(**{k: v for k, v in kw.items() if v is not None})
 
 
 def main(argv: list[str] | None = None) -> int:

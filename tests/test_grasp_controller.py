@@ -62,12 +62,13 @@ def test_cache_keeps_newest_and_rejects_bad_frames():
 
 
 def test_every_config_field_is_a_flag():
-    mod = load_proc()
     import argparse
 
+    from gentlegrasp.control import add_config_flags, config_from_args
+
     ap = argparse.ArgumentParser()
-    mod.add_config_flags(ap)
-    cfg = mod.config_from_args(ap.parse_args(["--kp-mu", "1234", "--estop-action", "open"]))
+    add_config_flags(ap)
+    cfg = config_from_args(ap.parse_args(["--kp-mu", "1234", "--estop-action", "open"]))
     assert cfg.kp_mu == 1234.0 and cfg.estop_action == "open"
 
 

@@ -1,0 +1,146 @@
+"""Regression by replay: re-run the grasp controller on recorded GRASP_STATE inputs and compare.
+
+Every grasp_state_t carries its cycle's complete inputs (gentlegrasp.control.inputs_from_state), and
+the controller is deterministic, so a fresh GraspController fed the recorded inputs must reproduce
+the recorded outputs exactly. The first difference (cycle, field, recorded, recomputed) is a
+regression in the controller, or a recording made with other settings.
+
+A recording may not start at the controller's first cycle (the logger started later) or may have lost
+messages (seq gaps). The controller's state is then unknown until a cycle that fixes it completely
+(OPEN or RELEASE with a fresh hand: GraspController.can_resume_from); cycles before it are counted as
+skipped, never compared. Pure: no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from .control import ControllerConfig, ControlOutput, GraspController, inputs_from_state
+
+# recorded grasp_state_t field -> ControlOutput attribute
+COMPARED_FIELDS: tuple[tuple[str, str], ...] = (
+    ("command", "command"),
+    ("integral", "integral"),
+    ("epsilon", "epsilon"),
+    ("mu", "mu"),
+    ("error", "error"),
+    ("setpoint", "setpoint"),
+    ("stable", "stable"),
+    ("settle_time_s", "settle_time_s"),
+    ("safety", "safety"),
+    ("tactile_utime", "tactile_utime"),
+)
+
+
+@dataclass(frozen=True)
+class Divergence:
+    index: int  # position in the recorded sequence (0-based)
+    seq: int  # the recorded cycle's seq
+    utime: int
+    field: str
+    recorded: Any
+    recomputed: Any
+
+    def __str__(self) -> str:
+        return (f"cycle {self.index} (seq {self.seq}, utime {self.utime}): {self.field} recorded "
+                f"{self.recorded!r}, recomputed {self.recomputed!r}")
+
+
+@dataclass
+class ReplayResult:
+    messages: int = 0  # recorded cycles seen
+    compared: int = 0  # cycles re-run and compared
+    skipped: int = 0  # cycles before a resumable point (unknown controller state)
+    gaps: list[tuple[int, int]] = field(default_factory=list)  # (seq after which, messages missing)
+    divergence: Divergence | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.divergence is None and self.compared > 0
+
+    def summary(self) -> str:
+        lines = [f"{self.messages} GRASP_STATE cycles: {self.compared} compared, {self.skipped} skipped, "
+                 f"{len(self.gaps)} gap(s) ({sum(n for _, n in self.gaps)} missing)"]
+        lines += self.notes
+        if self.divergence:
+            lines.append(f"FIRST DIVERGENCE: {self.divergence}")
+        elif self.compared:
+            lines.append("OK: every compared output equals the recording")
+        else:
+            lines.append("NOTHING COMPARED: no cycle to start the replay from")
+        return "\n".join(lines)
+
+
+def _equal(a: Any, b: Any, tol: float) -> bool:
+    if isinstance(a, float) or isinstance(b, float):
+        a, b = float(a), float(b)
+        if math.isnan(a) and math.isnan(b):
+            return True
+        return a == b if tol == 0.0 else abs(a - b) <= tol
+    return a == b
+
+
+def compare(msg: Any, out: ControlOutput, tol: float = 0.0) -> tuple[str, Any, Any] | None:
+    """The first output field where the recording and the re-run differ, or None."""
+    for rec_name, out_name in COMPARED_FIELDS:
+        rec, new = getattr(msg, rec_name), getattr(out, out_name)
+        if isinstance(rec, bool) or isinstance(new, bool):
+            rec, new = bool(rec), bool(new)
+        if not _equal(rec, new, tol):
+            return rec_name, rec, new
+    return None
+
+
+def replay(states: Iterable[Any], cfg: ControllerConfig | None = None, tol: float = 0.0,
+           stop_at_first: bool = True) -> ReplayResult:
+    """Re-run a fresh controller on recorded grasp_state_t messages (in recording order) and compare.
+
+    tol = 0 asks for bit-exact equality (the controller is deterministic); a small tol tolerates a
+    re-run on another platform's floating point. With stop_at_first=False the replay goes on past a
+    divergence (resynchronising at the next resumable cycle) so every message is accounted for.
+    """
+    res = ReplayResult()
+    ctl = GraspController(cfg)
+    synced = False
+    last_seq: int | None = None
+    for i, msg in enumerate(states):
+        res.messages += 1
+        seq = int(msg.seq)
+        if last_seq is None or seq == 0:
+            if seq == 0:  # the controller's very first cycle: a fresh controller is its state
+                if last_seq is not None:
+                    res.notes.append(f"seq restarted at 0 after {last_seq} (controller restarted)")
+                ctl.reset()
+                synced = True
+            else:
+                res.notes.append(f"recording starts at seq {seq}: waiting for a resumable cycle")
+        elif seq > last_seq + 1:
+            res.gaps.append((last_seq, seq - last_seq - 1))
+            synced = False
+        elif seq <= last_seq:
+            res.notes.append(f"seq went back from {last_seq} to {seq}: resynchronising")
+            synced = False
+        last_seq = seq
+        if not synced:
+            res.skipped += 1
+            if ctl.can_resume_from(msg):
+                ctl.resume_from(msg)
+                synced = True
+            continue
+        out = ctl.step(inputs_from_state(msg))
+        res.compared += 1
+        diff = compare(msg, out, tol)
+        if diff is not None:
+            if res.divergence is None:
+                res.divergence = Divergence(i, seq, int(msg.utime), *diff)
+                if res.compared == 1:
+                    res.notes.append("diverged on the first compared cycle: recorded with other controller "
+                                     "settings? (pass the same flags as the recording process)")
+            if stop_at_first:
+                break
+            synced = False  # the controller's state is now wrong: resume at the next clean cycle
+    return res

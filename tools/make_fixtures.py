@@ -1,0 +1,314 @@
+#!/usr/bin/env python3
+"""Regenerate the grasp controller's replay fixtures (tests/fixtures/*.mcap, < 1 MB each).
+
+    tools/netns.sh python tools/make_fixtures.py                 # both fixtures below
+    python tools/make_fixtures.py --only offline                 # no bus needed
+    tools/netns.sh python tools/make_fixtures.py --record-bus --seconds 5 --out tests/fixtures/grasp_system.mcap
+
+Fixtures:
+- grasp_offline.mcap: the pure controller closed around the SoftHand plant in simulated time (1 kHz
+  controller, five 30 Hz tactile sensors with capture latency). Regenerates bit for bit.
+- grasp_process.mcap: procs/grasp_controller.py running on the bus against BusRig (this script plays
+  the hand driver from the plant model and the five tactile sensors), recorded off the bus. The
+  scenario exercises every mode, a contact, a stale sensor, an e-stop.
+- --record-bus: record GRASP_STATE (and HAND_COMMAND, GRASP_REQUEST, ESTOP) of a system that is
+  already running (e.g. the full simulated system under launch.py), for N seconds. Start it before the
+  grasp so the recording contains a cycle to resume from (an OPEN/RELEASE cycle).
+
+The controller settings used are stored in the file's metadata (grasp_controller_config) so that
+tools/replay_check.py replays with the same ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp import channels
+from gentlegrasp.bus import Bus, now_utime
+from gentlegrasp.control import (
+    GRASP,
+    HOLD,
+    OPEN,
+    RELEASE,
+    ControlInputs,
+    ControllerConfig,
+    GraspController,
+    state_message,
+)
+from gentlegrasp.mcaplog import LogWriter
+from gentlegrasp.plant import ScriptedObject, SoftHandPlant
+
+ROOT = Path(__file__).resolve().parent.parent
+FIXTURES = ROOT / "tests" / "fixtures"
+META_CONFIG_KEY = "grasp_controller_config"
+RECORDED = (channels.GRASP_STATE, channels.HAND_COMMAND, channels.GRASP_REQUEST, channels.ESTOP)
+FRAME_US = 33_333  # 30 Hz tactile frames
+CAPTURE_LATENCY_US = 15_000  # capture to publish (camera + SSIM), as the sensors report it
+
+# The scenario: (seconds from start, action, argument)
+SCENARIO: tuple[tuple[float, str, object], ...] = (
+    (0.30, "mode", GRASP),
+    (2.40, "drop_finger", 2),  # the middle finger's sensor goes silent: stale -> hold
+    (2.65, "restore_finger", 2),
+    (2.90, "estop", True),
+    (3.05, "estop", False),
+    (3.30, "mode", HOLD),
+    (3.60, "mode", RELEASE),
+)
+DURATION_S = 4.2
+
+
+def default_object() -> ScriptedObject:
+    return ScriptedObject((0.45, 0.5, 0.5, 0.52, 0.55), stiffness_n_per_mm=2.0)
+
+
+def force_to_deformation(force_n: float, f0: float = 3.0) -> float:
+    """Monotone stand-in for the TacTip's SSIM deformation: Delta = 1 - exp(-F / f0)."""
+    return 1.0 - math.exp(-max(float(force_n), 0.0) / f0)
+
+
+def config_meta(cfg: ControllerConfig) -> dict[str, str]:
+    return {META_CONFIG_KEY: json.dumps(asdict(cfg), sort_keys=True)}
+
+
+# -- offline: pure controller + plant in simulated time ----------------------------------------------
+def simulate_offline(cfg: ControllerConfig, seconds: float = DURATION_S, t0: int = 1_700_000_000_000_000):
+    """grasp_state_t of every cycle of the scenario, controller at 1 kHz in simulated time."""
+    plant = SoftHandPlant(contact=default_object())
+    plant.activate(True)
+    ctl = GraspController(cfg)
+    defs, tut = [0.0] * 5, [0] * 5
+    next_frame = [t0 + i * 6_000 for i in range(5)]
+    in_flight: list[tuple[int, int, float, int]] = []
+    silent: set[int] = set()
+    mode, estop = OPEN, False
+    script = list(SCENARIO)
+    out = []
+    for k in range(int(seconds * 1000)):
+        now = t0 + k * 1000
+        while script and now - t0 >= script[0][0] * 1e6:
+            _, action, arg = script.pop(0)
+            if action == "mode":
+                mode = int(arg)
+            elif action == "estop":
+                estop = bool(arg)
+            elif action == "drop_finger":
+                silent.add(int(arg))
+            elif action == "restore_finger":
+                silent.discard(int(arg))
+        for i in range(5):
+            if now >= next_frame[i]:
+                if i not in silent:
+                    d = force_to_deformation(plant.finger_force[i])
+                    in_flight.append((next_frame[i] + CAPTURE_LATENCY_US, i, d, next_frame[i]))
+                next_frame[i] += FRAME_US
+        for item in [f for f in in_flight if f[0] <= now]:
+            in_flight.remove(item)
+            defs[item[1]], tut[item[1]] = item[2], item[3]
+        enc, cur = plant.encoders(), plant.currents_ma()
+        x = ControlInputs(now, tuple(defs), tuple(tut), float(enc[0]), now - 700, cur[0], mode, None, estop)
+        y = ctl.step(x)
+        if y.initialized:
+            plant.set_reference(y.reference)
+        plant.step(1e-3)
+        out.append(state_message(x, y, seq=k, loop_period_us=1000.0))
+    return out
+
+
+def write_states(path: Path, states, cfg: ControllerConfig) -> None:
+    if path.exists():
+        path.unlink()
+    with LogWriter(path, info=config_meta(cfg)) as w:
+        for m in states:
+            w.write(channels.GRASP_STATE, m.encode(), m.utime * 1000)
+
+
+# -- on the bus: the controller process against a plant-backed rig -----------------------------------
+class BusRig:
+    """Plays the hand driver (plant model, HAND_STATE at hand_hz, applies HAND_COMMAND) and five
+    tactile sensors (30 Hz, staggered, capture utime = publish time - capture latency) on a bus."""
+
+    def __init__(self, bus: Bus, obj=None, hand_hz: float = 500.0) -> None:
+        self.bus = bus
+        self.plant = SoftHandPlant(contact=obj if obj is not None else default_object())
+        self.plant.activate(True)
+        self.hand_period_us = int(1e6 / hand_hz)
+        self.silent: set[int] = set()
+        self.cmd_utime = 0
+        self.cmd_tactile_utime = 0
+        self.seq = 0
+        self.tactile_seq = [0] * 5
+        self.commands = 0
+        self.states_seen: list = []
+        self._last = time.perf_counter()
+        start = now_utime()
+        self._next_hand = start
+        self._next_frame = [start + i * 6_000 for i in range(5)]
+        bus.subscribe(channels.HAND_COMMAND, msgs.hand_command_t, self._on_command, queue=1000)
+
+    def _on_command(self, msg, _ch: str, _recv: int) -> None:
+        self.plant.set_reference(msg.reference)
+        self.cmd_utime, self.cmd_tactile_utime = msg.utime, msg.tactile_utime
+        self.commands += 1
+
+    def request(self, mode: int, source: str = "make_fixtures") -> None:
+        r = msgs.grasp_request_t()
+        r.utime, r.mode, r.has_setpoint, r.setpoint, r.source = now_utime(), mode, False, 0.0, source
+        self.bus.publish(channels.GRASP_REQUEST, r)
+
+    def estop(self, engaged: bool) -> None:
+        e = msgs.estop_t()
+        e.utime, e.engaged, e.source, e.reason = now_utime(), engaged, "make_fixtures", "scenario"
+        self.bus.publish(channels.ESTOP, e)
+
+    def act(self, action: str, arg: object) -> None:
+        if action == "mode":
+            self.request(int(arg))
+        elif action == "estop":
+            self.estop(bool(arg))
+        elif action == "drop_finger":
+            self.silent.add(int(arg))
+        elif action == "restore_finger":
+            self.silent.discard(int(arg))
+
+    def pump(self, seconds: float) -> None:
+        """Run the rig for `seconds` of wall time."""
+        end = time.perf_counter() + seconds
+        while True:
+            t = time.perf_counter()
+            if t >= end:
+                return
+            self.plant.step(min(t - self._last, 0.005))
+            self._last = t
+            now = now_utime()
+            if now >= self._next_hand:
+                self._publish_hand(now)
+                self._next_hand += self.hand_period_us
+                if self._next_hand < now:
+                    self._next_hand = now + self.hand_period_us
+            for i in range(5):
+                if now >= self._next_frame[i]:
+                    if i not in self.silent:
+                        self._publish_tactile(i, now)
+                    self._next_frame[i] += FRAME_US
+            self.bus.handle(0.0002)
+
+    def _publish_hand(self, now: int) -> None:
+        h = msgs.hand_state_t()
+        enc, cur = self.plant.encoders(), self.plant.currents_ma()
+        h.utime, h.seq = now, self.seq
+        h.position, h.current_ma, h.active = list(enc), list(cur), True
+        h.reference = int(self.plant.reference)
+        h.command_utime, h.tactile_utime = self.cmd_utime, self.cmd_tactile_utime
+        h.command_fresh = now - self.cmd_utime < 200_000
+        self.seq += 1
+        self.bus.publish(channels.HAND_STATE, h)
+
+    def _publish_tactile(self, i: int, now: int) -> None:
+        d = force_to_deformation(self.plant.finger_force[i])
+        m = msgs.tactile_state_t()
+        m.utime, m.seq, m.finger = now - CAPTURE_LATENCY_US, self.tactile_seq[i], i
+        m.deformation, m.ssim, m.contact = d, 1.0 - d, d > 0.05
+        m.processing_us = CAPTURE_LATENCY_US
+        self.tactile_seq[i] += 1
+        self.bus.publish(channels.tactile_channel(i), m)
+
+
+class Recorder:
+    """Records raw LCM messages of some channels into an MCAP file (the logger's format)."""
+
+    def __init__(self, bus: Bus, path: Path, names=RECORDED, info: dict[str, str] | None = None) -> None:
+        if path.exists():
+            path.unlink()
+        self.writer = LogWriter(path, info=info)
+        self.count = {n: 0 for n in names}
+        for n in names:
+            bus.subscribe_raw(n, self._on, queue=10_000)
+
+    def _on(self, ch: str, data: bytes, recv_utime: int) -> None:
+        self.writer.write(ch, data, recv_utime * 1000)
+        self.count[ch] = self.count.get(ch, 0) + 1
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def record_process(path: Path, url: str | None, rate: float = 1000.0) -> dict[str, int]:
+    """Run procs/grasp_controller.py against BusRig through the scenario; record it to path."""
+    cfg = ControllerConfig()
+    bus = Bus(url)
+    rec = Recorder(bus, path, info=config_meta(cfg))
+    rig = BusRig(bus)
+    proc = subprocess.Popen([sys.executable, str(ROOT / "procs" / "grasp_controller.py"), "--rate", str(rate),
+                             "--lcm-url", bus.url, "--log-level", "WARNING"], cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 15
+        while rec.count[channels.GRASP_STATE] == 0:  # the process is up and running
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("grasp_controller.py did not start")
+            rig.pump(0.01)
+        t0 = time.perf_counter()
+        for at, action, arg in SCENARIO:
+            rig.pump(max(0.0, at - (time.perf_counter() - t0)))
+            rig.act(action, arg)
+        rig.pump(max(0.0, DURATION_S - (time.perf_counter() - t0)))
+    finally:
+        proc.terminate()
+        proc.wait(timeout=5)
+        bus.drain()
+        rec.close()
+        bus.close()
+    return rec.count
+
+
+def record_bus(path: Path, url: str | None, seconds: float) -> dict[str, int]:
+    """Record a running system's controller traffic for `seconds`."""
+    bus = Bus(url)
+    rec = Recorder(bus, path)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        bus.handle(0.05)
+    bus.drain()
+    rec.close()
+    return rec.count
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="Regenerate the grasp controller replay fixtures.")
+    ap.add_argument("--only", choices=("offline", "process"), default=None)
+    ap.add_argument("--out-dir", type=Path, default=FIXTURES)
+    ap.add_argument("--lcm-url", default=None)
+    ap.add_argument("--record-bus", action="store_true", help="record a running system instead")
+    ap.add_argument("--seconds", type=float, default=5.0, help="with --record-bus")
+    ap.add_argument("--out", type=Path, default=None, help="with --record-bus: the file to write")
+    args = ap.parse_args(argv)
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    if args.record_bus:
+        out = args.out or args.out_dir / "grasp_system.mcap"
+        print(out, record_bus(out, args.lcm_url, args.seconds))
+        return 0
+    if args.only in (None, "offline"):
+        out = args.out_dir / "grasp_offline.mcap"
+        cfg = ControllerConfig()
+        write_states(out, simulate_offline(cfg), cfg)
+        print(f"{out}: {out.stat().st_size / 1e3:.0f} kB")
+    if args.only in (None, "process"):
+        out = args.out_dir / "grasp_process.mcap"
+        counts = record_process(out, args.lcm_url)
+        print(f"{out}: {out.stat().st_size / 1e3:.0f} kB {counts}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,75 @@
+#!/usr/bin/env python3
+"""Replay check: re-run the grasp controller on the GRASP_STATE inputs of MCAP logs and compare.
+
+    python tools/replay_check.py LOG.mcap [LOG2.mcap ...] [--tol 0] [--all] [controller flags]
+
+Exit 0 when every compared cycle reproduces the recording exactly, 1 at a divergence (printed:
+cycle, field, recorded, recomputed), 2 when nothing could be compared or the log cannot be read.
+
+The controller settings must be those of the recording: pass the same flags as the process had
+(e.g. --kp-mu 1500), or a log written by tools/make_fixtures.py carries them in its metadata
+("grasp_controller_config", JSON), which is used unless flags are given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from gentlegrasp.channels import GRASP_STATE
+from gentlegrasp.control import ConfigError, ControllerConfig, add_config_flags, config_from_args
+from gentlegrasp.mcaplog import iter_messages, read_metadata
+from gentlegrasp.replaycheck import ReplayResult, replay
+
+META_CONFIG_KEY = "grasp_controller_config"
+
+
+def recorded_config(paths: list[str]) -> ControllerConfig | None:
+    """The controller config a fixture recorded in its metadata, if any."""
+    for p in paths:
+        for _name, data in read_metadata(p):
+            if META_CONFIG_KEY in data:
+                return ControllerConfig().with_overrides(**json.loads(data[META_CONFIG_KEY]))
+    return None
+
+
+def check_files(paths: list[str], cfg: ControllerConfig | None = None, tol: float = 0.0,
+                stop_at_first: bool = True) -> ReplayResult:
+    """Replay the GRASP_STATE messages of these files (in log order)."""
+    if cfg is None:
+        cfg = recorded_config(paths)
+    states = (m.msg for m in iter_messages(paths, channels=[GRASP_STATE]) if m.msg is not None)
+    return replay(states, cfg, tol=tol, stop_at_first=stop_at_first)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("logs", nargs="+", help="MCAP file(s) of one recording")
+    ap.add_argument("--tol", type=float, default=0.0, help="absolute tolerance on float outputs (0 = exact)")
+    ap.add_argument("--all", action="store_true", help="go on past the first divergence")
+    add_config_flags(ap)
+    args = ap.parse_args(argv)
+    for p in args.logs:
+        if not Path(p).is_file():
+            print(f"replay_check: no such file: {p}", file=sys.stderr)
+            return 2
+    try:
+        flags_given = any(getattr(args, k) is not None for k in vars(args) if k.startswith("cfg_"))
+        cfg = config_from_args(args) if flags_given else None
+        res = check_files(args.logs, cfg, args.tol, stop_at_first=not args.all)
+    except (ConfigError, json.JSONDecodeError) as exc:
+        print(f"replay_check: bad controller settings: {exc}", file=sys.stderr)
+        return 2
+    print(res.summary())
+    if res.divergence is not None:
+        return 1
+    return 0 if res.ok else 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
