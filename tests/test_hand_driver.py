@@ -1,0 +1,280 @@
+"""Hand driver: the pure safety rule, and the real driver process against the firmware emulator."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp.bus import Bus, now_utime
+from gentlegrasp.channels import ESTOP, HAND_COMMAND, HAND_STATE, HEARTBEAT
+from gentlegrasp.handsafety import HandSafety, HandSafetyConfig, current_level
+from gentlegrasp.plant import SoftHandPlant
+from gentlegrasp.sim.softhand_emulator import Firmware, PtyServer, SetInputsRecord, make_contact, run_realtime
+
+CFG = HandSafetyConfig()
+
+# -- pure safety rule ---------------------------------------------------------------------------------
+
+
+def test_command_passes_clipped() -> None:
+    s = HandSafety(CFG)
+    assert s.decide(1000, 50, 12000, 0.01).reference == 12000
+    assert s.decide(1000, 50, 25000, 0.01).reference == 19000
+    assert s.decide(1000, 50, -30, 0.01).reference == 0
+    d = s.decide(1000, 50, 5000, 0.01)
+    assert d.source == "command" and d.fresh and d.level == 0 and not d.limited
+
+
+def test_stale_command_holds_latched_position() -> None:
+    s = HandSafety(CFG)
+    d = s.decide(8000, 50, 15000, 0.25)  # 250 ms old > 200 ms timeout
+    assert (d.reference, d.source, d.fresh) == (8000, "hold-stale", False)
+    assert s.decide(7000, 50, 15000, 0.3).reference == 8000  # latched, does not follow the fingers
+    assert s.decide(7000, 50, None, None).reference == 8000  # nothing at all: still holding
+    assert s.decide(7000, 50, 15000, 0.01).reference == 15000  # fresh again: follows the command
+
+
+def test_no_command_yet_holds_current_position() -> None:
+    assert HandSafety(CFG).decide(4321, 0, None, None).reference == 4321
+
+
+def test_stop_open_and_hold() -> None:
+    s = HandSafety(CFG)
+    assert s.decide(9000, 100, 15000, 0.01, stop="open").reference == 0
+    s = HandSafety(CFG)
+    d = s.decide(9000, 100, 15000, 0.01, stop="hold")
+    assert (d.reference, d.source) == (9000, "hold-stop")
+    assert s.decide(9500, 100, 15000, 0.01, stop="hold").reference == 9000
+    with pytest.raises(ValueError):
+        s.decide(9000, 100, 15000, 0.01, stop="squeeze")
+
+
+def test_current_levels() -> None:
+    assert [current_level(c, CFG) for c in (0, 350, 351, 500, 501, -600)] == [0, 0, 1, 1, 2, 2]
+    d = HandSafety(CFG).decide(9000, 400, 15000, 0.01)
+    assert d.level == 1 and d.reference == 15000  # warning: reported, not limited
+
+
+def test_over_hard_limit_never_closes_beyond_position_and_backs_off() -> None:
+    s = HandSafety(CFG)
+    d = s.decide(9000, 600, 15000, 0.01)
+    assert d.level == 2 and d.limited and d.reference == 9000 - CFG.overcurrent_backoff_ticks
+    assert s.decide(9000, 600, 3000, 0.01).reference == 3000  # opening is always allowed
+    # a hold latched above is lowered, so it does not re-close into the over-current later
+    s = HandSafety(CFG)
+    s.decide(12000, 100, None, None)  # latch 12000
+    s.decide(11000, 700, None, None)
+    assert s.decide(11000, 100, None, None).reference <= 11000 - CFG.overcurrent_backoff_ticks
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="firmware limit"):
+        HandSafetyConfig(hard_current_ma=800, firmware_limit_ma=750).validate()
+    with pytest.raises(ValueError, match="warning"):
+        HandSafetyConfig(warn_current_ma=600, hard_current_ma=500).validate()
+    with pytest.raises(ValueError):
+        HandSafety(HandSafetyConfig(command_timeout_s=0))
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(-100, 20000),  # position
+            st.floats(-1000, 1000),  # current
+            st.one_of(st.none(), st.floats(-50000, 50000)),  # command
+            st.floats(0, 1),  # command age
+            st.sampled_from([None, None, "open", "hold"]),
+        ),
+        min_size=1,
+        max_size=30,
+    )
+)
+def test_property_reference_in_range_and_never_closes_over_hard_limit(cycles) -> None:
+    s = HandSafety(CFG)
+    for pos, cur, cmd, age, stop in cycles:
+        d = s.decide(pos, cur, cmd, age if cmd is not None else None, stop)
+        assert CFG.min_ticks <= d.reference <= CFG.max_ticks
+        if abs(cur) > CFG.hard_current_ma:
+            assert d.reference <= max(pos, CFG.min_ticks)
+
+
+# -- the driver process against the emulator --------------------------------------------------------
+
+
+class Emulator:
+    """The firmware emulator in a thread of the test, so the test can see what the driver wrote."""
+
+    def __init__(self, link: Path, contact: str = "none") -> None:
+        self.plant = SoftHandPlant(contact=make_contact(contact))
+        self.records: list[SetInputsRecord] = []
+        self.fw = Firmware(self.plant, record=self.records.append)
+        self.server = PtyServer(self.fw, link)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=run_realtime, args=(self.server, self.plant, 1000.0, self._stop.is_set), daemon=True
+        )
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.server.close()
+
+
+class Listener:
+    def __init__(self, url: str) -> None:
+        self.bus = Bus(url)
+        self.states: list[msgs.hand_state_t] = []
+        self.beats: list[msgs.heartbeat_t] = []
+        self.bus.subscribe(HAND_STATE, msgs.hand_state_t, lambda m, c, t: self.states.append(m))
+        self.bus.subscribe(HEARTBEAT, msgs.heartbeat_t, lambda m, c, t: self.beats.append(m))
+
+    def spin(self, seconds: float, command: int | None = None, every_s: float = 0.005) -> None:
+        end = time.monotonic() + seconds
+        nxt = 0.0
+        while time.monotonic() < end:
+            if command is not None and time.monotonic() >= nxt:
+                nxt = time.monotonic() + every_s
+                self.command(command)
+            self.bus.handle(0.002)
+
+    def command(self, ref: int, activate: bool = True) -> None:
+        c = msgs.hand_command_t()
+        c.utime = now_utime()
+        c.reference = ref
+        c.activate = activate
+        c.tactile_utime = c.utime - 1234
+        self.bus.publish(HAND_COMMAND, c)
+
+    def estop(self, engaged: bool) -> None:
+        e = msgs.estop_t()
+        e.utime, e.engaged, e.source, e.reason = now_utime(), engaged, "test", "test"
+        self.bus.publish(ESTOP, e)
+
+    def wait_states(self, n: int, timeout: float, command: int | None = None) -> None:
+        end = time.monotonic() + timeout
+        start = len(self.states)
+        while len(self.states) - start < n:
+            assert time.monotonic() < end, f"only {len(self.states) - start} HAND_STATE in {timeout} s"
+            self.spin(0.02, command)
+
+    def counter(self, name: str) -> int:
+        for hb in reversed(self.beats):
+            if hb.name == "hand_driver":
+                return dict(zip(hb.counter_names, hb.counter_values, strict=True)).get(name, -1)
+        return -1
+
+
+DRIVER = "procs/hand_driver.py"
+
+
+def test_driver_follows_commands_estop_stale_and_opens_on_shutdown(tmp_path: Path, procs, lcm_url: str) -> None:
+    link = tmp_path / "hand"
+    emu = Emulator(link)
+    try:
+        lis = Listener(lcm_url)
+        drv = procs.start(DRIVER, "--port", str(link), "--on-estop", "open", "--on-shutdown", "open")
+        lis.wait_states(50, 10)
+        assert emu.plant.active
+        lis.spin(0.8, command=9000)
+        s = lis.states[-1]
+        assert s.command_fresh and s.reference == 9000 and s.active
+        assert s.tactile_utime == s.command_utime - 1234 and s.command_utime > 0
+        assert abs(s.position[0] - 9000) < 100 and abs(emu.plant.motor_position - 9000) < 100
+        assert s.seq > lis.states[0].seq and s.round_trip_us > 0
+        # stale: no command for > 200 ms -> hold where it is
+        lis.spin(0.4)
+        s = lis.states[-1]
+        assert not s.command_fresh and s.command_utime == 0 and abs(s.reference - 9000) < 100
+        # ESTOP with --on-estop open: opens although commands keep asking to close
+        lis.estop(True)
+        lis.spin(0.8, command=15000)
+        s = lis.states[-1]
+        assert s.reference == 0 and emu.plant.motor_position < 500
+        lis.estop(False)
+        lis.spin(0.5, command=6000)
+        assert lis.states[-1].reference == 6000
+        rate = _rate(lis.states[-200:])
+        assert rate > 200  # the default 1 kHz cap; a real rate check lives in tools/bench_serial.py
+        # shutdown: --on-shutdown open
+        os.killpg(drv.pid, signal.SIGTERM)
+        assert drv.wait(timeout=5) == 0
+        assert emu.records[-1].reference == 0 and emu.plant.motor_position < 400
+        out = drv.stdout.read().decode()
+        assert "Traceback" not in out and "shutdown: hand opened" in out
+    finally:
+        emu.close()
+
+
+def _rate(states: list[msgs.hand_state_t]) -> float:
+    return (len(states) - 1) / max(1e-6, (states[-1].utime - states[0].utime) * 1e-6)
+
+
+def test_driver_never_closes_beyond_position_above_hard_limit(tmp_path: Path, procs, lcm_url: str) -> None:
+    link = tmp_path / "hand"
+    emu = Emulator(link, contact="rigid")
+    try:
+        lis = Listener(lcm_url)
+        procs.start(DRIVER, "--port", str(link), "--hard-current-ma", "500", "--max-rate-hz", "0")
+        lis.wait_states(20, 10)
+        lis.spin(2.5, command=19000)  # keep asking to close fully on a rigid object
+        over = [r for r in emu.records if r.last_sent_current_ma is not None and r.last_sent_current_ma > 500]
+        assert len(over) > 10, "the rigid object never drove the current over the hard limit"
+        # what the hand received: never more closed than the position it had just reported
+        assert all(r.reference <= r.last_sent_position for r in over)
+        # what the driver reported agrees
+        lvl2 = [s for s in lis.states if s.current_level == 2]
+        assert lvl2 and all(s.reference <= s.position[0] for s in lvl2)
+        assert emu.plant.current_ma < 750  # backed off from the firmware limit
+        lis.spin(0.3)
+        assert lis.counter("overcurrent_limited") > 0
+    finally:
+        emu.close()
+
+
+def test_driver_survives_emulator_restart(tmp_path: Path, procs, lcm_url: str) -> None:
+    link = tmp_path / "hand"
+    emu_args = ("-m", "gentlegrasp.sim.softhand_emulator", "--pty-link", str(link))
+    emu = procs.start(*emu_args)
+    lis = Listener(lcm_url)
+    drv = procs.start(DRIVER, "--port", str(link), "--retry-s", "0.1")
+    lis.wait_states(50, 10)
+    os.killpg(emu.pid, signal.SIGKILL)  # no clean exit: the link stays behind, stale
+    emu.wait()
+    lis.spin(0.5)
+    n = len(lis.states)
+    lis.spin(0.3)
+    assert len(lis.states) == n, "HAND_STATE kept coming with the hand gone"
+    assert drv.poll() is None
+    procs.start(*emu_args)
+    lis.wait_states(50, 10)  # reconnected: HAND_STATE resumes
+    lis.spin(0.6)
+    assert lis.counter("reconnects") >= 1
+    assert drv.poll() is None
+
+
+def test_driver_missing_port_keeps_retrying_then_gives_up(tmp_path: Path, procs, lcm_url: str) -> None:
+    lis = Listener(lcm_url)
+    drv = procs.start(DRIVER, "--port", str(tmp_path / "nothing"), "--retry-s", "0.1", "--give-up-s", "1.0")
+    lis.spin(0.6)
+    faults = [hb for hb in lis.beats if hb.name == "hand_driver" and hb.state == msgs.heartbeat_t.FAULT]
+    assert faults and "cannot open" in faults[-1].detail
+    assert drv.wait(timeout=5) == 1
+    out = drv.stdout.read().decode()
+    assert "Traceback" not in out and "giving up" in out
+
+
+def test_driver_bad_config_clear_error(procs) -> None:
+    p = procs.start(DRIVER, "--port", "/dev/null", "--hard-current-ma", "900")
+    out, _ = p.communicate(timeout=10)
+    assert p.returncode == 2
+    assert b"firmware limit" in out and b"Traceback" not in out
