@@ -1,0 +1,427 @@
+"""TacTip camera sources behind one interface: preprocessing, an OpenCV camera, a simulated camera.
+
+Every source delivers :class:`Frame` objects (preprocessed uint8 greyscale image, capture utime,
+source sequence number) from a capture thread that keeps only the newest frame, as the TacTip
+group's and the seed paper's asynchronous pipelines do: a slow consumer never sees an old frame, it
+just skips frames. A consumer calls ``wait(timeout)`` for the next frame newer than the last one it
+got; ``status()`` says whether the camera is delivering.
+
+* :class:`OpenCVCamera` opens a device index or path (a video file works too, which tests use),
+  sets frame size, frame rate, exposure and MJPG, discards the first frames (auto-exposure settling),
+  and reopens the device when it disappears.
+* :class:`SimulatedCamera` renders mini-TacTip frames (gentlegrasp.tactip) for the contact state
+  given by a callable (the process feeds it from SIM_CONTACT), and can simulate camera faults
+  (frozen frame, dark frame, camera gone) for fault tests. ``capture(contact, utime)`` is the same
+  thing synchronously, for batch runs on a simulated clock.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .bus import now_utime
+from .tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
+
+log = logging.getLogger("gentlegrasp.camera")
+
+
+# -- preprocessing -------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    """What turns a raw camera frame into the sensor image (the same for real and simulated frames)."""
+
+    crop: tuple[int, int, int, int] | None = None  # x, y, width, height in the raw frame
+    crop_size: int = 0  # if no crop: a centred square of this side (0 = the whole frame)
+    size: tuple[int, int] | None = (256, 256)  # output width, height (INTER_AREA); None = keep
+    mask: float = 0.0  # circular mask radius as a fraction of half the output's short side; 0 = none
+
+    def validate(self) -> PreprocessConfig:
+        if self.crop is not None and (len(self.crop) != 4 or self.crop[2] < 7 or self.crop[3] < 7 or
+                                      self.crop[0] < 0 or self.crop[1] < 0):
+            raise ValueError(f"crop must be x,y,width,height with width, height >= 7, got {self.crop}")
+        if self.size is not None and (len(self.size) != 2 or min(self.size) < 7):
+            raise ValueError(f"output size must be at least 7x7, got {self.size}")
+        if not 0.0 <= self.mask <= 2.0:
+            raise ValueError(f"mask must be a radius fraction in 0..2, got {self.mask}")
+        if self.crop_size < 0:
+            raise ValueError(f"crop size must be >= 0, got {self.crop_size}")
+        return self
+
+
+class Preprocess:
+    """grey -> crop -> resize (INTER_AREA) -> circular mask. Pure; keeps only the mask it reuses."""
+
+    def __init__(self, config: PreprocessConfig | None = None) -> None:
+        self.config = (config or PreprocessConfig()).validate()
+        self._mask: np.ndarray | None = None
+
+    def crop_box(self, width: int, height: int) -> tuple[int, int, int, int]:
+        c = self.config
+        if c.crop is not None:
+            x, y, w, h = c.crop
+            if x + w > width or y + h > height:
+                raise ValueError(f"crop {c.crop} does not fit a {width}x{height} frame")
+            return x, y, w, h
+        if c.crop_size:
+            s = min(c.crop_size, width, height)
+            return (width - s) // 2, (height - s) // 2, s, s
+        return 0, 0, width, height
+
+    def __call__(self, frame: np.ndarray) -> np.ndarray:
+        img = frame
+        if img.ndim == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        if img.dtype != np.uint8:
+            raise ValueError(f"camera frame must be 8-bit, got dtype {img.dtype}")
+        x, y, w, h = self.crop_box(img.shape[1], img.shape[0])
+        img = img[y:y + h, x:x + w]
+        size = self.config.size
+        if size is not None and (w, h) != tuple(size):
+            img = cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)
+        else:
+            img = img.copy()  # never hand out a view of the camera's buffer
+        if self.config.mask > 0:
+            if self._mask is None or self._mask.shape != img.shape:
+                self._mask = circular_mask(img.shape, self.config.mask)
+            cv2.bitwise_and(img, self._mask, dst=img)
+        return img
+
+
+def circular_mask(shape: tuple[int, int], fraction: float) -> np.ndarray:
+    """255 inside a centred circle of radius fraction * half the short side, 0 outside (uint8)."""
+    h, w = shape
+    m = np.zeros((h, w), np.uint8)
+    r = fraction * min(h, w) / 2.0
+    shift = 4
+    cv2.circle(m, (round((w - 1) / 2 * 16), round((h - 1) / 2 * 16)), max(1, round(r * 16)), 255, -1,
+               cv2.LINE_8, shift)
+    return m
+
+
+# -- the interface -------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Frame:
+    image: np.ndarray  # preprocessed uint8 greyscale
+    utime: int  # capture time
+    seq: int  # source counter, +1 per captured frame
+
+
+class FrameSource:
+    """Capture in a thread, keep only the newest frame. Subclasses implement _open/_grab/_close."""
+
+    name = "source"
+
+    def __init__(self, preprocess: Preprocess | None = None) -> None:
+        self.preprocess = preprocess or Preprocess()
+        self._cond = threading.Condition()
+        self._latest: Frame | None = None
+        self._taken = -1  # seq of the last frame handed out by wait()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.connected = False
+        self.error = ""  # why the camera is not delivering, '' when it is
+        self.captured = 0
+        self.reconnects = 0
+        self.last_capture_mono = 0.0
+
+    # subclass hooks: _grab returns (raw image, capture utime) or None if the camera failed
+    def _open(self) -> None: ...
+    def _grab(self) -> tuple[np.ndarray, int] | None: ...
+    def _close(self) -> None: ...
+    def _retry_s(self) -> float:
+        return 0.5
+
+    def start(self) -> FrameSource:
+        """Open the camera (raising a clear error if it cannot) and start the capture thread."""
+        self._open()
+        self.connected = True
+        self._thread = threading.Thread(target=self._run, name=f"capture-{self.name}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._thread:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        try:
+            self._close()
+        except Exception:  # closing a vanished device may fail; we are leaving anyway
+            log.debug("close failed", exc_info=True)
+
+    def _run(self) -> None:
+        seq = 0
+        while not self._stop.is_set():
+            if not self.connected:
+                try:
+                    self._open()
+                    self.connected = True
+                    self.error = ""
+                    self.reconnects += 1
+                    log.info("%s: camera back", self.name)
+                except Exception as exc:
+                    self.error = str(exc)
+                    self._stop.wait(self._retry_s())
+                    continue
+            try:
+                got = self._grab()
+            except Exception as exc:  # a driver error is a lost camera, not a dead process
+                got = None
+                self.error = f"capture failed: {exc}"
+            if got is None:
+                if self._stop.is_set():
+                    break
+                self.connected = False
+                self.error = self.error or "camera delivered no frame"
+                log.warning("%s: camera lost (%s)", self.name, self.error)
+                try:
+                    self._close()
+                except Exception:
+                    log.debug("close failed", exc_info=True)
+                self._stop.wait(self._retry_s())
+                continue
+            raw, utime = got
+            if raw is None:  # a source may skip a frame (simulated "no new frame" without a failure)
+                continue
+            try:
+                image = self.preprocess(raw)
+            except ValueError as exc:
+                self.error = f"bad frame: {exc}"
+                continue
+            seq += 1
+            self.captured += 1
+            self.last_capture_mono = time.monotonic()
+            with self._cond:
+                self._latest = Frame(image, utime, seq)
+                self._cond.notify_all()
+
+    # -- consumer side --------------------------------------------------------------------------
+    def latest(self) -> Frame | None:
+        with self._cond:
+            return self._latest
+
+    def wait(self, timeout: float) -> Frame | None:
+        """The newest frame not yet returned by wait(), waiting up to timeout s; None if none came."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._latest is None or self._latest.seq == self._taken:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._stop.is_set():
+                    return None
+                self._cond.wait(remaining)
+            self._taken = self._latest.seq
+            return self._latest
+
+    def status(self) -> tuple[bool, str]:
+        return self.connected, self.error
+
+
+# -- the real camera -----------------------------------------------------------------------------
+
+class CameraError(RuntimeError):
+    """The camera could not be opened or configured; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class OpenCVConfig:
+    device: str = "0"  # index (0) or path (/dev/video2, a video file)
+    width: int = 0  # requested capture size; 0 = the camera's default
+    height: int = 0
+    fps: float = 30.0
+    exposure: float | None = None  # manual exposure in the driver's units (TacTip code uses -7); None = auto
+    mjpg: bool = True  # ask for MJPG (USB bandwidth for several cameras)
+    discard: int = 5  # frames thrown away after opening (auto-exposure/white balance settling)
+    backend: int = cv2.CAP_ANY
+
+
+class OpenCVCamera(FrameSource):
+    """A cv2.VideoCapture in a capture thread; reopens the device when it disappears.
+
+    The capture utime is taken when grab() returns (the frame has arrived); it is later than the
+    exposure by the transfer time, which the driver does not report reliably. A video file is read
+    at cfg.fps and reopened (restarted) at its end, so recorded TacTip videos can stand in for a camera.
+    """
+
+    def __init__(self, config: OpenCVConfig, preprocess: Preprocess | None = None) -> None:
+        super().__init__(preprocess)
+        self.config = config
+        self.name = f"opencv:{config.device}"
+        self._cap: cv2.VideoCapture | None = None
+        dev = config.device
+        self._index = int(dev) if str(dev).isdigit() else None
+        self._is_file = self._index is None and not str(dev).startswith("/dev/")
+        self._next_read = 0.0
+
+    def _open(self) -> None:
+        c = self.config
+        target: int | str = self._index if self._index is not None else str(c.device)
+        if self._index is None and not Path(str(c.device)).exists():
+            raise CameraError(f"camera {c.device}: no such device or file")
+        cap = cv2.VideoCapture(target, c.backend)
+        if not cap.isOpened():
+            cap.release()
+            raise CameraError(f"camera {c.device}: cannot open (busy, unplugged or not a camera)")
+        if not self._is_file:
+            if c.mjpg:
+                cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*"MJPG"))
+            if c.width and c.height:
+                cap.set(cv2.CAP_PROP_FRAME_WIDTH, c.width)
+                cap.set(cv2.CAP_PROP_FRAME_HEIGHT, c.height)
+            if c.fps:
+                cap.set(cv2.CAP_PROP_FPS, c.fps)
+            cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # the newest frame, not a queue of old ones
+            if c.exposure is not None:
+                cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2: 1 = manual
+                cap.set(cv2.CAP_PROP_EXPOSURE, c.exposure)
+        for _ in range(c.discard):
+            if not cap.grab():
+                break
+        ok, frame = cap.read()
+        if not ok or frame is None:
+            cap.release()
+            raise CameraError(f"camera {c.device}: opened but delivers no frames")
+        self.preprocess(frame)  # a crop that does not fit fails here, at start, with a clear message
+        self._cap = cap
+        self._next_read = time.monotonic()
+
+    def _grab(self) -> tuple[np.ndarray, int] | None:
+        cap = self._cap
+        if cap is None:
+            return None
+        if self._is_file and self.config.fps > 0:  # pace a file like a camera
+            self._next_read += 1.0 / self.config.fps
+            delay = self._next_read - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                self._next_read = time.monotonic()
+        if not cap.grab():
+            self.error = f"camera {self.config.device}: no frame (unplugged?)" if not self._is_file else ""
+            if self._is_file:  # end of the file: reopen it (loops); a removed file stays lost
+                self.error = f"camera {self.config.device}: end of file"
+            return None
+        utime = now_utime()
+        ok, frame = cap.retrieve()
+        if not ok or frame is None:
+            self.error = f"camera {self.config.device}: frame could not be decoded"
+            return None
+        return frame, utime
+
+    def _close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+    def _retry_s(self) -> float:
+        return 0.0 if self._is_file and Path(str(self.config.device)).exists() else 0.5
+
+
+# -- the simulated camera ------------------------------------------------------------------------
+
+FAULTS = ("none", "frozen", "dark", "disconnected")
+
+
+def sim_preprocess_config(tip: TacTipConfig, size: int = 256, mask: float = 0.98) -> PreprocessConfig:
+    """The preprocessing a real TacTip is set up with, for the simulated frame: a square around the tip."""
+    side = int(math.ceil(2 * tip.image_radius_px + 10))
+    w, h = tip.native_size
+    side = min(side, w, h)
+    x = int(round((w - side) / 2 + tip.centre_offset_px[0]))
+    y = int(round((h - side) / 2 + tip.centre_offset_px[1]))
+    x, y = max(0, min(x, w - side)), max(0, min(y, h - side))
+    return PreprocessConfig(crop=(x, y, side, side), size=(size, size), mask=mask)
+
+
+class SimulatedCamera(FrameSource):
+    """Renders mini-TacTip frames at fps for the contact that contact_fn() returns.
+
+    fault (settable at any time): 'none'; 'frozen' (the same frame over and over, as a stuck driver
+    delivers); 'dark' (LEDs off); 'disconnected' (no frames at all, the source reports it lost, and
+    it comes back when the fault is cleared).
+    """
+
+    def __init__(self, renderer: TacTipRenderer | None = None, preprocess: Preprocess | None = None,
+                 contact_fn: Callable[[], Contact] | None = None, fps: float = 30.0,
+                 rng: np.random.Generator | None = None, name: str = "sim") -> None:
+        self.renderer = renderer or TacTipRenderer()
+        super().__init__(preprocess or Preprocess(sim_preprocess_config(self.renderer.config)))
+        self.contact_fn = contact_fn or (lambda: NO_CONTACT)
+        self.fps = fps
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self.name = name
+        self._fault = "none"
+        self._frozen: np.ndarray | None = None
+        self._next = 0.0
+        self._last_raw: np.ndarray | None = None
+
+    @property
+    def fault(self) -> str:
+        return self._fault
+
+    @fault.setter
+    def fault(self, mode: str) -> None:
+        if mode not in FAULTS:
+            raise ValueError(f"unknown camera fault {mode!r}; expected one of {', '.join(FAULTS)}")
+        if mode == "frozen":
+            self._frozen = self._last_raw
+        self._fault = mode
+
+    # synchronous use (batch runs on a simulated clock) --------------------------------------------
+    def render_raw(self, contact: Contact) -> np.ndarray | None:
+        """The raw frame the camera would deliver now under the current fault (None: no frame)."""
+        mode = self._fault
+        if mode == "disconnected":
+            return None
+        if mode == "frozen" and self._frozen is not None:
+            return self._frozen
+        raw = self.renderer.render(contact, self.rng, lights=(mode != "dark"))
+        self._last_raw = raw
+        if mode == "frozen":
+            self._frozen = raw
+        return raw
+
+    def capture(self, contact: Contact, utime: int) -> Frame | None:
+        """Render, apply faults and preprocess one frame at utime, without the thread."""
+        raw = self.render_raw(contact)
+        if raw is None:
+            return None
+        self.captured += 1
+        return Frame(self.preprocess(raw), utime, self.captured)
+
+    # threaded use ---------------------------------------------------------------------------------
+    def _open(self) -> None:
+        if self._fault == "disconnected":
+            raise CameraError("simulated camera disconnected")
+        self._next = time.monotonic()
+
+    def _grab(self) -> tuple[np.ndarray, int] | None:
+        self._next += 1.0 / self.fps
+        delay = self._next - time.monotonic()
+        if delay > 0:
+            self._stop.wait(delay)
+        elif delay < -1.0 / self.fps:  # fell behind (a loaded machine): do not burst to catch up
+            self._next = time.monotonic()
+        if self._stop.is_set():
+            return None
+        utime = now_utime()  # exposure time of this frame
+        raw = self.render_raw(self.contact_fn())
+        if raw is None:
+            self.error = "simulated camera disconnected"
+            return None
+        return raw, utime
+
+    def _retry_s(self) -> float:
+        return 0.1
