@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -121,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = base_parser(__doc__.splitlines()[0], "grasp_controller")
     ap.add_argument("--rate", type=float, default=1000.0, help="control loop rate, Hz")
     ap.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0 = normal scheduling)")
+    ap.add_argument("--nice", type=int, default=0, help="niceness to ask for (negative needs privilege)")
     ap.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     ap.add_argument("--max-cycles", type=int, default=0,
                     help="stop after this many cycles (0 = run until signal)")
@@ -152,6 +154,12 @@ def main(argv: list[str] | None = None) -> int:
     ctl = GraspController(cfg)
     hb = Heartbeat(bus, args.name)
     notes = realtime_setup(args.priority, args.cpu)
+    if args.nice:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, args.nice)
+            notes += f", nice {args.nice}"
+        except OSError as exc:
+            notes += f", no nice {args.nice} ({exc.strerror})"
     log.info("running at %g Hz (%s); mode open until a GRASP_REQUEST", args.rate, notes)
     counters = hb.counters
     counters.update(cycles=0, lagging=0, commands=0, **{v: 0 for v in SAFETY_COUNTERS.values()})

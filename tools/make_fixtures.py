@@ -202,7 +202,8 @@ class BusRig:
                     if i not in self.silent:
                         self._publish_tactile(i, now)
                     self._next_frame[i] += FRAME_US
-            self.bus.handle(0.0002)
+            if self.bus.handle(0.0002):
+                self.bus.drain()  # everything waiting, so no backlog builds up behind one message per pass
 
     def _publish_hand(self, now: int) -> None:
         h = msgs.hand_state_t()
