@@ -207,26 +207,14 @@ def jacobian(q: Sequence[float], tcp: Sequence[float] | Array | None = None) -> 
     return J
 
 
-def _wrap_near(angle: float, ref: float) -> float:
-    """angle + 2 pi k closest to ref."""
-    return angle + 2 * math.pi * round((ref - angle) / (2 * math.pi))
-
-
 def _acos_checked(x: float, tol: float = 1e-9) -> float | None:
     if x > 1.0 + tol or x < -1.0 - tol:
         return None
     return math.acos(max(-1.0, min(1.0, x)))
 
 
-def ik_all(T_tcp: Array, tcp: Sequence[float] | Array | None = None, q6_default: float = 0.0) -> list[Array]:
-    """All analytic inverse solutions (up to 8) for a TCP transform, each verified by FK.
-
-    Angles come out in (-pi, pi]; callers wrap them near a seed. At a wrist singularity
-    (sin q5 = 0) q6 is free and is set to q6_default.
-    """
-    T = np.asarray(T_tcp, dtype=float)
-    Tt = _tcp_matrix(tcp)
-    T06 = T if Tt is None else T @ inv_transform(Tt)
+def _ik_candidates(T06: Array, q6_default: float) -> list[Array]:
+    """The closed-form UR inverse (up to 8 branches) for a flange transform, unverified."""
     R, p = T06[:3, :3], T06[:3, 3]
     p05 = p - D6 * R[:, 2]
     r = math.hypot(p05[0], p05[1])
@@ -243,6 +231,7 @@ def ik_all(T_tcp: Array, tcp: Sequence[float] | Array | None = None, q6_default:
         c5 = _acos_checked((p[0] * sn1 - p[1] * cs1 - D4) / D6)
         if c5 is None:
             continue
+        T10 = inv_transform(dh_matrix(q1, D1, 0.0, DH_ALPHA[0]))
         for s5 in (1.0, -1.0):
             q5 = s5 * c5
             sn5 = math.sin(q5)
@@ -250,14 +239,14 @@ def ik_all(T_tcp: Array, tcp: Sequence[float] | Array | None = None, q6_default:
                 q6 = q6_default
             else:
                 q6 = math.atan2((-R[0, 1] * sn1 + R[1, 1] * cs1) / sn5, (R[0, 0] * sn1 - R[1, 0] * cs1) / sn5)
-            T01 = dh_matrix(q1, D1, 0.0, DH_ALPHA[0])
-            T45 = dh_matrix(q5, D5, 0.0, DH_ALPHA[4])
-            T56 = dh_matrix(q6, D6, 0.0, DH_ALPHA[5])
-            T14 = inv_transform(T01) @ T06 @ inv_transform(T45 @ T56)
-            p13 = (T14 @ np.array([0.0, -D4, 0.0, 1.0]))[:3]
-            n13 = float(np.linalg.norm(p13))
+            T46 = dh_matrix(q5, D5, 0.0, DH_ALPHA[4]) @ dh_matrix(q6, D6, 0.0, DH_ALPHA[5])
+            T14 = T10 @ T06 @ inv_transform(T46)
+            p13 = T14[:3, 3] - D4 * T14[:3, 1]
+            n13 = math.sqrt(float(p13 @ p13))
+            if n13 < 1e-12:
+                continue
             c3 = _acos_checked((n13 * n13 - A2 * A2 - A3 * A3) / (2 * A2 * A3))
-            if c3 is None or n13 < 1e-12:
+            if c3 is None:
                 continue
             for s3 in (1.0, -1.0):
                 q3 = s3 * c3
@@ -265,16 +254,36 @@ def ik_all(T_tcp: Array, tcp: Sequence[float] | Array | None = None, q6_default:
                 if abs(arg) > 1.0:
                     continue
                 q2 = -math.atan2(p13[1], -p13[0]) + math.asin(arg)
-                T12 = dh_matrix(q2, 0.0, A2, 0.0)
-                T23 = dh_matrix(q3, 0.0, A3, 0.0)
-                T34 = inv_transform(T12 @ T23) @ T14
-                q4 = math.atan2(T34[1, 0], T34[0, 0])
+                # q4 from the x axis of frame 4 seen in frame 3: T34 = (T12 T23)^-1 T14, and
+                # the rotation of T12 T23 about z is q2 + q3.
+                q23 = q2 + q3
+                c23, s23 = math.cos(q23), math.sin(q23)
+                x4x = c23 * T14[0, 0] + s23 * T14[1, 0]
+                x4y = -s23 * T14[0, 0] + c23 * T14[1, 0]
+                q4 = math.atan2(x4y, x4x)
                 q = np.array([q1, q2, q3, q4, q5, q6])
-                q = (q + math.pi) % (2 * math.pi) - math.pi
-                Tq = fk(q)
-                if np.allclose(Tq, T06, atol=1e-7):
-                    sols.append(q)
+                sols.append((q + math.pi) % (2 * math.pi) - math.pi)
     return sols
+
+
+def _flange_target(T_tcp: Array, tcp: Sequence[float] | Array | None) -> Array:
+    T = np.asarray(T_tcp, dtype=float)
+    Tt = _tcp_matrix(tcp)
+    return T if Tt is None else T @ inv_transform(Tt)
+
+
+def _reaches(q: Array, T06: Array, atol: float = 1e-7) -> bool:
+    return float(np.max(np.abs(fk(q) - T06))) <= atol
+
+
+def ik_all(T_tcp: Array, tcp: Sequence[float] | Array | None = None, q6_default: float = 0.0) -> list[Array]:
+    """All analytic inverse solutions (up to 8) for a TCP transform, each verified by FK.
+
+    Angles come out in (-pi, pi]; callers wrap them near a seed. At a wrist singularity
+    (sin q5 = 0) q6 is free and is set to q6_default.
+    """
+    T06 = _flange_target(T_tcp, tcp)
+    return [q for q in _ik_candidates(T06, q6_default) if _reaches(q, T06)]
 
 
 def within_joint_limits(q: Sequence[float], limit: float = JOINT_LIMIT) -> bool:
@@ -315,25 +324,29 @@ def ik(
 ) -> Array | None:
     """The inverse solution nearest q_seed (each joint wrapped next to the seed, within +-limit).
 
-    Analytic first; the numeric inverse from the seed when the closed form has no valid
-    solution (e.g. exactly at a singularity). None if the pose is out of reach.
+    Analytic first (only the chosen branch is verified by FK, so a call costs about one FK plus
+    the closed form); the numeric inverse from the seed when no closed-form branch is valid
+    (e.g. exactly at a singularity). None if the pose is out of reach.
     """
     seed = np.asarray(q_seed, dtype=float)
-    best, best_cost = None, math.inf
-    for sol in ik_all(T_tcp, tcp, q6_default=float(seed[5])):
-        q = np.array([_wrap_near(a, r) for a, r in zip(sol, seed, strict=True)])
-        for i in range(6):  # wrapping next to the seed may cross a limit: try the other turn
-            if abs(q[i]) > limit:
-                q[i] -= math.copysign(2 * math.pi, q[i])
-        if not within_joint_limits(q, limit):
-            continue
-        cost = float(np.sum(np.abs(q - seed))) + 0.5 * float(np.max(np.abs(q - seed)))
-        if cost < best_cost:
-            best, best_cost = q, cost
-    if best is None:
-        best = ik_numeric(T_tcp, seed, tcp)
-        if best is not None and not within_joint_limits(best, limit):
-            best = None
+    T06 = _flange_target(T_tcp, tcp)
+    ranked: list[tuple[float, Array]] = []
+    for sol in _ik_candidates(T06, float(seed[5])):
+        q = sol + 2 * math.pi * np.round((seed - sol) / (2 * math.pi))  # each joint next to the seed
+        over = np.abs(q) > limit  # wrapping next to the seed may cross a limit: take the other turn
+        if np.any(over):
+            q[over] -= np.copysign(2 * math.pi, q[over])
+            if not within_joint_limits(q, limit):
+                continue
+        d = np.abs(q - seed)
+        ranked.append((float(d.sum() + 0.5 * d.max()), q))
+    ranked.sort(key=lambda cq: cq[0])
+    for _, q in ranked:
+        if _reaches(q, T06):
+            return q
+    best = ik_numeric(T06, seed)
+    if best is not None and not within_joint_limits(best, limit):
+        best = None
     return best
 
 

@@ -1,0 +1,313 @@
+"""The UR controller emulator driven by the REAL ur_rtde package (RTDEReceiveInterface,
+RTDEControlInterface, DashboardClient, RTDEIOInterface), the emulator in its own process on its
+own loopback address per test."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rtde_control = pytest.importorskip("rtde_control")
+rtde_receive = pytest.importorskip("rtde_receive")
+rtde_io = pytest.importorskip("rtde_io")
+dashboard_client = pytest.importorskip("dashboard_client")
+
+import gentlegrasp_msgs as msgs  # noqa: E402
+from gentlegrasp import ur5  # noqa: E402
+from gentlegrasp.bus import Bus, now_utime  # noqa: E402
+from gentlegrasp.channels import ESTOP, SIM_ARM  # noqa: E402
+from gentlegrasp.sim import ur_emulator  # noqa: E402
+
+_addr = itertools.count(2)
+_net = 10 + os.getpid() % 200
+
+
+def _next_host() -> str:
+    return f"127.0.{_net}.{next(_addr)}"
+
+
+def _dash(host: str, line: str) -> str:
+    """One dashboard command over a raw socket (for the emulator's own 'sim' commands)."""
+    with socket.create_connection((host, 29999), timeout=3) as s:
+        f = s.makefile("rw", newline="\n")
+        f.readline()  # banner
+        f.write(line + "\n")
+        f.flush()
+        return f.readline().strip()
+
+
+@pytest.fixture
+def emulator(procs, tmp_path: Path):
+    """start(*extra_args) -> host: an emulator subprocess on a fresh 127.0.x.y, ready to serve."""
+
+    def start(*extra: str, publish_sim: bool = False) -> str:
+        host = _next_host()
+        log = open(tmp_path / f"emu-{host}.log", "w")  # the child keeps it open
+        args = ["-m", "gentlegrasp.sim.ur_emulator", "--host", host, "--unlock-delay", "0", *extra]
+        if publish_sim:
+            args.append("--publish-sim")
+        p = procs.start(*args, stdout=log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            assert p.poll() is None, (tmp_path / f"emu-{host}.log").read_text()
+            try:
+                socket.create_connection((host, 29999), timeout=0.2).close()
+                return host
+            except OSError:
+                time.sleep(0.05)
+        raise AssertionError("emulator did not start")
+
+    return start
+
+
+class Robot:
+    """The three ur_rtde interfaces a client uses, disconnected at the end."""
+
+    def __init__(self, host: str) -> None:
+        self.r = rtde_receive.RTDEReceiveInterface(host)
+        self.c = rtde_control.RTDEControlInterface(host)
+
+    def close(self) -> None:
+        self.c.disconnect()
+        self.r.disconnect()
+
+    def wait_steady(self, timeout: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if max(abs(v) for v in self.r.getActualQd()) < 1e-9 and self.c.isSteady():
+                return
+            time.sleep(0.01)
+        raise AssertionError("arm did not come to rest")
+
+
+@pytest.fixture
+def robot(emulator):
+    robots: list[Robot] = []
+
+    def make(*extra: str, **kw) -> tuple[str, Robot]:
+        host = emulator(*extra, **kw)
+        rb = Robot(host)
+        robots.append(rb)
+        return host, rb
+
+    yield make
+    for rb in robots:
+        rb.close()
+
+
+def _assert_pose_consistent(rb: Robot) -> None:
+    q = np.array(rb.r.getActualQ())
+    pose = np.array(rb.r.getActualTCPPose())
+    np.testing.assert_allclose(ur5.fk(q), ur5.pose_to_matrix(pose), atol=1e-9)
+
+
+def test_refuses_non_loopback_bind():
+    assert ur_emulator.main(["--host", "0.0.0.0", "--no-lcm"]) == 2
+    assert ur_emulator.main(["--host", "10.1.2.3", "--no-lcm"]) == 2
+    with pytest.raises(ValueError, match="loopback"):
+        ur_emulator.check_bind_address("192.168.1.5")
+    assert ur_emulator.check_bind_address("127.0.0.9") == "127.0.0.9"
+
+
+def test_receive_dashboard_and_blocking_moves(robot):
+    host, rb = robot()
+    db = dashboard_client.DashboardClient(host)
+    db.connect()
+    assert db.isConnected()
+    assert "5.11.0" in db.polyscopeVersion()
+    assert db.isInRemoteControl()
+    assert db.safetymode() == "Safetymode: NORMAL"
+    db.disconnect()
+
+    np.testing.assert_allclose(rb.r.getActualQ(), ur5.HOME_Q, atol=1e-12)
+    _assert_pose_consistent(rb)
+
+    # Blocking moveL 6 cm down at 0.3 m/s, 1.5 m/s^2: d/v + v/a = 0.2 + 0.2 s
+    start = np.array(rb.r.getActualTCPPose())
+    target = start.copy()
+    target[2] -= 0.06
+    t0 = time.monotonic()
+    assert rb.c.moveL(target.tolist(), 0.3, 1.5) is True
+    elapsed = time.monotonic() - t0
+    assert 0.38 <= elapsed < 1.0, elapsed
+    np.testing.assert_allclose(ur5.pose_to_matrix(rb.r.getActualTCPPose()), ur5.pose_to_matrix(target), atol=1e-9)
+    _assert_pose_consistent(rb)
+
+    # Blocking moveJ: the leading joint moves 0.4 rad at 1.05 rad/s, 1.4 rad/s^2
+    q1 = ur5.HOME_Q + np.array([0.4, 0.1, -0.2, 0.0, 0.1, 0.3])
+    assert rb.c.moveJ(q1.tolist(), 1.05, 1.4) is True
+    np.testing.assert_allclose(rb.r.getActualQ(), q1, atol=1e-12)
+    _assert_pose_consistent(rb)
+    np.testing.assert_allclose(rb.c.getForwardKinematics(), rb.r.getActualTCPPose(), atol=1e-9)
+
+
+def test_async_moves_progress_and_stop(robot):
+    host, rb = robot()
+    start = np.array(rb.r.getActualTCPPose())
+    target = start.copy()
+    target[1] += 0.10
+    t0 = time.monotonic()
+    assert rb.c.moveL(target.tolist(), 0.25, 1.0, True) is True  # 0.4 + 0.25 s of motion
+    assert time.monotonic() - t0 < 0.3
+    assert rb.c.getAsyncOperationProgress() >= 0  # running
+    time.sleep(0.15)
+    mid = np.array(rb.r.getActualTCPPose())
+    assert start[1] < mid[1] < target[1]
+    deadline = time.monotonic() + 3
+    while rb.c.getAsyncOperationProgress() >= 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert rb.c.getAsyncOperationProgress() < 0  # finished
+    np.testing.assert_allclose(rb.r.getActualTCPPose()[:3], target[:3], atol=1e-9)
+
+    # Async moveJ, stopped half-way by stopL: the arm brakes and stays short of the target
+    q1 = np.array(rb.r.getActualQ()) + np.array([0.6, 0, 0, 0, 0, 0])
+    assert rb.c.moveJ(q1.tolist(), 0.5, 1.0, True) is True
+    time.sleep(0.4)
+    rb.c.stopL(2.0)
+    rb.wait_steady()
+    q_end = np.array(rb.r.getActualQ())
+    assert q1[0] - q_end[0] > 0.1
+    assert rb.c.getAsyncOperationProgress() < 0
+    _assert_pose_consistent(rb)
+
+
+def test_speedl_then_stopl(robot):
+    host, rb = robot()
+    p0 = np.array(rb.r.getActualTCPPose())
+    assert rb.c.speedL([0.05, 0.0, 0.0, 0.0, 0.0, 0.0], 0.5, 0.0) is True
+    time.sleep(0.5)
+    speed = np.array(rb.r.getActualTCPSpeed())
+    np.testing.assert_allclose(speed, [0.05, 0, 0, 0, 0, 0], atol=1e-6)
+    rb.c.stopL(1.0)
+    rb.wait_steady()
+    p1 = np.array(rb.r.getActualTCPPose())
+    moved = p1[:3] - p0[:3]
+    assert moved[0] > 0.015 and abs(moved[1]) < 1e-6 and abs(moved[2]) < 1e-6  # straight along +x
+    np.testing.assert_allclose(p1[3:], p0[3:], atol=1e-6)  # orientation kept
+    _assert_pose_consistent(rb)
+    # speedStop after a second speedL also brings the arm to rest
+    assert rb.c.speedL([0.0, -0.03, 0.0, 0.0, 0.0, 0.0], 0.5, 0.0) is True
+    time.sleep(0.2)
+    rb.c.speedStop(1.0)
+    rb.wait_steady()
+
+
+def test_protective_stop_refuses_moves_until_unlocked(robot):
+    host, rb = robot()
+    db = dashboard_client.DashboardClient(host)
+    db.connect()
+    assert _dash(host, "sim protective stop test") == "Protective stop triggered"
+    time.sleep(0.02)
+    assert rb.r.isProtectiveStopped()
+    pose = rb.r.getActualTCPPose()
+    target = list(pose)
+    target[2] -= 0.02
+    assert rb.c.moveL(target, 0.25, 1.2) is False
+    np.testing.assert_allclose(rb.r.getActualTCPPose(), pose, atol=1e-12)  # nothing moved
+    db.unlockProtectiveStop()
+    time.sleep(0.02)
+    assert not rb.r.isProtectiveStopped()
+    assert rb.c.reuploadScript()
+    time.sleep(0.05)
+    assert rb.c.moveL(target, 0.25, 1.2) is True
+    db.disconnect()
+
+
+def test_refused_targets_return_false(robot):
+    host, rb = robot()
+    pose = np.array(rb.r.getActualTCPPose())
+    # Outside the emulated workspace (safety limits): protective stop, no motion
+    far = pose.copy()
+    far[2] = 1.4
+    assert rb.c.moveL(far.tolist(), 0.25, 1.2) is False
+    assert rb.r.isProtectiveStopped()
+    np.testing.assert_allclose(rb.r.getActualTCPPose(), pose, atol=1e-12)
+    assert _dash(host, "unlock protective stop") == "Protective stop releasing"
+    assert rb.c.reuploadScript()
+    time.sleep(0.05)
+    # Inside the box but out of the arm's reach: no inverse kinematics, the program stops
+    unreachable = pose.copy()
+    unreachable[:3] = [-0.2, -0.15, 0.95]
+    state = json.loads(_dash(host, "sim state"))
+    assert state["runtime_state"] == 2
+    assert rb.c.moveL(unreachable.tolist(), 0.25, 1.2) is False
+    state = json.loads(_dash(host, "sim state"))
+    assert state["runtime_state"] == 1 and "inverse kinematics" in state["last_error"]
+    assert not rb.r.isProtectiveStopped()
+    assert rb.c.reuploadScript()
+    time.sleep(0.05)
+    # An injected refusal of the next move
+    assert _dash(host, "sim refuse next move test") == "Next move will be refused"
+    near = pose.copy()
+    near[0] += 0.01
+    assert rb.c.moveL(near.tolist(), 0.25, 1.2) is False
+    assert rb.c.reuploadScript()
+    time.sleep(0.05)
+    assert rb.c.moveL(near.tolist(), 0.25, 1.2) is True
+
+
+def test_triggered_protective_stop_and_io(robot):
+    host, rb = robot()
+    io = rtde_io.RTDEIOInterface(host)
+    assert io.setStandardDigitalOut(3, True)
+    time.sleep(0.05)
+    assert rb.r.getActualDigitalOutputBits() & (1 << 3)
+    assert io.setStandardDigitalOut(3, False)
+    time.sleep(0.05)
+    assert not rb.r.getActualDigitalOutputBits() & (1 << 3)
+    io.disconnect()
+    rb.c.triggerProtectiveStop()
+    time.sleep(0.02)
+    assert rb.r.isProtectiveStopped()
+    assert rb.c.moveJ(list(ur5.HOME_Q), 1.0, 1.0) is False
+
+
+def test_estop_over_lcm_stops_motion_and_sim_arm_follows(robot, lcm_url):
+    bus = Bus(lcm_url)
+    got: list = []
+    bus.subscribe(SIM_ARM, msgs.sim_arm_t, lambda m, ch, t: got.append(m))
+    host, rb = robot(publish_sim=True)
+    start = np.array(rb.r.getActualTCPPose())
+    target = start.copy()
+    target[0] += 0.2
+    assert rb.c.moveL(target.tolist(), 0.25, 1.0, True)
+    time.sleep(0.3)
+    e = msgs.estop_t()
+    e.utime, e.engaged, e.source, e.reason = now_utime(), True, "test", "button"
+    bus.publish(ESTOP, e)
+    time.sleep(0.15)
+    assert rb.r.isEmergencyStopped()
+    stopped_at = np.array(rb.r.getActualTCPPose())
+    assert start[0] < stopped_at[0] < target[0] - 0.05
+    time.sleep(0.1)
+    np.testing.assert_allclose(rb.r.getActualTCPPose(), stopped_at, atol=1e-12)
+    assert rb.c.moveL(start.tolist(), 0.25, 1.0) is False
+    # SIM_ARM followed the arm at about 125 Hz and reports the stop
+    t_end = time.monotonic() + 0.3
+    while time.monotonic() < t_end:
+        bus.handle(0.05)
+    assert len(got) > 40
+    last = got[-1]
+    assert last.protective_stop
+    np.testing.assert_allclose(last.tcp_pose, stopped_at, atol=1e-9)
+    np.testing.assert_allclose(ur5.fk(last.q), ur5.pose_to_matrix(last.tcp_pose), atol=1e-9)
+    xs = [m.tcp_pose[0] for m in got]
+    assert max(xs) - min(xs) > 0.05  # it saw the motion
+    e.engaged = False
+    bus.publish(ESTOP, e)
+    time.sleep(0.1)
+    assert not rb.r.isEmergencyStopped()
+    assert rb.c.reuploadScript()
+    time.sleep(0.05)
+    assert rb.c.moveL(start.tolist(), 0.5, 2.0) is True
+    assert math.isclose(rb.r.getActualTCPPose()[0], start[0], abs_tol=1e-9)
+    bus.close()
