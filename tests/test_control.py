@@ -356,8 +356,9 @@ def force_to_deformation(force_n: float, f0: float = 3.0) -> float:
 
 
 def closed_loop(cfg: ControllerConfig, obj: ScriptedObject, seconds: float, f0: float = 3.0,
-                latency_us: int = 15_000):
+                latency_us: int = 15_000, to_delta=None):
     """Controller at 1 kHz, five tactile sensors at 30 Hz (staggered, with capture-to-bus latency)."""
+    to_delta = to_delta or (lambda f: force_to_deformation(f, f0))
     plant = SoftHandPlant(contact=obj)
     plant.activate(True)
     ctl = GraspController(cfg)
@@ -370,7 +371,7 @@ def closed_loop(cfg: ControllerConfig, obj: ScriptedObject, seconds: float, f0: 
         for i in range(5):
             if now >= next_frame[i]:  # capture now, arrives latency later
                 in_flight.append((next_frame[i] + latency_us, i,
-                                  force_to_deformation(plant.finger_force[i], f0), next_frame[i]))
+                                  to_delta(plant.finger_force[i]), next_frame[i]))
                 next_frame[i] += 33_333
         for item in [f for f in in_flight if f[0] <= now]:
             in_flight.remove(item)
@@ -398,3 +399,17 @@ def test_closed_loop_reaches_setpoint_and_stable(stiffness, f0):
     assert max(cur for _, _, cur in log) < 350  # a gentle grasp
     # after settling mu stays in band (no oscillation)
     assert all(abs(y.mu - 0.5) <= 0.025 for k, y, _ in log if k >= settled)
+
+
+def test_closed_loop_with_the_simulated_tactip_force_law():
+    """Force -> indentation (the skin's Hertz law) -> Delta (the simulated sensor's curve), if present."""
+    tactip = pytest.importorskip("gentlegrasp.tactip")
+    if not (hasattr(tactip, "skin_indentation_mm") and hasattr(tactip, "deformation_curve")):
+        pytest.skip("gentlegrasp.tactip has no force law / deformation curve yet")
+
+    def to_delta(force_n: float) -> float:
+        return tactip.deformation_curve(tactip.skin_indentation_mm(max(force_n, 0.0)))
+
+    log = closed_loop(ControllerConfig(), ScriptedObject((0.45, 0.5, 0.5, 0.52, 0.55)), 5.0, to_delta=to_delta)
+    y_end = log[-1][1]
+    assert y_end.stable and abs(y_end.mu - 0.5) <= 0.025 and 0 < y_end.settle_time_s <= 3.0
