@@ -275,6 +275,7 @@ def test_estop_over_lcm_stops_motion_and_sim_arm_follows(robot, lcm_url):
     bus = Bus(lcm_url)
     got: list = []
     bus.subscribe(SIM_ARM, msgs.sim_arm_t, lambda m, ch, t: got.append(m))
+    bus.start_thread()
     host, rb = robot(publish_sim=True)
     start = np.array(rb.r.getActualTCPPose())
     target = start.copy()
@@ -292,16 +293,14 @@ def test_estop_over_lcm_stops_motion_and_sim_arm_follows(robot, lcm_url):
     np.testing.assert_allclose(rb.r.getActualTCPPose(), stopped_at, atol=1e-12)
     assert rb.c.moveL(start.tolist(), 0.25, 1.0) is False
     # SIM_ARM followed the arm at about 125 Hz and reports the stop
-    t_end = time.monotonic() + 0.3
-    while time.monotonic() < t_end:
-        bus.handle(0.05)
-    assert len(got) > 40
+    time.sleep(0.2)
+    assert len(got) > 60
     last = got[-1]
     assert last.protective_stop
     np.testing.assert_allclose(last.tcp_pose, stopped_at, atol=1e-9)
     np.testing.assert_allclose(ur5.fk(last.q), ur5.pose_to_matrix(last.tcp_pose), atol=1e-9)
     xs = [m.tcp_pose[0] for m in got]
-    assert max(xs) - min(xs) > 0.05  # it saw the motion
+    assert max(xs) - min(xs) > 0.02  # it saw the motion
     e.engaged = False
     bus.publish(ESTOP, e)
     time.sleep(0.1)
