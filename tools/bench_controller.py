@@ -241,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         f"controller + {'hand_driver + emulator + 5 tactile publishers' if args.hand == 'emulator' else 'BusRig'}"
         + (" + logger" if args.logger else ""))
     sched = f"SCHED_FIFO {args.priority}" if args.priority else (f"nice {args.nice}" if args.nice else "normal")
+    if args.with_system:
+        sched = "as the running system set it"
     print(f"setup: {what}; {args.seconds:g} s at {args.rate:g} Hz; controller scheduling {sched}")
     if per.size == 0:
         print("no GRASP_STATE received")
