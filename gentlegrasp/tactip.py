@@ -44,16 +44,21 @@ TIP_RADIUS_MM = 10.0
 SKIN_K_N_PER_MM15 = 0.40
 
 
-def skin_force_n(indentation_mm: float, k: float = SKIN_K_N_PER_MM15) -> float:
-    """Normal force (N) of the fingertip skin at an indentation (mm): F = k d^1.5, 0 for d <= 0."""
-    d = float(indentation_mm)
-    return k * d**1.5 if d > 0.0 else 0.0
+def skin_force_n(indentation_mm: float | np.ndarray, k: float = SKIN_K_N_PER_MM15) -> float | np.ndarray:
+    """Normal force (N) of the fingertip skin at an indentation (mm): F = k d^1.5, 0 for d <= 0.
+
+    Takes a float (returns a float) or an array (returns an array).
+    """
+    d = np.maximum(np.asarray(indentation_mm, dtype=np.float64), 0.0)
+    f = k * d**1.5
+    return float(f) if f.ndim == 0 else f
 
 
-def skin_indentation_mm(force_n: float, k: float = SKIN_K_N_PER_MM15) -> float:
+def skin_indentation_mm(force_n: float | np.ndarray, k: float = SKIN_K_N_PER_MM15) -> float | np.ndarray:
     """Indentation (mm) at a normal force (N): the inverse of :func:`skin_force_n`, 0 for F <= 0."""
-    f = float(force_n)
-    return (f / k) ** (2.0 / 3.0) if f > 0.0 else 0.0
+    f = np.maximum(np.asarray(force_n, dtype=np.float64), 0.0)
+    d = (f / k) ** (2.0 / 3.0)
+    return float(d) if d.ndim == 0 else d
 
 
 def contact_radius_mm(indentation_mm: float, radius_mm: float = TIP_RADIUS_MM) -> float:
@@ -132,14 +137,14 @@ class TacTipConfig:
     pin_pitch_mm: float = 1.1  # arc length between rings
     pin_radius_mm: float = 0.36
     rim_mm: float = 9.7  # arc length from the apex to the edge of the visible skin
-    gain: float = 0.17  # g: pin displacement at the contact edge per mm of indentation
+    gain: float = 0.15  # g: pin displacement at the contact edge per mm of indentation
     shear_gain: float = 1.0  # pin displacement per mm of skin shear, inside the contact
     camera_distance_mm: float = 8.0  # pins pushed in by w look larger by 1 / (1 - w / distance)
     # camera
     native_size: tuple[int, int] = (640, 480)  # width, height of the raw frame
     image_radius_px: float = 215.0  # radius of the visible skin in the raw frame
     centre_offset_px: tuple[float, float] = (0.0, 0.0)
-    blur_px: float = 1.4  # optics (Gaussian sigma, raw pixels)
+    blur_px: float = 1.0  # optics (Gaussian sigma, raw pixels)
     background_dn: float = 14.0
     pin_dn: float = 200.0
     pin_spread: float = 0.06  # fixed pin-to-pin brightness variation (printing, paint)
@@ -155,6 +160,13 @@ class TacTipConfig:
 
     def with_(self, **kw: Any) -> TacTipConfig:
         return replace(self, **kw)
+
+    def for_native(self, width: int, height: int) -> TacTipConfig:
+        """The same tip seen by a camera of another raw size (the tip fills the same share of the frame)."""
+        scale = min(width, height) / min(self.native_size)
+        return replace(self, native_size=(width, height), image_radius_px=self.image_radius_px * scale,
+                       blur_px=self.blur_px * scale,
+                       centre_offset_px=(self.centre_offset_px[0] * scale, self.centre_offset_px[1] * scale))
 
 
 @dataclass
@@ -285,16 +297,24 @@ class TacTipRenderer:
         return cv2.add(clean, b.g, dtype=cv2.CV_8U)  # rounds and saturates to 0..255
 
 
+# Delta of the default simulated sensor (TacTipConfig(), sim_preprocess_config, reference = mean of 5
+# frames) at a central contact, mean of 8 noisy frames: `tools/bench_tactile.py --calibrate` prints it.
+# tests/test_tactip.py re-renders points of it, so a renderer change that moves the curve fails there.
+_CURVE = (  # (indentation mm, Delta)
+    (0, 0.0044), (0.1, 0.0052), (0.2, 0.0079), (0.3, 0.0137), (0.4, 0.0232), (0.5, 0.0384),
+    (0.6, 0.0535), (0.7, 0.0723), (0.8, 0.0942), (0.9, 0.1184), (1, 0.1453), (1.25, 0.2135),
+    (1.5, 0.2852), (1.75, 0.3579), (2, 0.4269), (2.25, 0.4878), (2.5, 0.5416), (2.75, 0.5897),
+    (3, 0.6307), (3.5, 0.6900), (4, 0.7281), (5, 0.7767), (6, 0.8007),
+)
+CURVE_INDENTATION_MM = tuple(p[0] for p in _CURVE)
+CURVE_DEFORMATION = tuple(p[1] for p in _CURVE)
+
+
 def deformation_curve(indentation_mm: float) -> float:
-    """Delta of the default simulated sensor at a central contact (fit to render+SSIM, docs/tactile.md).
+    """Delta of the default simulated sensor at a central contact, from the calibration table.
 
-    A cheap stand-in for batch runs that do not render; the real path is render + Preprocess + SSIM.
+    A cheap stand-in (np.interp) for batch runs that do not render frames; the real path is
+    render + Preprocess + SSIM. Off-centre and curved contacts read somewhat differently (docs/tactile.md).
+    Past the table's end Delta stays at its last value (the SSIM saturates).
     """
-    d = max(0.0, float(indentation_mm))
-    x0, x1, y = _CURVE
-    return float(np.interp(d, x0, x1)) if d <= x0[-1] else float(min(y, x1[-1] + (d - x0[-1]) * _CURVE_SLOPE))
-
-
-# filled in by tools/bench_tactile.py --calibrate output (indentation mm -> mean Delta), see docs/tactile.md
-_CURVE: tuple[tuple[float, ...], tuple[float, ...], float] = ((0.0, 10.0), (0.0, 1.0), 1.0)
-_CURVE_SLOPE = 0.0
+    return float(np.interp(max(0.0, float(indentation_mm)), CURVE_INDENTATION_MM, CURVE_DEFORMATION))

@@ -1,0 +1,229 @@
+"""Tactile benchmarks: SSIM against scikit-image, the TacTip renderer, sensor processes' CPU and rate.
+
+    tools/netns.sh /work/venv/bin/python tools/bench_tactile.py            # everything (~40 s)
+    /work/venv/bin/python tools/bench_tactile.py --only ssim,render        # no processes, no netns needed
+    /work/venv/bin/python tools/bench_tactile.py --calibrate               # Delta vs indentation table
+
+SSIM: the same TacTip-like frame pairs for both implementations at each size; ms per frame is the
+median over repetitions, the ratio is skimage / ours, the difference the largest over the pairs.
+Processes: simulated sensors (procs/tactile_sensor.py --source sim) on a private LCM URL; CPU from
+/proc/<pid>/stat over a measuring window after warm-up; the rate from the capture utimes received.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from gentlegrasp.camera import Preprocess, PreprocessConfig, sim_preprocess_config  # noqa: E402
+from gentlegrasp.tactile import Deformation, ssim  # noqa: E402
+from gentlegrasp.tactip import Contact, TacTipConfig, TacTipRenderer  # noqa: E402
+
+SIZES = ((256, 256), (640, 480), (1920, 1080))
+
+
+def _timeit(fn, reps: int) -> float:
+    """Median seconds per call."""
+    fn()
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def frame_pairs(width: int, height: int, n: int = 3, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(frame, reference) pairs of rendered TacTip images at this size: touched vs untouched."""
+    rng = np.random.default_rng(seed)
+    if (width, height) == (256, 256):
+        tip = TacTipConfig()
+        pp = Preprocess(sim_preprocess_config(tip, size=256))
+    else:  # the raw frame of a camera of this size, no resize
+        tip = TacTipConfig().for_native(width, height)
+        pp = Preprocess(PreprocessConfig(size=None))
+    r = TacTipRenderer(tip)
+    ref = pp(r.render(Contact(), rng))
+    return [(pp(r.render(Contact(0.4 + 1.2 * i, 0.2 * i, -0.1 * i), rng)), ref) for i in range(n)]
+
+
+def bench_ssim() -> list[dict]:
+    from skimage.metrics import structural_similarity
+
+    rows = []
+    for w, h in SIZES:
+        pairs = frame_pairs(w, h)
+        big = w * h > 1e6
+        diff = max(abs(ssim(a, b) - structural_similarity(a, b, data_range=255)) for a, b in pairs)
+        a, b = pairs[0]
+        t_sk = _timeit(lambda a=a, b=b: structural_similarity(a, b, data_range=255), 3 if big else 15)
+        d = Deformation(b)
+        t_us = _timeit(lambda a=a, d=d: d.ssim(a), 20 if big else 200)
+        t_once = _timeit(lambda a=a, b=b: ssim(a, b), 10 if big else 100)
+        rows.append(dict(size=f"{w}x{h}", skimage_ms=t_sk * 1e3, ours_ms=t_us * 1e3, ratio=t_sk / t_us,
+                         oneshot_ms=t_once * 1e3, max_diff=diff))
+    return rows
+
+
+def bench_render() -> list[dict]:
+    rows = []
+    for rings in (8, 10):
+        tip = TacTipConfig(rings=rings)
+        r = TacTipRenderer(tip)
+        pp = Preprocess(sim_preprocess_config(tip))
+        rng = np.random.default_rng(1)
+        c = Contact(1.5, 0.2, -0.1, 0.3, 0.0)
+        t_r = _timeit(lambda r=r, c=c, rng=rng: r.render(c, rng), 100)
+        t_rp = _timeit(lambda r=r, pp=pp, c=c, rng=rng: pp(r.render(c, rng)), 100)
+        rows.append(dict(pins=tip.n_pins, native=f"{tip.native_size[0]}x{tip.native_size[1]}",
+                         render_ms=t_r * 1e3, render_preprocess_ms=t_rp * 1e3))
+    return rows
+
+
+# -- processes ---------------------------------------------------------------------------------------
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def bench_processes(fingers: list[str], warmup_s: float = 3.0, window_s: float = 4.0) -> list[dict]:
+    """Run simulated sensors for these fingers; CPU % each and achieved rate over the window."""
+    import gentlegrasp_msgs as msgs
+    from gentlegrasp import channels
+    from gentlegrasp.bus import Bus
+
+    url = f"udpm://239.255.76.67:{21000 + os.getpid() % 5000}?ttl=0"
+    env = dict(os.environ, LCM_DEFAULT_URL=url, PYTHONUNBUFFERED="1")
+    procs = {f: subprocess.Popen([sys.executable, str(ROOT / "procs/tactile_sensor.py"), "--finger", f,
+                                  "--seed", "1", "--log-level", "WARNING"], env=env,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+             for f in fingers}
+    bus = Bus(url)
+    got: dict[str, list[int]] = {f: [] for f in fingers}
+    measuring = [False]
+
+    def on_state(msg, ch, _recv):
+        if measuring[0]:
+            got[channels.FINGERS[msg.finger]].append(msg.utime)
+
+    bus.subscribe("TACTILE_(THUMB|INDEX|MIDDLE|RING|LITTLE)", msgs.tactile_state_t, on_state, queue=500)
+    try:
+        t_end = time.monotonic() + warmup_s
+        while time.monotonic() < t_end:
+            bus.handle(0.05)
+        cpu0 = {f: _cpu_s(p.pid) for f, p in procs.items()}
+        t0 = time.monotonic()
+        measuring[0] = True
+        while time.monotonic() < t0 + window_s:
+            bus.handle(0.05)
+        measuring[0] = False
+        elapsed = time.monotonic() - t0
+        cpu1 = {f: _cpu_s(p.pid) for f, p in procs.items()}
+    finally:
+        for p in procs.values():
+            p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        bus.close()
+    rows = []
+    for f in fingers:
+        ut = got[f]
+        rate = (len(ut) - 1) / ((ut[-1] - ut[0]) * 1e-6) if len(ut) > 2 else 0.0
+        rows.append(dict(finger=f, cpu_percent=100 * (cpu1[f] - cpu0[f]) / elapsed, rate_hz=rate, frames=len(ut)))
+    return rows
+
+
+# -- calibration ---------------------------------------------------------------------------------------
+
+CAL_POINTS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5, 2.75,
+              3.0, 3.5, 4.0, 5.0, 6.0)
+
+
+def calibration_table(points=CAL_POINTS, frames: int = 8, seed: int = 7, x: float = 0.0, y: float = 0.0,
+                      config: TacTipConfig | None = None) -> list[tuple[float, float, float]]:
+    """(indentation mm, mean Delta, sd) for the sensor as the process runs it: reference = mean of 5 frames."""
+    tip = config or TacTipConfig()
+    r = TacTipRenderer(tip)
+    pp = Preprocess(sim_preprocess_config(tip))
+    rng = np.random.default_rng(seed)
+    frames0 = [pp(r.render(Contact(), rng)) for _ in range(5)]
+    ref = np.rint(np.mean(np.stack(frames0), axis=0, dtype=np.float32)).astype(np.uint8)
+    d = Deformation(ref)
+    out = []
+    for p in points:
+        vals = [d(pp(r.render(Contact(p, x, y), rng))) for _ in range(frames)]
+        out.append((p, float(np.mean(vals)), float(np.std(vals))))
+    return out
+
+
+def _table(rows: list[dict]) -> str:
+    keys = list(rows[0])
+    fmt = lambda v: f"{v:.3g}" if isinstance(v, float) and abs(v) < 1e-3 else (f"{v:.2f}" if isinstance(v, float) else str(v))  # noqa: E501, E731
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(fmt(r[k]) for k in keys) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", default="ssim,render,process,processes",
+                    help="comma list of: ssim, render, process (one sensor), processes (five)")
+    ap.add_argument("--calibrate", action="store_true", help="print the Delta-indentation table and exit")
+    args = ap.parse_args(argv)
+    if args.calibrate:
+        from gentlegrasp.tactip import skin_force_n
+
+        print("| indentation (mm) | force (N) | Delta mean | Delta sd |\n|---|---|---|---|")
+        for p, m, s in calibration_table():
+            print(f"| {p:.2f} | {skin_force_n(p):.3f} | {m:.4f} | {s:.4f} |")
+        return 0
+    parts = set(args.only.split(","))
+    print(f"machine: {os.cpu_count()} cores, {_cpu_model()}")
+    if "ssim" in parts:
+        print("\n## SSIM (ms per frame; ours = Deformation with the reference's statistics cached)\n")
+        print(_table(bench_ssim()))
+    if "render" in parts:
+        print("\n## TacTip renderer (ms per frame)\n")
+        print(_table(bench_render()))
+    if parts & {"process", "processes"} and os.environ.get("GG_IN_NETNS") != "1":
+        print("\nprocess benchmarks open LCM: run this under tools/netns.sh", file=sys.stderr)
+        return 2
+    if "process" in parts:
+        print("\n## One simulated sensor process at 30 Hz\n")
+        print(_table(bench_processes(["index"])))
+    if "processes" in parts:
+        from gentlegrasp.channels import FINGERS
+
+        print("\n## Five simulated sensor processes at 30 Hz\n")
+        rows = bench_processes(list(FINGERS))
+        print(_table(rows))
+        print(f"\ntotal CPU {sum(r['cpu_percent'] for r in rows):.1f} % of one core")
+    return 0
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown cpu"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
