@@ -86,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     next_status = 0
     last_phase = -1
     moving = False
+    grasp_mode: int | None = None
     while not stop:
         t_end = time.monotonic() + period
         while True:  # wait on the bus for the rest of the period: ESTOP is acted on as it arrives
@@ -135,10 +136,12 @@ def main(argv: list[str] | None = None) -> int:
                 moving = False
                 log.warning("arm stopped: %s", act.reason)
             elif isinstance(act, Grasp):
-                req = msgs.grasp_request_t()
-                req.utime, req.mode, req.source = now, act.mode, args.name
-                bus.publish(GRASP_REQUEST, req)
+                grasp_mode = act.mode
+                publish_request(bus, now, grasp_mode, args.name)
         if exe.phase != last_phase or now >= next_status:
+            # Stateless: the wanted grasp mode is repeated, so a restarted controller picks it up at once.
+            if grasp_mode is not None:
+                publish_request(bus, now, grasp_mode, args.name)
             if exe.phase != last_phase:
                 log.info("phase %s: %s", exe.status(now).phase_name, exe.detail)
             last_phase = exe.phase
@@ -147,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         if exe.phase in (msgs.handover_status_t.DONE, msgs.handover_status_t.ABORTED) and trial < args.trials:
             trial += 1
             exe = Executive(ExecutiveConfig(), trial=trial)
+            grasp_mode = None
         hb.counters["trial"] = trial
         hb.counters["phase"] = exe.phase
         hb.poll(now)
@@ -156,6 +160,12 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError:
         pass
     return 0
+
+
+def publish_request(bus: Bus, now: int, mode: int, source: str) -> None:
+    req = msgs.grasp_request_t()
+    req.utime, req.mode, req.source = now, mode, source
+    bus.publish(GRASP_REQUEST, req)
 
 
 def publish_arm(bus: Bus, rcv, now: int, x: Inputs) -> None:
