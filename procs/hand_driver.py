@@ -426,7 +426,7 @@ class HandDriver:
                 wait = next_t - time.perf_counter()
                 if wait > 0:
                     self._serve_bus(wait)
-                else:
+                elif wait < -period:  # a whole period late (a timeout, a reconnect): do not burst to catch up
                     next_t = time.perf_counter()
         return self.shutdown()
 

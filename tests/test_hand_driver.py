@@ -177,6 +177,15 @@ class Listener:
 DRIVER = "procs/hand_driver.py"
 
 
+def spin_until(lis: Listener, pred, timeout: float, what: str, command: int | None = None) -> None:
+    """Spin the bus (sending `command` at 200 Hz) until pred() holds; the emulated plant runs in real
+    time only as far as a loaded 2-core machine lets it, so conditions are awaited, not timed."""
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, f"timed out after {timeout} s waiting for: {what}"
+        lis.spin(0.02, command)
+
+
 def test_driver_follows_commands_estop_stale_and_opens_on_shutdown(tmp_path: Path, procs, lcm_url: str) -> None:
     link = tmp_path / "hand"
     emu = Emulator(link)
@@ -184,33 +193,55 @@ def test_driver_follows_commands_estop_stale_and_opens_on_shutdown(tmp_path: Pat
         lis = Listener(lcm_url)
         drv = procs.start(DRIVER, "--port", str(link), "--on-estop", "open", "--on-shutdown", "open")
         lis.wait_states(50, 10)
-        assert emu.plant.active
-        lis.spin(0.8, command=9000)
+        assert emu.plant.active and lis.states[-1].active
+        spin_until(lis, lambda: abs(lis.states[-1].position[0] - 9000) < 50, 5, "closing to 9000", 9000)
         s = lis.states[-1]
-        assert s.command_fresh and s.reference == 9000 and s.active
+        assert s.command_fresh and s.reference == 9000
         assert s.tactile_utime == s.command_utime - 1234 and s.command_utime > 0
-        assert abs(s.position[0] - 9000) < 100 and abs(emu.plant.motor_position - 9000) < 100
         assert s.seq > lis.states[0].seq and s.round_trip_us > 0
         # stale: no command for > 200 ms -> hold where it is
-        lis.spin(0.4)
+        t_last = time.monotonic()
+        spin_until(lis, lambda: not lis.states[-1].command_fresh, 3, "command going stale")
+        assert time.monotonic() - t_last >= 0.19
         s = lis.states[-1]
-        assert not s.command_fresh and s.command_utime == 0 and abs(s.reference - 9000) < 100
+        assert s.command_utime == 0 and abs(s.reference - 9000) < 100
         # ESTOP with --on-estop open: opens although commands keep asking to close
         lis.estop(True)
-        lis.spin(0.8, command=15000)
-        s = lis.states[-1]
-        assert s.reference == 0 and emu.plant.motor_position < 500
+        spin_until(lis, lambda: emu.plant.motor_position < 300, 5, "opening on ESTOP", 15000)
+        assert lis.states[-1].reference == 0
         lis.estop(False)
-        lis.spin(0.5, command=6000)
-        assert lis.states[-1].reference == 6000
-        rate = _rate(lis.states[-200:])
-        assert rate > 200  # the default 1 kHz cap; a real rate check lives in tools/bench_serial.py
+        spin_until(lis, lambda: lis.states[-1].reference == 6000, 3, "following commands after release", 6000)
+        lis.spin(0.3, command=6000)
+        assert _rate(lis.states[-200:]) > 200  # the default 1 kHz cap; tools/bench_serial.py measures it
         # shutdown: --on-shutdown open
         os.killpg(drv.pid, signal.SIGTERM)
         assert drv.wait(timeout=5) == 0
-        assert emu.records[-1].reference == 0 and emu.plant.motor_position < 400
+        assert emu.records[-1].reference == 0
+        spin_until(lis, lambda: emu.plant.motor_position < 400, 5, "the hand opening after shutdown")
         out = drv.stdout.read().decode()
         assert "Traceback" not in out and "shutdown: hand opened" in out
+    finally:
+        emu.close()
+
+
+def test_driver_hold_on_estop_and_shutdown(tmp_path: Path, procs, lcm_url: str) -> None:
+    link = tmp_path / "hand"
+    emu = Emulator(link)
+    try:
+        lis = Listener(lcm_url)
+        drv = procs.start(DRIVER, "--port", str(link), "--on-estop", "hold", "--on-shutdown", "hold")
+        lis.wait_states(20, 10)
+        spin_until(lis, lambda: abs(emu.plant.motor_position - 9000) < 50, 5, "closing to 9000", 9000)
+        lis.estop(True)
+        lis.spin(0.5, command=15000)  # commands to close further are ignored while engaged
+        s = lis.states[-1]
+        assert abs(s.reference - 9000) < 100 and abs(emu.plant.motor_position - 9000) < 150
+        lis.estop(False)
+        spin_until(lis, lambda: abs(emu.plant.motor_position - 12000) < 50, 5, "closing to 12000", 12000)
+        os.killpg(drv.pid, signal.SIGTERM)
+        assert drv.wait(timeout=5) == 0
+        held = emu.records[-1].reference
+        assert abs(held - emu.plant.motor_position) < 150 and held > 11000  # held, not opened
     finally:
         emu.close()
 
@@ -226,17 +257,23 @@ def test_driver_never_closes_beyond_position_above_hard_limit(tmp_path: Path, pr
         lis = Listener(lcm_url)
         procs.start(DRIVER, "--port", str(link), "--hard-current-ma", "500", "--max-rate-hz", "0")
         lis.wait_states(20, 10)
-        lis.spin(2.5, command=19000)  # keep asking to close fully on a rigid object
-        over = [r for r in emu.records if r.last_sent_current_ma is not None and r.last_sent_current_ma > 500]
-        assert len(over) > 10, "the rigid object never drove the current over the hard limit"
+
+        def over() -> list[SetInputsRecord]:
+            return [r for r in emu.records if r.last_sent_current_ma is not None and r.last_sent_current_ma > 500]
+
+        # keep asking to close fully on a rigid object
+        spin_until(lis, lambda: len(over()) > 20, 10, "the current passing the hard limit", 19000)
+        lis.spin(0.5, command=19000)
         # what the hand received: never more closed than the position it had just reported
-        assert all(r.reference <= r.last_sent_position for r in over)
+        bad = [r for r in over() if r.reference > r.last_sent_position]
+        assert not bad, f"closing references above the hard limit: {bad[:3]}"
         # what the driver reported agrees
         lvl2 = [s for s in lis.states if s.current_level == 2]
         assert lvl2 and all(s.reference <= s.position[0] for s in lvl2)
-        assert emu.plant.current_ma < 750  # backed off from the firmware limit
-        lis.spin(0.3)
-        assert lis.counter("overcurrent_limited") > 0
+        # and it relieved the squeeze: the current hovers near the hard limit, not at the firmware's 750 mA
+        recent = sorted(s.current_ma[0] for s in lis.states[-100:])
+        assert recent[len(recent) // 2] < 650
+        spin_until(lis, lambda: lis.counter("overcurrent_limited") > 0, 3, "heartbeat counter", 19000)
     finally:
         emu.close()
 
@@ -257,8 +294,7 @@ def test_driver_survives_emulator_restart(tmp_path: Path, procs, lcm_url: str) -
     assert drv.poll() is None
     procs.start(*emu_args)
     lis.wait_states(50, 10)  # reconnected: HAND_STATE resumes
-    lis.spin(0.6)
-    assert lis.counter("reconnects") >= 1
+    spin_until(lis, lambda: lis.counter("reconnects") >= 1, 3, "reconnects counter in the heartbeat")
     assert drv.poll() is None
 
 
