@@ -1,0 +1,168 @@
+"""Synthetic camera frames with ArUco markers at known poses: pure (numpy + OpenCV, no I/O).
+
+The simulated camera of the handover task: the wrist marker A and the glove marker C are drawn
+at their camera-frame poses onto a textured background, so that the real detector
+(cv2.aruco.ArucoDetector) and pose estimator (handover.marker_pose) run on them unchanged.
+
+How a frame is made: each marker image (generateImageMarker, 1-cell border, plus a white quiet
+zone of one cell) is mapped by the homography from its image corners to the projections of its
+3-D corners (projectPoints at the chosen pose), with warpPerspective, at `supersample` times the
+output resolution; the frame is then reduced with INTER_AREA (anti-aliased edges, sub-pixel
+accurate corners), and Gaussian noise from a seeded numpy Generator is added. Markers facing
+away from the camera or behind it are not drawn; nearer markers are drawn over farther ones.
+Lens distortion is ignored (the projections are of an ideal pinhole camera).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+Array = np.ndarray
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """A pinhole camera. Defaults: 640x480, f = 600 px, principal point at the image centre."""
+
+    width: int = 640
+    height: int = 480
+    fx: float = 600.0
+    fy: float = 600.0
+    cx: float = 319.5
+    cy: float = 239.5
+
+    @property
+    def K(self) -> Array:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def dist(self) -> Array:
+        return np.zeros(5)
+
+
+def get_dictionary(name: str) -> cv2.aruco.Dictionary:
+    try:
+        return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
+    except AttributeError:
+        raise ValueError(f"unknown ArUco dictionary {name!r} (e.g. DICT_4X4_50, DICT_5X5_100)") from None
+
+
+def make_detector(dictionary: str = "DICT_4X4_50") -> cv2.aruco.ArucoDetector:
+    """The detector the tracker uses: sub-pixel corner refinement for accurate poses."""
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    return cv2.aruco.ArucoDetector(get_dictionary(dictionary), params)
+
+
+class MarkerRenderer:
+    """Renders markers (id, T_camera_marker, side length m) into greyscale frames."""
+
+    def __init__(
+        self,
+        camera: CameraModel | None = None,
+        dictionary: str = "DICT_4X4_50",
+        supersample: int = 3,
+        noise_sigma: float = 2.0,
+        seed: int = 0,
+        cell_px: int = 24,
+    ) -> None:
+        if not 1 <= supersample <= 8:
+            raise ValueError("supersample must be 1..8")
+        self.cam = camera or CameraModel()
+        self.dict = get_dictionary(dictionary)
+        self.bits = int(self.dict.markerSize)
+        self.ss = int(supersample)
+        self.noise_sigma = float(noise_sigma)
+        self.rng = np.random.default_rng(seed)
+        self.cell_px = cell_px
+        self._marker_cache: dict[int, Array] = {}
+        self.background = self._texture()
+
+    # -- pieces --------------------------------------------------------------------------------
+    def _texture(self) -> Array:
+        """A smooth, mid-grey, low-contrast background (a table and a wall, roughly), at SS size."""
+        w, h = self.cam.width * self.ss, self.cam.height * self.ss
+        coarse = self.rng.normal(0.0, 1.0, size=(12, 16))
+        blobs = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+        fine = cv2.resize(self.rng.normal(0.0, 1.0, size=(120, 160)), (w, h), interpolation=cv2.INTER_LINEAR)
+        ramp = np.linspace(-1.0, 1.0, h)[:, None]
+        img = 120.0 + 18.0 * blobs + 6.0 * fine + 15.0 * ramp
+        return np.clip(img, 30, 220).astype(np.float32)
+
+    def marker_image(self, marker_id: int) -> Array:
+        """The marker with its black border and a one-cell white quiet zone (uint8)."""
+        if marker_id not in self._marker_cache:
+            if not 0 <= marker_id < self.dict.bytesList.shape[0]:
+                raise ValueError(f"marker id {marker_id} not in the dictionary (0..{self.dict.bytesList.shape[0] - 1})")
+            cells = self.bits + 2
+            img = cv2.aruco.generateImageMarker(self.dict, marker_id, cells * self.cell_px, borderBits=1)
+            q = self.cell_px
+            self._marker_cache[marker_id] = cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
+        return self._marker_cache[marker_id]
+
+    def quiet_half_size(self, length_m: float) -> float:
+        """Half the side of the white quiet-zone square, for a black square of side length_m."""
+        return length_m / 2.0 * (self.bits + 4) / (self.bits + 2)
+
+    def _project_ss(self, pts: Array, T: Array) -> Array:
+        """Project camera-frame-posed points to supersampled pixel coordinates."""
+        rvec, _ = cv2.Rodrigues(T[:3, :3])
+        uv, _ = cv2.projectPoints(pts, rvec, T[:3, 3].astype(np.float64), self.cam.K, self.cam.dist)
+        # low-res pixel u (centre of pixel u at u) -> high-res: (u + 0.5) * ss - 0.5
+        return (uv.reshape(-1, 2) + 0.5) * self.ss - 0.5
+
+    @staticmethod
+    def faces_camera(T_camera_marker: Array) -> bool:
+        T = np.asarray(T_camera_marker, float)
+        return bool(T[2, 3] > 0.0 and float(T[:3, 2] @ -T[:3, 3]) > 0.0)
+
+    # -- rendering -----------------------------------------------------------------------------
+    def render(self, markers: Sequence[tuple[int, Array, float]]) -> Array:
+        """A uint8 greyscale frame showing each visible marker (id, T_camera_marker, length m)."""
+        img = self.background.copy()
+        H, W = img.shape
+        order = sorted(markers, key=lambda m: -float(np.asarray(m[1])[2, 3]))  # far first
+        for marker_id, T, length in order:
+            T = np.asarray(T, dtype=float)
+            if not self.faces_camera(T):
+                continue
+            h = self.quiet_half_size(length)
+            quad3 = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+            dst = self._project_ss(quad3, T).astype(np.float32)
+            if not np.all(np.isfinite(dst)):
+                continue
+            mk = self.marker_image(marker_id)
+            s = float(mk.shape[0])
+            # pixel-edge corners of the marker image (the quad's corners are pixel edges, not centres)
+            src = np.array([[-0.5, -0.5], [s - 0.5, -0.5], [s - 0.5, s - 0.5], [-0.5, s - 0.5]], np.float32)
+            # Warp only inside the quad's bounding box (a marker covers a small part of the frame).
+            x0, y0 = np.floor(dst.min(axis=0)).astype(int) - 2
+            x1, y1 = np.ceil(dst.max(axis=0)).astype(int) + 3
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+            Hm = shift @ cv2.getPerspectiveTransform(src, dst)
+            size = (int(x1 - x0), int(y1 - y0))
+            warped = cv2.warpPerspective(mk.astype(np.float32), Hm, size, flags=cv2.INTER_LINEAR,
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            mask = cv2.warpPerspective(np.ones_like(mk, dtype=np.float32), Hm, size, flags=cv2.INTER_LINEAR,
+                                       borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            roi = img[y0:y1, x0:x1]
+            img[y0:y1, x0:x1] = roi * (1.0 - mask) + warped * mask
+        out = cv2.resize(img, (self.cam.width, self.cam.height), interpolation=cv2.INTER_AREA)
+        if self.noise_sigma > 0:
+            out = out + self.noise_sigma * self.rng.standard_normal(size=out.shape, dtype=np.float32)
+        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+    def project_corners(self, T_camera_marker: Array, length_m: float) -> Array:
+        """Ground-truth image corners (4x2, ArUco order) of a marker's black square."""
+        h = length_m / 2.0
+        pts = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+        rvec, _ = cv2.Rodrigues(np.asarray(T_camera_marker, float)[:3, :3])
+        uv, _ = cv2.projectPoints(pts, rvec, np.asarray(T_camera_marker, float)[:3, 3], self.cam.K, self.cam.dist)
+        return uv.reshape(4, 2)
