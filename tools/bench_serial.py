@@ -5,7 +5,8 @@
 1. Raw: pyserial GET_CURR_AND_MEAS round trips (write request, parse reply) against the standalone
    emulator process: p50/p99/max in microseconds, and round trips per second.
 2. Driver: procs/hand_driver.py against the emulator, uncapped (--max-rate-hz 0) and at the default
-   1 kHz cap, with HAND_COMMAND published at 1 kHz as the grasp controller would: HAND_STATE rate, the
+   1 kHz cap, with HAND_COMMAND at 1 kHz sweeping 2000..19000 ticks (an object is touched, a rigid one
+   stalls the motor at its current limit): HAND_STATE rate, the
    driver's measured round trip (p50/p99), command-to-write age, CPU of driver and emulator.
 Opens LCM, so it must run inside tools/netns.sh. Keeps each phase to a few seconds (2-core machine).
 """
@@ -107,7 +108,7 @@ def bench_driver(link: Path, seconds: float, emu_pid: int, max_rate: float, url:
     bus.subscribe(HAND_STATE, msgs.hand_state_t, lambda m, c, t: states.append((t, m)))
     drv = subprocess.Popen(
         [sys.executable, "procs/hand_driver.py", "--port", str(link), "--max-rate-hz", str(max_rate),
-         "--log-level", "WARNING"],
+         "--log-level", "ERROR"],
         cwd=ROOT, start_new_session=True, env=dict(os.environ, LCM_DEFAULT_URL=url),
     )
     try:
@@ -129,7 +130,7 @@ def bench_driver(link: Path, seconds: float, emu_pid: int, max_rate: float, url:
             if now >= nxt:  # 1 kHz commands, like the grasp controller
                 c = msgs.hand_command_t()
                 c.utime = now_utime()
-                c.reference = 6000 + int(3000 * np.sin(now * 3))
+                c.reference = 10500 + int(8500 * np.sin(now * 3))  # sweeps 2000..19000: contact, stall
                 c.activate = True
                 c.tactile_utime = c.utime
                 bus.publish(HAND_COMMAND, c)
@@ -153,7 +154,8 @@ def bench_driver(link: Path, seconds: float, emu_pid: int, max_rate: float, url:
           f"sent); round trip p50 {pct(rt, 50):.0f} us, p99 {pct(rt, 99):.0f} us, max {max(rt):.0f} us; "
           f"reply-to-bus p50 {pct(lat, 50):.0f} us; command age at write p50 {pct(cmd_age, 50):.0f} us, "
           f"p99 {pct(cmd_age, 99):.0f} us; timeouts {ms[-1].timeouts - ms[0].timeouts}; "
-          f"CPU driver {cpu_d:.0f} %, emulator {cpu_e:.0f} %")
+          f"CPU driver {cpu_d:.0f} %, emulator {cpu_e:.0f} %; current max {max(m.current_ma[0] for m in ms)} mA, "
+          f"{sum(m.current_level == 2 for m in ms) / len(ms):.0%} of cycles above the hard limit")
 
 
 def main() -> int:
