@@ -269,7 +269,12 @@ class HandDriver:
         for _ in range(3):
             self.link.write(qb.activate(dev, on))
             f = self.link.request(qb.get_activate(dev), Cmd.GET_ACTIVATE, self.timeout_s, attempts=2)
-            if f is not None and qb.decode_activate(f) == on:
+            try:
+                confirmed = f is not None and qb.decode_activate(f) == on
+            except qb.ProtocolError:
+                self.counters["unexpected_frames"] += 1
+                confirmed = False
+            if confirmed:
                 self.active = on
                 self.counters["activations"] += 1
                 log.info("motor %s", "activated" if on else "deactivated")
