@@ -202,8 +202,10 @@ def test_standalone_emulator_fingers_follow_reference_within_speed_limit(tmp_pat
         samples.append((t, pos[0]))
         time.sleep(0.01)
     vmax = 19000 / 1.0  # SoftHandParams: full closure in closure_time_s = 1 s
+    # Never faster than the speed limit. The real-time loop may catch up at most 50 ms of lag in a burst
+    # (beyond that it slips), so simulated time can run ahead of wall time by that much over a sample.
     for (t0, p0), (t1, p1) in zip(samples, samples[1:], strict=False):
-        assert p1 - p0 <= vmax * (t1 - t0) * 1.05 + 30  # never faster than the speed limit (sim time <= wall)
+        assert p1 - p0 <= vmax * (t1 - t0 + 0.05) + 30
     assert abs(samples[-1][1] - 9500) <= 20  # reached the reference
     reached = next(t for t, q in samples if q >= 9400)
     assert reached - t_set >= 9400 / vmax * 0.95  # and not by jumping there
