@@ -1,0 +1,229 @@
+"""ArUco renderer + tracker: pose accuracy on rendered frames, BD end to end, jump rejection, and
+the tracker process (simulated source over LCM; missing camera -> FAULT, not a crash)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp import handover as ho
+from gentlegrasp import ur5
+from gentlegrasp.aruco_render import CameraModel, MarkerRenderer, make_detector
+from gentlegrasp.bus import Bus, now_utime
+from gentlegrasp.channels import ARUCO_MARKERS, HANDOVER_TARGET, HEARTBEAT, SIM_MARKERS
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = "procs/aruco_tracker.py"
+
+
+def _load_tracker_module():
+    spec = importlib.util.spec_from_file_location("aruco_tracker_proc", ROOT / SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["aruco_tracker_proc"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+at = _load_tracker_module()
+
+
+def _facing_pose(rng: np.random.Generator, z: float, tilt_deg: float) -> np.ndarray:
+    """A marker at depth z, its face turned toward the camera, tilted by tilt_deg, random spin."""
+    t = np.array([rng.uniform(-0.25, 0.25) * z, rng.uniform(-0.2, 0.2) * z, z])
+    axis = rng.normal(size=3)
+    axis[2] = 0.0
+    axis /= np.linalg.norm(axis)
+    R = (ur5.rotvec_to_matrix(axis * math.radians(tilt_deg)) @ ur5.rotvec_to_matrix([math.pi, 0, 0])
+         @ ur5.rotvec_to_matrix([0, 0, rng.uniform(-math.pi, math.pi)]))
+    return ur5.transform(R, t)
+
+
+def test_pose_accuracy_on_rendered_frames():
+    """30 random poses, 0.3-0.7 m, tilted 15-45 deg, camera noise: within 1 cm and 2 deg."""
+    r = MarkerRenderer(CameraModel(), supersample=3, noise_sigma=2.0, seed=1)
+    det = make_detector()
+    rng = np.random.default_rng(11)
+    t_err, r_err = [], []
+    for _ in range(30):
+        T = _facing_pose(rng, rng.uniform(0.3, 0.7), rng.uniform(15, 45))
+        img = r.render([(1, T, 0.05)])
+        corners, ids, _ = det.detectMarkers(img)
+        assert ids is not None and list(np.ravel(ids)) == [1]
+        T_est, reproj = ho.marker_pose(corners[0], 0.05, r.cam.K, r.cam.dist)
+        assert reproj < 1.0
+        t_err.append(np.linalg.norm(T_est[:3, 3] - T[:3, 3]))
+        r_err.append(ho.rotation_error_deg(T_est[:3, :3], T[:3, :3]))
+    assert max(t_err) < 0.01, max(t_err)
+    assert max(r_err) < 2.0, max(r_err)
+    assert np.median(t_err) < 0.004
+
+
+def test_renderer_skips_markers_facing_away_or_behind():
+    r = MarkerRenderer(noise_sigma=0.0)
+    det = make_detector()
+    away = ur5.transform(np.eye(3), [0, 0, 0.5])  # marker z along the optical axis: back to the camera
+    behind = ur5.transform(ur5.rotvec_to_matrix([math.pi, 0, 0]), [0, 0, -0.5])
+    img = r.render([(1, away, 0.05), (2, behind, 0.05)])
+    ids = det.detectMarkers(img)[1]
+    assert ids is None or len(ids) == 0
+    np.testing.assert_array_equal(img, r.render([]))  # nothing drawn at all
+
+
+def _scene(rng: np.random.Generator, p_B: np.ndarray, p_D: np.ndarray):
+    """Camera-frame marker poses for wrist point B and palm point D (default offsets)."""
+    R_a = _facing_pose(rng, 0.6, 25)[:3, :3]
+    R_c = _facing_pose(rng, 0.6, 25)[:3, :3]
+    T_a = ho.marker_for_point(ur5.transform(R_a, p_B), (0.0, ho.DY_AB, ho.DZ_AB))
+    T_c = ho.marker_for_point(ur5.transform(R_c, p_D), (0.0, 0.0, ho.DZ_CD))
+    return T_a, T_c
+
+
+def test_tracker_bd_end_to_end():
+    r = MarkerRenderer(CameraModel(), supersample=3, noise_sigma=2.0, seed=2)
+    tr = at.Tracker(r.cam.K, r.cam.dist)
+    rng = np.random.default_rng(4)
+    u0 = now_utime()
+    for k in range(10):
+        p_B = np.array([-0.1, 0.05, 0.55]) + rng.normal(scale=0.03, size=3)
+        p_D = np.array([0.12, -0.03, 0.65]) + rng.normal(scale=0.03, size=3)
+        T_a, T_c = _scene(rng, p_B, p_D)
+        img = r.render([(ho.MARKER_A_ID, T_a, ho.MARKER_LENGTH_M), (ho.MARKER_C_ID, T_c, ho.MARKER_LENGTH_M)])
+        tr.filter.reset()  # independent scenes: no jump check between them
+        u = u0 + k * 33_333
+        am, ht = tr.process(img, u, now=u + 15_000)
+        assert am.utime == u and ht.utime == u
+        assert sorted(m.id for m in am.markers) == [ho.MARKER_A_ID, ho.MARKER_C_ID]
+        assert ht.valid, ht.reason
+        np.testing.assert_allclose(ht.bd, p_D - p_B, atol=0.015)
+        np.testing.assert_allclose(ht.bd_base, ho.DEFAULT_T_BASE_CAMERA[:3, :3] @ np.asarray(ht.bd), atol=1e-12)
+        assert 0.0 < ht.quality <= 1.0
+        for m in am.markers:  # the published pose is the detected one, row-major
+            T = np.asarray(m.T_camera_marker).reshape(4, 4)
+            truth = T_a if m.id == ho.MARKER_A_ID else T_c
+            assert np.linalg.norm(T[:3, 3] - truth[:3, 3]) < 0.01
+
+
+def test_tracker_rejects_a_jump_and_a_missing_marker():
+    r = MarkerRenderer(CameraModel(), supersample=3, noise_sigma=2.0, seed=3)
+    tr = at.Tracker(r.cam.K, r.cam.dist)
+    rng = np.random.default_rng(8)
+    p_B = np.array([-0.1, 0.05, 0.55])
+    T_a, _ = _scene(rng, p_B, p_B)
+    R_c = _facing_pose(rng, 0.6, 20)[:3, :3]
+    u = now_utime()
+    L = ho.MARKER_LENGTH_M
+
+    def frame(p_D, k, with_c=True):
+        T_c = ho.marker_for_point(ur5.transform(R_c, p_D), (0.0, 0.0, ho.DZ_CD))
+        markers = [(ho.MARKER_A_ID, T_a, L)] + ([(ho.MARKER_C_ID, T_c, L)] if with_c else [])
+        return tr.process(r.render(markers), u + k * 33_333, now=u + k * 33_333 + 10_000)[1]
+
+    for k in range(4):  # the operator's hand moves 1 cm a frame (0.3 m/s): fine
+        ht = frame(np.array([0.1 + 0.01 * k, 0.0, 0.6]), k)
+        assert ht.valid, ht.reason
+    ht = frame(np.array([-0.15, 0.0, 0.6]), 4)  # 28 cm in one frame
+    assert not ht.valid and "marker C jumped" in ht.reason and ht.quality == 0.0
+    ht = frame(np.array([0.14, 0.0, 0.6]), 5)  # back where it was: fine again
+    assert ht.valid, ht.reason
+    ht = frame(np.array([0.15, 0.0, 0.6]), 6, with_c=False)
+    assert not ht.valid and ht.reason == "marker C not visible"
+
+
+def test_calibration_files(tmp_path: Path):
+    K = [[610.0, 0, 320.0], [0, 612.0, 241.0], [0, 0, 1]]
+    j = tmp_path / "cam.json"
+    j.write_text(json.dumps({"K": K, "dist": [0.1, -0.2, 0, 0, 0.05], "image_width": 640, "image_height": 480}))
+    K1, d1, size = at.load_calibration(j)
+    np.testing.assert_allclose(K1, K)
+    np.testing.assert_allclose(d1, [0.1, -0.2, 0, 0, 0.05])
+    assert size == (640, 480)
+    y = tmp_path / "cam.yaml"
+    y.write_text(
+        "%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n"
+        "camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n"
+        "   data: [ 610., 0., 320., 0., 612., 241., 0., 0., 1. ]\n"
+        "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n"
+        "   data: [ 0.1, -0.2, 0., 0., 0.05 ]\n"
+    )
+    K2, d2, size2 = at.load_calibration(y)
+    np.testing.assert_allclose(K2, K)
+    np.testing.assert_allclose(d2, d1)
+    assert size2 == (640, 480)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"dist": [0, 0, 0, 0]}))
+    with pytest.raises(at.ConfigError, match="no 'K'"):
+        at.load_calibration(bad)
+    with pytest.raises(at.ConfigError, match="does not exist"):
+        at.load_calibration(tmp_path / "missing.yaml")
+
+
+def _heartbeats(bus: Bus, name: str, seconds: float, until=None) -> list:
+    got: list = []
+    sub = bus.subscribe(HEARTBEAT, msgs.heartbeat_t, lambda m, ch, t: got.append(m) if m.name == name else None)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        bus.handle(0.05)
+        if until and got and until(got[-1]):
+            break
+    bus.unsubscribe(sub)
+    return got
+
+
+def test_tracker_process_sim_source(procs, lcm_url):
+    bus = Bus(lcm_url)
+    targets: list = []
+    markers: list = []
+    bus.subscribe(HANDOVER_TARGET, msgs.handover_target_t, lambda m, ch, t: targets.append(m))
+    bus.subscribe(ARUCO_MARKERS, msgs.aruco_markers_t, lambda m, ch, t: markers.append(m))
+    p = procs.start(SCRIPT, "--source", "sim", "--name", "tracker_test")
+    rng = np.random.default_rng(6)
+    p_B, p_D = np.array([-0.15, 0.02, 0.6]), np.array([0.15, -0.02, 0.7])
+    T_a, T_c = _scene(rng, p_B, p_D)
+    sent: list[int] = []
+    deadline = time.monotonic() + 8
+    while time.monotonic() < deadline and len(targets) < 5:
+        m = msgs.sim_markers_t()
+        m.utime = now_utime()
+        m.T_camera_a, m.T_camera_c = T_a.ravel().tolist(), T_c.ravel().tolist()
+        m.a_visible = m.c_visible = True
+        bus.publish(SIM_MARKERS, m)
+        sent.append(m.utime)
+        t_end = time.monotonic() + 1 / 30
+        while time.monotonic() < t_end:
+            bus.handle(0.005)
+    assert p.poll() is None
+    assert len(targets) >= 5, "no HANDOVER_TARGET from the tracker"
+    valid = [t for t in targets if t.valid]
+    assert valid, [t.reason for t in targets]
+    assert all(t.utime in sent for t in targets)  # utime = capture time = the SIM_MARKERS it shows
+    np.testing.assert_allclose(valid[-1].bd, p_D - p_B, atol=0.015)
+    assert markers and markers[-1].num_markers == 2
+    bus.close()
+
+
+def test_tracker_process_missing_camera_is_a_fault_not_a_crash(procs, lcm_url, tmp_path: Path):
+    cal = tmp_path / "cam.json"
+    cal.write_text(json.dumps({"K": [[600, 0, 320], [0, 600, 240], [0, 0, 1]], "dist": [0, 0, 0, 0, 0]}))
+    bus = Bus(lcm_url)
+    p1 = procs.start(SCRIPT, "--source", "opencv", "--device", "/dev/video-none", "--calibration", str(cal),
+                     "--name", "tracker_cam")
+    p2 = procs.start(SCRIPT, "--source", "realsense", "--name", "tracker_rs")
+    hb1 = _heartbeats(bus, "tracker_cam", 6.0, until=lambda m: m.state == msgs.heartbeat_t.FAULT)
+    hb2 = _heartbeats(bus, "tracker_rs", 3.0, until=lambda m: m.state == msgs.heartbeat_t.FAULT)
+    assert hb1 and hb1[-1].state == msgs.heartbeat_t.FAULT and "/dev/video-none" in hb1[-1].detail
+    if importlib.util.find_spec("pyrealsense2") is None:
+        assert hb2 and hb2[-1].state == msgs.heartbeat_t.FAULT and "pyrealsense2" in hb2[-1].detail
+    assert p1.poll() is None and p2.poll() is None  # still alive, retrying
+    p3 = procs.start(SCRIPT, "--source", "opencv", "--name", "tracker_nocal")  # bad config: exit 2, no traceback
+    out, _ = p3.communicate(timeout=10)
+    assert p3.returncode == 2
+    assert b"needs --calibration" in out and b"Traceback" not in out
+    bus.close()
