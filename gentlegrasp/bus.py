@@ -115,7 +115,12 @@ class Bus:
             except Exception:  # a bug in one handler must not kill the process loop
                 log.exception("handler for %s failed", ch)
 
+        return self._subscribe(channel, handler, queue)
+
+    def _subscribe(self, channel: str, handler: Callable[[str, bytes], None], queue: int) -> Any:
         sub = self.lc.subscribe(channel, handler)
+        if sub is None:  # seen once under heavy load; LCM gives no reason
+            raise BusError(f"LCM refused the subscription to {channel!r} on {self.url}")
         sub.set_queue_capacity(queue)
         return sub
 
@@ -125,9 +130,7 @@ class Bus:
         def handler(ch: str, data: bytes) -> None:
             callback(ch, data, now_utime())
 
-        sub = self.lc.subscribe(channel, handler)
-        sub.set_queue_capacity(queue)
-        return sub
+        return self._subscribe(channel, handler, queue)
 
     def unsubscribe(self, sub: Any) -> None:
         self.lc.unsubscribe(sub)

@@ -66,7 +66,7 @@ _TABLE: list[Channel] = [
     *(Channel(tactile_channel(f), msgs.tactile_state_t, f"tactile_{f}", 30.0) for f in FINGERS),
     *(Channel(preview_channel(f), msgs.tactile_preview_t, f"tactile_{f}", 2.0) for f in FINGERS),
     Channel(TACTILE_REREFERENCE, msgs.tactile_rereference_t, "any (operator, executive)", 0),
-    Channel(HAND_STATE, msgs.hand_state_t, "hand_driver", 500.0),
+    Channel(HAND_STATE, msgs.hand_state_t, "hand_driver", 1000.0),
     Channel(HAND_COMMAND, msgs.hand_command_t, "grasp_controller", 1000.0),
     Channel(GRASP_STATE, msgs.grasp_state_t, "grasp_controller", 1000.0),
     Channel(GRASP_REQUEST, msgs.grasp_request_t, "executive (or operator)", 0),
