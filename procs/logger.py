@@ -1,0 +1,313 @@
+"""MCAP logger: records every LCM channel (raw bytes, receive time, sender utime) to a rotating MCAP series.
+
+    python procs/logger.py --out logs/run.mcap [--json] [--rotate-mb N] [--rotate-s S] [--chunk-kb K]
+                           [--flush-s S] [--channels REGEX] [--exclude REGEX]
+
+Receive thread -> in-memory queue -> writer thread: the receive path never waits on the disk; if the
+writer falls behind, JSON copies are skipped first, then whole messages are dropped and counted.
+A clean stop (SIGINT/SIGTERM) writes the MCAP summary; after SIGKILL the file is still readable and
+loses at most the last flush interval (docs/logging.md). An existing file is never overwritten: a
+restarted logger continues in the next numbered file with a LOG_GAP note.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import re
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp import mcaplog
+from gentlegrasp.bus import Bus, BusError, resolve_url
+from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, setup_logging
+
+log = logging.getLogger("logger")
+
+
+def with_recv_buffer(url: str, size: int) -> str:
+    """A udpm URL with recv_buf_size set (unless the URL already sets it): LCM's default socket buffer
+    overflows under bursts of large messages."""
+    parts = urlsplit(url)
+    if parts.scheme != "udpm" or size <= 0:
+        return url
+    q = dict(parse_qsl(parts.query))
+    q.setdefault("recv_buf_size", str(size))
+    return urlunsplit(parts._replace(query=urlencode(q)))
+
+
+class Recorder:
+    """Receive thread (LCM handle -> deque) and writer thread (deque -> LogWriter)."""
+
+    def __init__(
+        self, bus: Bus, writer: mcaplog.LogWriter, *, channels: str, exclude: str | None,
+        flush_s: float, max_queue_bytes: int, retry_s: float,
+    ) -> None:
+        self.bus = bus
+        self.writer = writer
+        self.exclude = re.compile(exclude) if exclude else None
+        self.flush_s = flush_s
+        self.max_queue_bytes = max_queue_bytes
+        self.json_high_water = max_queue_bytes // 8  # above this backlog, skip JSON copies
+        self.retry_s = retry_s
+        self.q: collections.deque[tuple[str, bytes, int, int]] = collections.deque()
+        # single-writer counters (each touched by one thread only, so no lock is needed)
+        self.received = 0
+        self.bytes_in = 0
+        self.dropped = 0  # queue full
+        self.excluded = 0
+        self.bytes_out = 0
+        self.written = 0
+        self.lost_to_errors = 0  # taken off the queue while the file was broken
+        self.json_skipped = 0
+        self.queue_peak = 0
+        self.error: str = ""  # last write error; "" when healthy
+        self.error_count = 0
+        self._seq: dict[str, int] = {}
+        # log_time: a monotonic clock anchored to the wall clock once, so it never steps backwards
+        self._wall0 = time.time_ns()
+        self._mono0 = time.monotonic_ns()
+        self._stop_rx = threading.Event()
+        self._rx_done = threading.Event()
+        self._stop_wr = threading.Event()
+        self.sub = bus.lc.subscribe(channels, self._on_message)
+        self.sub.set_queue_capacity(100_000)
+        self._rx = threading.Thread(target=self._rx_loop, name="logger-rx", daemon=True)
+        self._wr = threading.Thread(target=self._wr_loop, name="logger-wr", daemon=True)
+
+    def start(self) -> None:
+        self._wr.start()
+        self._rx.start()
+
+    @property
+    def queue_bytes(self) -> int:
+        return self.bytes_in - self.bytes_out
+
+    # -- receive thread -----------------------------------------------------------------------
+    def _on_message(self, channel: str, data: bytes) -> None:
+        t = self._wall0 + (time.monotonic_ns() - self._mono0)
+        self.received += 1
+        if self.exclude is not None and self.exclude.fullmatch(channel):
+            self.excluded += 1
+            return
+        if self.bytes_in - self.bytes_out + len(data) > self.max_queue_bytes:
+            self.dropped += 1
+            return
+        seq = self._seq.get(channel, 0)
+        self._seq[channel] = seq + 1
+        self.bytes_in += len(data)
+        self.q.append((channel, data, t, seq))
+
+    def _rx_loop(self) -> None:
+        lc = self.bus.lc
+        while not self._stop_rx.is_set():
+            lc.handle_timeout(50)
+        self._rx_done.set()
+
+    # -- writer thread ------------------------------------------------------------------------
+    def _wr_loop(self) -> None:
+        w = self.writer
+        q = self.q
+        next_flush = time.monotonic() + self.flush_s
+        retry_at = 0.0
+        while True:
+            try:
+                channel, data, t, seq = q.popleft()
+            except IndexError:
+                if self._rx_done.is_set() and self._stop_wr.is_set():
+                    break
+                now = time.monotonic()
+                if now >= next_flush:
+                    next_flush = now + self.flush_s
+                    self._flush()
+                if w.broken is not None and now >= retry_at:
+                    retry_at = self._retry(now)
+                time.sleep(0.002)
+                continue
+            self.bytes_out += len(data)
+            if w.broken is not None:
+                self.lost_to_errors += 1
+                now = time.monotonic()
+                if now >= retry_at:
+                    retry_at = self._retry(now)
+                continue
+            want_json = w.json and (self.bytes_in - self.bytes_out) < self.json_high_water
+            if w.json and not want_json:
+                self.json_skipped += 1
+            try:
+                w.write(channel, data, t, sequence=seq, json=want_json)
+                self.written += 1
+            except mcaplog.LogWriteError as exc:
+                self.lost_to_errors += 1
+                self._on_error(exc)
+                retry_at = time.monotonic() + self.retry_s
+                continue
+            now = time.monotonic()
+            if now >= next_flush:
+                next_flush = now + self.flush_s
+                self._flush()
+        self._flush()
+
+    def _flush(self) -> None:
+        if self.writer.broken is not None:
+            return
+        try:
+            self.writer.flush()
+        except mcaplog.LogWriteError as exc:
+            self._on_error(exc)
+
+    def _on_error(self, exc: mcaplog.LogWriteError) -> None:
+        self.error_count += 1
+        self.error = str(exc)
+        log.error("%s; what was written so far is kept; retrying in a new file every %g s", exc, self.retry_s)
+
+    def _retry(self, now: float) -> float:
+        try:
+            path = self.writer.recover()
+        except mcaplog.LogWriteError as exc:
+            self.error = str(exc)
+            return now + self.retry_s
+        log.warning("recording resumed in %s (%d messages lost while the log was unwritable)",
+                    path, self.lost_to_errors)
+        self.error = ""
+        return now
+
+    # -- shutdown -----------------------------------------------------------------------------
+    def stop(self) -> None:
+        """Stop receiving, write out everything queued, finish the file (summary)."""
+        self._stop_rx.set()
+        self._rx.join(timeout=2.0)
+        self._rx_done.set()
+        self._stop_wr.set()
+        self._wr.join()
+        try:
+            self.bus.lc.unsubscribe(self.sub)
+        except Exception:
+            pass
+
+    def counters(self) -> dict[str, int]:
+        depth = len(self.q)
+        self.queue_peak = max(self.queue_peak, depth)
+        return {
+            "received": self.received,
+            "written": self.written,
+            "dropped": self.dropped,
+            "lost_to_errors": self.lost_to_errors,
+            "json_written": self.writer.json_messages,
+            "json_skipped": self.json_skipped,
+            "excluded": self.excluded,
+            "queue": depth,
+            "queue_peak": self.queue_peak,
+            "bytes_written": self.writer.bytes_written,
+            "files": len(self.writer.files),
+            "write_errors": self.error_count,
+        }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = base_parser(__doc__.splitlines()[0], "logger")
+    ap.add_argument("--out", required=True, type=Path,
+                    help="MCAP file (or directory) to write; never overwritten: a taken name continues "
+                         "in NAME.001.mcap, NAME.002.mcap ...")
+    ap.add_argument("--json", action=argparse.BooleanOptionalAction, default=False,
+                    help="also write decoded JSON copies (<CHANNEL>/json) for Foxglove (default off; "
+                         "the supervisor turns it on in simulation)")
+    ap.add_argument("--rotate-mb", type=float, default=None, help="start a new file after N MB")
+    ap.add_argument("--rotate-s", type=float, default=None, help="start a new file after S seconds")
+    ap.add_argument("--chunk-kb", type=float, default=64, help="MCAP chunk size (default 64 KB)")
+    ap.add_argument("--flush-s", type=float, default=0.25,
+                    help="hand the open chunk to the OS at least this often (bounds SIGKILL loss)")
+    ap.add_argument("--fsync", action="store_true", help="fsync at every flush (power-loss safety)")
+    ap.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    ap.add_argument("--channels", default=".*", help="LCM channel regex to record (default all)")
+    ap.add_argument("--exclude", default=None, help="regex of channels not to record")
+    ap.add_argument("--max-queue-mb", type=float, default=256,
+                    help="received but unwritten data kept in memory before messages are dropped")
+    ap.add_argument("--recv-buf-mb", type=float, default=4, help="LCM socket receive buffer (udpm)")
+    ap.add_argument("--retry-s", type=float, default=5.0, help="after a write error, retry a new file this often")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level, args.name)
+    # a file-size limit must give an error we can report, not kill the process
+    if hasattr(signal, "SIGXFSZ"):
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    stop = StopFlag().install()
+    url = with_recv_buffer(resolve_url(args.lcm_url), int(args.recv_buf_mb * 1024 * 1024))
+    try:
+        bus = Bus(url, name=args.name)
+    except BusError as exc:
+        print(f"{args.name}: {exc}", file=sys.stderr)
+        return 2
+    hb = Heartbeat(bus, args.name)
+    info = {"logger": args.name, "lcm_url": url, "channels": args.channels, "exclude": args.exclude or ""}
+    try:
+        writer = mcaplog.LogWriter(
+            args.out, json=args.json, chunk_kb=args.chunk_kb, compression=args.compression,
+            rotate_mb=args.rotate_mb, rotate_s=args.rotate_s, fsync=args.fsync, info=info,
+        )
+    except mcaplog.LogWriteError as exc:
+        print(f"{args.name}: error: {exc}", file=sys.stderr)
+        hb.set(msgs.heartbeat_t.FAULT, str(exc))
+        time.sleep(0.3)  # a second heartbeat, so a monitor that missed the first still sees the fault
+        hb.send()
+        return 2
+    except ValueError as exc:
+        print(f"{args.name}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        rec = Recorder(bus, writer, channels=args.channels, exclude=args.exclude, flush_s=args.flush_s,
+                       max_queue_bytes=int(args.max_queue_mb * 1e6), retry_s=args.retry_s)
+    except re.error as exc:
+        print(f"{args.name}: error: bad --exclude regex: {exc}", file=sys.stderr)
+        return 2
+    rec.start()
+    log.info("recording %s to %s%s", args.channels, writer.path, " (+ JSON copies)" if args.json else "")
+    hb.set(msgs.heartbeat_t.OK, str(writer.path))
+    last_dropped = 0
+    degraded_until = 0.0
+    while not stop:
+        stop.wait(0.05)
+        hb.counters.update(rec.counters())
+        now = time.monotonic()
+        if rec.dropped != last_dropped:
+            log.warning("queue full: %d messages dropped so far", rec.dropped)
+            last_dropped = rec.dropped
+            degraded_until = now + 10.0
+        if rec.error:
+            hb.set(msgs.heartbeat_t.FAULT, rec.error)
+        elif now < degraded_until:
+            hb.set(msgs.heartbeat_t.DEGRADED, f"dropped {rec.dropped} messages (queue full)")
+        else:
+            hb.set(msgs.heartbeat_t.OK, str(writer.path))
+        hb.poll()
+    hb.set(msgs.heartbeat_t.STOPPING, "finishing log")
+    rec.stop()
+    code = 0
+    try:
+        writer.close()
+    except mcaplog.LogWriteError as exc:
+        print(f"{args.name}: error: {exc}", file=sys.stderr)
+        code = 1
+    c = rec.counters()
+    print(
+        f"{args.name}: wrote {c['written']} messages ({c['json_written']} JSON copies) to "
+        f"{', '.join(str(p) for p in writer.files)}; received {c['received']}, dropped {c['dropped']}, "
+        f"lost to write errors {c['lost_to_errors']}, JSON skipped {c['json_skipped']}",
+        file=sys.stderr,
+    )
+    hb.counters.update(c)
+    hb.send()
+    return 1 if (code or rec.error_count) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
