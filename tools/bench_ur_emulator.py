@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -26,12 +28,15 @@ def main() -> int:
     ap.add_argument("--host", default="127.0.0.40")
     ap.add_argument("--moves", type=int, default=20)
     ap.add_argument("--stream-s", type=float, default=3.0)
+    ap.add_argument("--sim-arm", action="store_true",
+                    help="also run with --publish-sim and measure the SIM_ARM rate (needs LCM: run in tools/netns.sh)")
     args = ap.parse_args()
     import rtde_control
     import rtde_receive
 
+    lcm_args = ["--publish-sim"] if args.sim_arm else ["--no-lcm"]
     emu = subprocess.Popen(
-        [sys.executable, "-m", "gentlegrasp.sim.ur_emulator", "--host", args.host, "--no-lcm",
+        [sys.executable, "-m", "gentlegrasp.sim.ur_emulator", "--host", args.host, *lcm_args,
          "--log-level", "WARNING"], cwd=ROOT, start_new_session=True,
     )
     try:
@@ -103,6 +108,22 @@ def main() -> int:
         planned = 0.05 / 0.25 + 0.25 / 1.2
         print(f"blocking moveL 5 cm at 0.25 m/s, 1.2 m/s^2: returned after {1e3 * blocking:.0f} ms "
               f"(profile {1e3 * planned:.0f} ms)")
+        if args.sim_arm:
+            sys.path.insert(0, str(ROOT))
+            import gentlegrasp_msgs as msgs
+            from gentlegrasp.bus import Bus
+            from gentlegrasp.channels import SIM_ARM
+
+            bus = Bus()
+            stamps: list[int] = []
+            bus.subscribe(SIM_ARM, msgs.sim_arm_t, lambda m, ch, t: stamps.append(m.utime), queue=1000)
+            t_end = time.monotonic() + 2.0
+            while time.monotonic() < t_end:
+                bus.handle(0.01)
+            gaps = np.diff(stamps) * 1e-3 if len(stamps) > 2 else np.array([0.0])
+            print(f"SIM_ARM: {len(stamps) / 2.0:.1f} Hz received; gap median {np.median(gaps):.2f} ms, "
+                  f"max {gaps.max():.2f} ms")
+            bus.close()
         c.stopScript()
         c.disconnect()
         r.disconnect()

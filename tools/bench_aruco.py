@@ -1,0 +1,94 @@
+"""Benchmark the simulated ArUco camera and tracker: render, detect + pose + BD per frame, and the
+pose error against ground truth by distance (default geometry: 640x480, f = 600 px, 5 cm markers).
+
+    /work/venv/bin/python tools/bench_aruco.py [--frames 60]
+
+No LCM, no processes: a few seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from gentlegrasp import handover as ho  # noqa: E402
+from gentlegrasp import ur5  # noqa: E402
+from gentlegrasp.aruco_render import CameraModel, MarkerRenderer  # noqa: E402
+
+
+def _tracker_module():
+    spec = importlib.util.spec_from_file_location("aruco_tracker_proc", ROOT / "procs/aruco_tracker.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def facing(rng: np.random.Generator, z: float, tilt_deg: float) -> np.ndarray:
+    t = np.array([rng.uniform(-0.2, 0.2) * z, rng.uniform(-0.15, 0.15) * z, z])
+    axis = rng.normal(size=3)
+    axis[2] = 0
+    axis /= np.linalg.norm(axis)
+    R = (ur5.rotvec_to_matrix(axis * math.radians(tilt_deg)) @ ur5.rotvec_to_matrix([math.pi, 0, 0])
+         @ ur5.rotvec_to_matrix([0, 0, rng.uniform(-math.pi, math.pi)]))
+    return ur5.transform(R, t)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--frames", type=int, default=60)
+    args = ap.parse_args()
+    at = _tracker_module()
+    cam = CameraModel()
+    r = MarkerRenderer(cam, supersample=3, noise_sigma=2.0, seed=0)
+    tr = at.Tracker(cam.K, cam.dist)
+    rng = np.random.default_rng(0)
+    render_ms, proc_ms = [], []
+    for k in range(args.frames):
+        z = rng.uniform(0.8, 1.1)
+        T_a = facing(rng, z, 25)
+        T_a[0, 3] = -0.12
+        T_c = facing(rng, z, 25)
+        T_c[0, 3] = 0.12
+        t0 = time.perf_counter()
+        img = r.render([(ho.MARKER_A_ID, T_a, 0.05), (ho.MARKER_C_ID, T_c, 0.05)])
+        t1 = time.perf_counter()
+        tr.filter.reset()
+        tr.process(img, 1_000_000 + k, now=1_000_000 + k)
+        t2 = time.perf_counter()
+        render_ms.append(1e3 * (t1 - t0))
+        proc_ms.append(1e3 * (t2 - t1))
+    print(f"render 640x480 (x3 supersampled, 2 markers): median {statistics.median(render_ms):.1f} ms, "
+          f"max {max(render_ms):.1f} ms")
+    print(f"tracker.process (detect + 2 poses + BD + filter): median {statistics.median(proc_ms):.1f} ms, "
+          f"max {max(proc_ms):.1f} ms")
+    print("pose error of one 5 cm marker, tilt 15-45 deg, noise sigma 2 (translation mm / rotation deg):")
+    for lo, hi in ((0.3, 0.5), (0.5, 0.7), (0.7, 0.9), (0.9, 1.1)):
+        te, re = [], []
+        for _ in range(40):
+            T = facing(rng, rng.uniform(lo, hi), rng.uniform(15, 45))
+            found = tr.detect(r.render([(1, T, 0.05)]))
+            if not found:
+                continue
+            T_est = found[0][2]
+            te.append(1e3 * np.linalg.norm(T_est[:3, 3] - T[:3, 3]))
+            re.append(ho.rotation_error_deg(T_est[:3, :3], T[:3, :3]))
+        print(f"  {lo:.1f}-{hi:.1f} m: detected {len(te)}/40, translation median {statistics.median(te):.1f} "
+              f"p95 {np.percentile(te, 95):.1f} max {max(te):.1f} mm; rotation median {statistics.median(re):.2f} "
+              f"max {max(re):.2f} deg")
+    print(f"machine: {os.cpu_count()} cpus, load average {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
