@@ -252,7 +252,7 @@ class OpenCVCamera(FrameSource):
 
     The capture utime is taken when grab() returns (the frame has arrived); it is later than the
     exposure by the transfer time, which the driver does not report reliably. A video file is read
-    at cfg.fps and reopened (restarted) at its end, so recorded TacTip videos can stand in for a camera.
+    at cfg.fps and restarted at its end, so recorded TacTip videos can stand in for a camera.
     """
 
     def __init__(self, config: OpenCVConfig, preprocess: Preprocess | None = None) -> None:
@@ -264,6 +264,7 @@ class OpenCVCamera(FrameSource):
         self._index = int(dev) if str(dev).isdigit() else None
         self._is_file = self._index is None and not str(dev).startswith("/dev/")
         self._next_read = 0.0
+        self.loops = 0  # times a video file was restarted at its end
 
     def _open(self) -> None:
         c = self.config
@@ -309,10 +310,21 @@ class OpenCVCamera(FrameSource):
             else:
                 self._next_read = time.monotonic()
         if not cap.grab():
-            self.error = f"camera {self.config.device}: no frame (unplugged?)" if not self._is_file else ""
-            if self._is_file:  # end of the file: reopen it (loops); a removed file stays lost
-                self.error = f"camera {self.config.device}: end of file"
-            return None
+            if not self._is_file:
+                self.error = f"camera {self.config.device}: no frame (unplugged?)"
+                return None
+            # the end of a video file: start it again (a removed file is a lost camera)
+            self._close()
+            try:
+                self._open()
+            except CameraError as exc:
+                self.error = str(exc)
+                return None
+            self.loops += 1
+            cap = self._cap
+            if cap is None or not cap.grab():
+                self.error = f"camera {self.config.device}: file delivers no frames"
+                return None
         utime = now_utime()
         ok, frame = cap.retrieve()
         if not ok or frame is None:
@@ -325,8 +337,6 @@ class OpenCVCamera(FrameSource):
             self._cap.release()
             self._cap = None
 
-    def _retry_s(self) -> float:
-        return 0.0 if self._is_file and Path(str(self.config.device)).exists() else 0.5
 
 
 # -- the simulated camera ------------------------------------------------------------------------
