@@ -53,6 +53,7 @@ class Profile:
     lcm_url: str | None = None
     log: str = "logs/{timestamp}.mcap"
     release_wait_s: float = 1.0
+    release_before_priority: int = 0  # the hand is released before stopping processes at/above this
     stop_when: str = ""  # "" = run until stopped, "handover_done" = stop after one handover
     processes: list[ProcessSpec] = field(default_factory=list)
     vars: dict[str, str] = field(default_factory=dict)
@@ -66,7 +67,7 @@ class Profile:
 
 _PROFILE_KEYS = {
     "name": str, "description": str, "lcm_url": str, "log": str,
-    "release_wait_s": (int, float), "stop_when": str,
+    "release_wait_s": (int, float), "stop_when": str, "release_before_priority": int,
 }
 _PROC_TYPES: dict[str, Any] = {
     "name": str, "cmd": list, "restart": str, "required": bool, "heartbeat": bool,
@@ -131,6 +132,8 @@ def parse_profile(text: str, path: str = "<profile>") -> Profile:
     for k in ("description", "lcm_url", "log", "stop_when"):
         if k in head:
             setattr(prof, k, head[k])
+    if "release_before_priority" in head:
+        prof.release_before_priority = head["release_before_priority"]
     if "release_wait_s" in head:
         prof.release_wait_s = float(head["release_wait_s"])
     if prof.stop_when not in ("", "handover_done"):

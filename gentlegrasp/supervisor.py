@@ -281,15 +281,21 @@ class Supervisor:
             self.poll()
 
     def stop_all(self) -> None:
-        """Ordered stop: by stop_priority (then reverse start order); SIGINT, SIGTERM, SIGKILL."""
-        self.release_hand()
+        """Ordered stop: by stop_priority (then reverse start order); SIGINT, SIGTERM, SIGKILL.
+
+        The hand is released just before the first group at or above release_before_priority, so
+        that whatever commands the grasp (the executive) has stopped and the controller still runs."""
         order = sorted(
             enumerate(self.procs.values()), key=lambda im: (im[1].spec.stop_priority, -im[0])
         )
         groups: dict[int, list[ManagedProcess]] = {}
         for _, mp in order:
             groups.setdefault(mp.spec.stop_priority, []).append(mp)
-        for _, group in sorted(groups.items()):
+        released = False
+        for prio, group in sorted(groups.items()):
+            if not released and prio >= self.profile.release_before_priority:
+                self.release_hand()
+                released = True
             self._stop_group(group)
 
     def _stop_group(self, group: list[ManagedProcess]) -> None:
