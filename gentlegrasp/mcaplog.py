@@ -1056,8 +1056,15 @@ class _FileScan:
                     self.problem("truncated", pos, f"file ends inside a record header ({len(hdr)} of 9 bytes)")
                     return
                 op, length = struct.unpack("<BQ", hdr)
-                if op not in _KNOWN_OPS and op < 0x80 or length > size:
+                # a record running past the end is a cut tail, unless intact data follows (a bad length)
+                bad = op not in _KNOWN_OPS and op < 0x80
+                nxt = None
+                if pos + 9 + length > size and not bad:
                     nxt = self._resync(f, pos + 1, size)
+                    bad = nxt is not None
+                    f.seek(pos + 9)
+                if bad:
+                    nxt = nxt if nxt is not None else self._resync(f, pos + 1, size)
                     self.problem("corrupt", pos, f"bad record (opcode 0x{op:02x}, length {length}); "
                                  + (f"skipped {nxt - pos} bytes to the next intact chunk" if nxt
                                     else "nothing intact after it"))

@@ -1,0 +1,347 @@
+"""Benchmarks of the MCAP logger against lcm-logger on the same traffic, replay speed, SIGKILL loss.
+
+    python tools/bench_logger.py [small|large|kill|replay|system|all] [--seconds S] [--json] [--rate N]
+
+- small:  20,000 small messages/s (10 channels) for --seconds (the issue's figure is 60 s; default 10)
+- large:  5 channels x 30 Hz of 64 KB messages for --seconds
+- kill:   SIGKILL the logger mid-recording (--trials N) and measure what was lost
+- replay: messages/s of tools/replay.py --fast on the small recording
+- system: no traffic of its own: record whatever runs on the bus (e.g. the simulated system) for
+          --seconds with both loggers, and report CPU and per-channel capture. Run it in the same
+          network namespace as the system, e.g.
+          tools/netns.sh bash -c 'python launch.py --profile sim & sleep 5;
+                                  python tools/bench_logger.py system --seconds 30'
+Both loggers record at once; "captured" counts distinct messages of the bench channels in each file.
+CPU is user+system time of the logger process over the traffic period, in % of one core.
+Everything runs in a private network namespace (re-executes itself under tools/netns.sh).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import random
+import re
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PY = sys.executable
+
+# ---------------------------------------------------------------------------------------------
+# publisher child (python tools/bench_logger.py _publish ...)
+# ---------------------------------------------------------------------------------------------
+
+
+def publish(kind: str, rate: float, seconds: float, channels: int, size: int, record: str | None) -> None:
+    """Publish sequenced messages at a fixed total rate; print a JSON summary; optionally write
+    (seq, channel, utime) of every message to `record` (for the SIGKILL measurement)."""
+    import lcm
+
+    import gentlegrasp_msgs as msgs
+
+    lc = lcm.LCM()
+    if kind == "small":
+        proto = msgs.hand_command_t().encode()  # fingerprint + utime(8) + reference(4) + activate(1) + tactile(8)
+        fp = proto[:8]
+
+        def encode(seq: int, utime: int) -> bytes:
+            return fp + struct.pack(">qib", utime, seq & 0x7FFFFFFF, 1) + struct.pack(">q", seq)
+    else:
+        m = msgs.tactile_preview_t()
+        m.size = size
+        m.data = bytes(size)
+        proto = m.encode()
+        head = len(proto) - size
+
+        def encode(seq: int, utime: int) -> bytes:
+            # fresh random payload per message: incompressible, like PNG previews
+            return proto[:8] + struct.pack(">q", utime) + proto[16:head] + struct.pack(">q", seq) + os.urandom(size - 8)
+    names = [f"BENCH_{kind.upper()}_{i}" for i in range(channels)]
+    log = [] if record else None
+    t0 = time.monotonic()
+    sent = 0
+    end = t0 + seconds
+    while True:
+        now = time.monotonic()
+        if now >= end:
+            break
+        due = int((now - t0) * rate)
+        while sent < due:
+            utime = time.time_ns() // 1000
+            ch = names[sent % channels]
+            lc.publish(ch, encode(sent, utime))
+            if log is not None:
+                log.append((sent, utime))
+            sent += 1
+        time.sleep(0.0005)
+    if record:
+        with open(record, "w") as f:
+            json.dump(log, f)
+    print(json.dumps({"sent": sent, "seconds": time.monotonic() - t0, "channels": names}), flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+# ---------------------------------------------------------------------------------------------
+
+
+def cpu_seconds(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def lcm_logger_bin() -> str:
+    import lcm
+
+    return os.path.realpath(os.path.join(lcm.LCM_BIN_DIR, "lcm-logger"))
+
+
+def start_loggers(tmp: Path, tag: str, json_copy: bool, extra: list[str] | None = None):
+    out = tmp / f"{tag}.mcap"
+    lcmfile = tmp / f"{tag}.lcm"
+    ours = subprocess.Popen(
+        [PY, str(ROOT / "procs/logger.py"), "--out", str(out), "--log-level", "WARNING",
+         "--json" if json_copy else "--no-json", *(extra or [])],
+        stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )
+    theirs = subprocess.Popen([lcm_logger_bin(), "-q", "-f", str(lcmfile)], cwd=ROOT)
+    time.sleep(1.0)  # both subscribed
+    return ours, theirs, out, lcmfile
+
+
+def stop(p: subprocess.Popen, sig: int = signal.SIGTERM) -> str:
+    if p.poll() is None:
+        p.send_signal(sig)
+    try:
+        _, err = p.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        _, err = p.communicate()
+    return err or ""
+
+
+def count_mcap(paths, prefix: str) -> Counter:
+    from gentlegrasp import mcaplog
+
+    c: Counter = Counter()
+    for m in mcaplog.iter_messages(paths, decode=False, on_problem=None):
+        if m.channel.startswith(prefix):
+            c[m.channel] += 1
+    return c
+
+
+def count_lcm(path: Path, prefix: str) -> Counter:
+    from gentlegrasp import mcaplog
+
+    c: Counter = Counter()
+    for ev in mcaplog.iter_lcm_log(path, on_problem=None):
+        if ev.channel.startswith(prefix):
+            c[ev.channel] += 1
+    return c
+
+
+def machine() -> str:
+    model = platform.processor()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{os.cpu_count()} cores, {model}, Linux {platform.release()}"
+
+
+# ---------------------------------------------------------------------------------------------
+# benchmarks
+# ---------------------------------------------------------------------------------------------
+
+
+def bench_traffic(kind: str, rate: float, seconds: float, channels: int, size: int, json_copy: bool,
+                  tmp: Path) -> dict:
+    tag = f"{kind}{'_json' if json_copy else ''}"
+    ours, theirs, out, lcmfile = start_loggers(tmp, tag, json_copy)
+    c0 = (cpu_seconds(ours.pid), cpu_seconds(theirs.pid))
+    t0 = time.monotonic()
+    pub = subprocess.run(
+        [PY, __file__, "_publish", kind, str(rate), str(seconds), str(channels), str(size)],
+        capture_output=True, text=True, check=True, cwd=ROOT,
+    )
+    wall = time.monotonic() - t0
+    c1 = (cpu_seconds(ours.pid), cpu_seconds(theirs.pid))
+    time.sleep(1.0)  # let both write out their queues
+    err = stop(ours)
+    stop(theirs)
+    info = json.loads(pub.stdout.strip().splitlines()[-1])
+    prefix = f"BENCH_{kind.upper()}_"
+    from gentlegrasp import mcaplog
+
+    files = mcaplog.series_paths(out)
+    got = sum(count_mcap(files, prefix).values())
+    got_lcm = sum(count_lcm(lcmfile, prefix).values())
+    summary = err.strip().splitlines()[-1] if err.strip() else ""
+    return {
+        "bench": tag, "rate_target": rate, "seconds": round(info["seconds"], 2), "sent": info["sent"],
+        "sent_rate": round(info["sent"] / info["seconds"]),
+        "ours_captured": got, "ours_lost": info["sent"] - got,
+        "ours_cpu_pct": round(100 * (c1[0] - c0[0]) / wall, 1),
+        "lcm_logger_captured": got_lcm, "lcm_logger_lost": info["sent"] - got_lcm,
+        "lcm_logger_cpu_pct": round(100 * (c1[1] - c0[1]) / wall, 1),
+        "ours_mb": round(sum(p.stat().st_size for p in files) / 1e6, 2),
+        "lcm_logger_mb": round(lcmfile.stat().st_size / 1e6, 2),
+        "logger_summary": summary, "mcap": str(out),
+    }
+
+
+def bench_kill(trials: int, rate: float, tmp: Path, flush_s: float = 0.25) -> dict:
+    """SIGKILL the logger at a random moment; measure which messages sent before the kill are missing."""
+    from gentlegrasp import mcaplog
+
+    worst_ms = 0.0
+    worst_n = 0
+    rows = []
+    for k in range(trials):
+        out = tmp / f"kill{k}.mcap"
+        ours = subprocess.Popen(
+            [PY, str(ROOT / "procs/logger.py"), "--out", str(out), "--log-level", "WARNING",
+             "--flush-s", str(flush_s)], cwd=ROOT, stderr=subprocess.DEVNULL,
+        )
+        time.sleep(1.0)
+        rec = tmp / f"kill{k}.json"
+        pub = subprocess.Popen([PY, __file__, "_publish", "small", str(rate), "4", "4", "0", str(rec)],
+                               stdout=subprocess.PIPE, text=True, cwd=ROOT)
+        time.sleep(random.uniform(1.5, 3.0))
+        t_kill = time.time_ns() // 1000
+        ours.kill()
+        ours.wait()
+        pub.communicate()
+        sent = json.load(open(rec))
+        problems: list = []
+        got = set()
+        for m in mcaplog.iter_messages(out, decode=False, on_problem=problems.append):
+            if m.channel.startswith("BENCH_SMALL_"):
+                got.add(struct.unpack_from(">q", m.data, 8 + 13)[0])
+        before = [(s, u) for s, u in sent if u <= t_kill]
+        lost = [(s, u) for s, u in before if s not in got]
+        holes = [s for s, _ in lost if s < max(got, default=-1)]
+        window_ms = (t_kill - min(u for _, u in lost)) / 1000 if lost else 0.0
+        worst_ms = max(worst_ms, window_ms)
+        worst_n = max(worst_n, len(lost))
+        rows.append({"trial": k, "sent_before_kill": len(before), "recovered": len(got & {s for s, _ in before}),
+                     "lost": len(lost), "loss_window_ms": round(window_ms, 1), "holes": len(holes),
+                     "problems": [p.kind for p in problems]})
+    return {"bench": "kill", "rate": rate, "flush_s": flush_s, "trials": rows,
+            "worst_loss_window_ms": round(worst_ms, 1), "worst_lost_messages": worst_n}
+
+
+def bench_replay(mcap: Path, tmp: Path) -> dict:
+    from gentlegrasp import mcaplog
+
+    n = sum(1 for _ in mcaplog.iter_messages(mcap, decode=False, on_problem=None))
+    lcmfile = tmp / "replay_capture.lcm"
+    theirs = subprocess.Popen([lcm_logger_bin(), "-q", "-f", str(lcmfile)], cwd=ROOT)
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    r = subprocess.run([PY, str(ROOT / "tools/replay.py"), "--fast", str(mcap)],
+                       capture_output=True, text=True, cwd=ROOT)
+    wall = time.monotonic() - t0
+    time.sleep(0.5)
+    stop(theirs)
+    m = re.search(r"published (\d+) messages in ([\d.]+) s \((\d+) msg/s\)", r.stderr)
+    got = sum(1 for _ in mcaplog.iter_lcm_log(lcmfile, on_problem=None))
+    return {"bench": "replay --fast", "messages": n, "published": int(m.group(1)) if m else None,
+            "replay_rate_msg_s": int(m.group(3)) if m else None, "wall_s_incl_startup": round(wall, 2),
+            "lcm_logger_captured": got}
+
+
+def bench_system(seconds: float, json_copy: bool, tmp: Path) -> dict:
+    ours, theirs, out, lcmfile = start_loggers(tmp, "system", json_copy)
+    c0 = (cpu_seconds(ours.pid), cpu_seconds(theirs.pid))
+    t0 = time.monotonic()
+    time.sleep(seconds)
+    wall = time.monotonic() - t0
+    c1 = (cpu_seconds(ours.pid), cpu_seconds(theirs.pid))
+    err = stop(ours)
+    stop(theirs)
+    from gentlegrasp import mcaplog
+
+    ca = count_mcap(mcaplog.series_paths(out), "")
+    cb = count_lcm(lcmfile, "")
+    chans = sorted(set(ca) | set(cb))
+    return {
+        "bench": "system", "seconds": seconds, "json": json_copy,
+        "ours_cpu_pct": round(100 * (c1[0] - c0[0]) / wall, 1),
+        "lcm_logger_cpu_pct": round(100 * (c1[1] - c0[1]) / wall, 1),
+        "channels": {c: {"ours": ca.get(c, 0), "lcm_logger": cb.get(c, 0)} for c in chans},
+        "logger_summary": err.strip().splitlines()[-1] if err.strip() else "",
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["_publish"]:
+        kind, rate, seconds, channels, size = argv[1], float(argv[2]), float(argv[3]), int(argv[4]), int(argv[5])
+        publish(kind, rate, seconds, channels, size, argv[6] if len(argv) > 6 else None)
+        return 0
+    if os.environ.get("GG_IN_NETNS") != "1":
+        os.execvp(str(ROOT / "tools/netns.sh"), [str(ROOT / "tools/netns.sh"), PY, __file__, *argv])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", nargs="?", default="all", choices=("small", "large", "kill", "replay", "system", "all"))
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--rate", type=float, default=20000, help="small messages per second")
+    ap.add_argument("--json", action="store_true", help="logger writes JSON copies too")
+    ap.add_argument("--both", action="store_true", help="run small/large with and without JSON")
+    ap.add_argument("--trials", type=int, default=5)
+    ap.add_argument("--kill-rate", type=float, default=2000)
+    ap.add_argument("--keep", type=Path, default=None, help="keep the recordings in this directory")
+    ap.add_argument("--out", type=Path, default=None, help="also write the results as JSON here")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("LCM_DEFAULT_URL", f"udpm://239.255.76.67:{7800 + os.getpid() % 100}?ttl=0")
+    results = {"machine": machine(), "lcm_url": os.environ["LCM_DEFAULT_URL"], "results": []}
+    print(f"# {results['machine']}", flush=True)
+    with tempfile.TemporaryDirectory(prefix="bench_logger_") as td:
+        tmp = args.keep or Path(td)
+        tmp.mkdir(parents=True, exist_ok=True)
+        jsons = [False, True] if args.both else [args.json]
+        small = None
+        if args.what in ("small", "all", "replay"):
+            for j in jsons:
+                r = bench_traffic("small", args.rate, args.seconds, 10, 0, j, tmp)
+                small = small or Path(r["mcap"])
+                results["results"].append(r)
+                print(json.dumps(r), flush=True)
+        if args.what in ("large", "all"):
+            for j in jsons:
+                r = bench_traffic("large", 150, args.seconds, 5, 64 * 1024 - 64, j, tmp)
+                results["results"].append(r)
+                print(json.dumps(r), flush=True)
+        if args.what in ("kill", "all"):
+            r = bench_kill(args.trials, args.kill_rate, tmp)
+            results["results"].append(r)
+            print(json.dumps(r), flush=True)
+        if args.what in ("replay", "all") and small is not None:
+            r = bench_replay(small, tmp)
+            results["results"].append(r)
+            print(json.dumps(r), flush=True)
+        if args.what == "system":
+            r = bench_system(args.seconds, args.json, tmp)
+            results["results"].append(r)
+            print(json.dumps(r, indent=1), flush=True)
+    if args.out:
+        args.out.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
