@@ -38,8 +38,8 @@ DICTIONARY = "DICT_4X4_50"
 DY_AB = -0.08  # B is 8 cm from A along -y_A (the direction of the printed bottom edge)
 DZ_AB = -0.02  # and 2 cm behind the marker face
 DZ_CD = -0.04  # D (palm centre) is 4 cm behind the glove-back marker C
-CAMERA_EYE = (-0.45, -1.20, 0.60)  # camera position, robot base frame (m): ~1 m from the zone
-CAMERA_TARGET = (-0.45, -0.20, 0.30)  # the centre of the handover zone it looks at
+CAMERA_EYE = (0.50, -1.00, 0.60)  # camera position, robot base frame (m): ~1 m from the zone
+CAMERA_TARGET = (0.50, 0.00, 0.30)  # the centre of the handover zone it looks at
 
 
 def trans(x: float, y: float, z: float) -> Array:

@@ -197,6 +197,9 @@ def test_speedl_then_stopl(robot):
     time.sleep(0.2)
     rb.c.speedStop(1.0)
     rb.wait_steady()
+    rb.c.stopScript()
+    assert not rb.c.isProgramRunning()
+    assert rb.c.moveL(list(p0), 0.25, 1.2) is False  # no program: commands are refused
 
 
 def test_protective_stop_refuses_moves_until_unlocked(robot):
