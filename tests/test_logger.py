@@ -1,0 +1,281 @@
+"""procs/logger.py as a process on a private bus: exact recording, clean stop, SIGKILL loss bound,
+unwritable path, full disk, restart gap, rotation, channel filters, JSON copies."""
+
+from __future__ import annotations
+
+import os
+import resource
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp import mcaplog as ml
+from gentlegrasp.bus import Bus, now_utime
+from gentlegrasp.channels import HAND_COMMAND, HAND_STATE, HEARTBEAT
+
+# documented in docs/logging.md: after SIGKILL, only messages received in the last flush interval
+# (0.25 s) plus scheduling delay are lost; measured worst 0.22 s (tools/bench_logger.py kill)
+LOSS_BOUND_S = 0.25 + 0.15
+
+
+class Watch:
+    """Heartbeats of one process name, seen on the bus."""
+
+    def __init__(self, url: str, name: str) -> None:
+        self.bus = Bus(url, name="test")
+        self.name = name
+        self.beats: list = []
+        self.bus.subscribe(HEARTBEAT, msgs.heartbeat_t, self._cb)
+        self.bus.start_thread()
+
+    def _cb(self, hb, _ch, _t) -> None:
+        if hb.name == self.name:
+            self.beats.append(hb)
+
+    def wait_state(self, state: int, timeout: float = 10.0, proc: subprocess.Popen | None = None):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for hb in list(self.beats):
+                if hb.state == state:
+                    return hb
+            if proc is not None and proc.poll() is not None and state != msgs.heartbeat_t.FAULT:
+                raise AssertionError(f"logger exited early: {proc.communicate()[0]}")
+            time.sleep(0.02)
+        raise AssertionError(f"no heartbeat state {state} from {self.name}; saw {[h.state for h in self.beats]}")
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+@pytest.fixture
+def watch(lcm_url):
+    w = Watch(lcm_url, "logger")
+    yield w
+    w.close()
+
+
+def start_logger(procs, out: Path, *extra: str, **kw) -> subprocess.Popen:
+    return procs.start("procs/logger.py", "--out", str(out), *extra, **kw)
+
+
+def stop_logger(p: subprocess.Popen, timeout: float = 15) -> tuple[int, str]:
+    p.send_signal(signal.SIGTERM)
+    out, _ = p.communicate(timeout=timeout)
+    return p.returncode, out.decode() if isinstance(out, bytes) else (out or "")
+
+
+def hand_state(i: int) -> bytes:
+    m = msgs.hand_state_t()
+    m.utime = now_utime()
+    m.seq = i
+    m.position = [i, 0, 0]
+    return m.encode()
+
+
+def recorded(paths, exclude=(HEARTBEAT,)) -> list[ml.LogMessage]:
+    return [m for m in ml.iter_messages(paths, on_problem=None) if m.channel not in exclude]
+
+
+def test_records_every_channel_byte_exact_and_finishes_cleanly(procs, lcm_url, watch, tmp_path):
+    out = tmp_path / "run.mcap"
+    p = start_logger(procs, out)
+    watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+    pub = Bus(lcm_url)
+    sent = []
+    for i in range(400):
+        d = hand_state(i)
+        pub.publish_raw(HAND_STATE, d)
+        sent.append((HAND_STATE, d))
+        if i % 40 == 0:
+            junk = b"not an lcm type %d" % i
+            pub.publish_raw("JUNK", junk)
+            sent.append(("JUNK", junk))
+        if i % 100 == 0:  # 70 kB: several UDP fragments
+            big = msgs.tactile_preview_t()
+            big.utime, big.size, big.data = now_utime(), 70_000, os.urandom(70_000)
+            pub.publish("TACTILE_PREVIEW_INDEX", big)
+            sent.append(("TACTILE_PREVIEW_INDEX", big.encode()))
+        time.sleep(0.0005)
+    time.sleep(0.5)
+    code, err = stop_logger(p)
+    assert code == 0, err
+    assert "dropped 0" in err
+    got = recorded(out)
+    assert [(m.channel, m.data) for m in got] == sent
+    for m in got:
+        if m.channel == HAND_STATE:
+            assert m.publish_time_ns == m.msg.utime * 1000
+            assert 0 <= m.log_time_ns - m.publish_time_ns < 2e9  # received after it was sent (same host)
+        if m.channel == "JUNK":
+            assert m.type_name == "unknown" and m.publish_time_ns == m.log_time_ns
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()  # a clean stop writes the summary
+    assert summary is not None and summary.statistics.message_count >= len(sent)
+    times = [m.log_time_ns for m in got]
+    assert times == sorted(times)  # log_time never steps backwards
+
+
+def test_json_copies(procs, lcm_url, watch, tmp_path):
+    out = tmp_path / "run.mcap"
+    p = start_logger(procs, out, "--json")
+    watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+    pub = Bus(lcm_url)
+    for i in range(50):
+        pub.publish_raw(HAND_STATE, hand_state(i))
+        time.sleep(0.001)
+    time.sleep(0.3)
+    code, err = stop_logger(p)
+    assert code == 0, err
+    js = [m for m in ml.iter_messages(out, include_json=True) if m.channel == HAND_STATE + ml.JSON_SUFFIX]
+    assert [m.msg["seq"] for m in js] == list(range(50))
+    assert js[3].msg["position"] == [3, 0, 0] and js[3].encoding == "json"
+
+
+def test_sigkill_loses_at_most_the_documented_bound(procs, lcm_url, watch, tmp_path):
+    out = tmp_path / "run.mcap"
+    p = start_logger(procs, out)
+    watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+    pub = Bus(lcm_url)
+    sent: list[tuple[int, int]] = []  # (seq, send utime)
+    stop = threading.Event()
+
+    def publisher() -> None:
+        i = 0
+        while not stop.is_set():
+            d = hand_state(i)
+            pub.publish_raw(HAND_STATE, d)
+            sent.append((i, msgs.hand_state_t.decode(d).utime))
+            i += 1
+            time.sleep(0.001)
+
+    t = threading.Thread(target=publisher)
+    t.start()
+    time.sleep(1.5)
+    t_kill = now_utime()
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    stop.set()
+    t.join()
+    problems: list[ml.LogProblem] = []
+    got = [m.msg.seq for m in ml.iter_messages(out, channels=[HAND_STATE], on_problem=problems.append)]
+    assert [pr.kind for pr in problems] == ["unfinished"]  # readable, nothing damaged
+    assert got == list(range(len(got))), "what survives a SIGKILL is a prefix, without holes"
+    before = [(s, u) for s, u in sent if u <= t_kill]
+    lost = [(s, u) for s, u in before if s >= len(got)]
+    assert len(got) > 500
+    if lost:
+        window = (t_kill - lost[0][1]) * 1e-6
+        assert window <= LOSS_BOUND_S, f"lost the last {window:.3f} s ({len(lost)} messages)"
+
+
+def test_unwritable_path_is_a_clear_error(procs, watch, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    p = start_logger(procs, blocker / "logs" / "run.mcap")
+    hb = watch.wait_state(msgs.heartbeat_t.FAULT, proc=p)
+    out, _ = p.communicate(timeout=10)
+    text = out.decode()
+    assert p.returncode == 2
+    assert "cannot create log file" in text and str(blocker) in text
+    assert "Traceback" not in text
+    assert "cannot create log file" in hb.detail
+
+
+def test_full_disk_is_reported_keeps_data_and_resumes(procs, lcm_url, watch, tmp_path):
+    out = tmp_path / "run.mcap"
+    limit = 120_000
+
+    def small_disk() -> None:  # every file this process writes stops at `limit` bytes (EFBIG)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    p = start_logger(procs, out, "--retry-s", "0.3", "--chunk-kb", "8", preexec_fn=small_disk)
+    watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+    pub = Bus(lcm_url)
+    for i in range(4000):
+        pub.publish_raw(HAND_STATE, hand_state(i))
+        if i % 50 == 0:
+            time.sleep(0.005)
+    hb = watch.wait_state(msgs.heartbeat_t.FAULT, proc=p)
+    assert "file size limit" in hb.detail and "run.mcap" in hb.detail
+    time.sleep(0.8)
+    code, err = stop_logger(p)
+    assert code == 1 and "file size limit" in err and "Traceback" not in err
+    files = ml.series_paths(out)
+    assert len(files) >= 2 and files[0].stat().st_size <= limit
+    first = [m.msg.seq for m in ml.iter_messages(files[0], channels=[HAND_STATE], on_problem=None)]
+    assert len(first) > 500 and first == list(range(len(first)))  # what was written is kept
+    gaps = ml.log_gaps(files)
+    assert gaps and gaps[0].reason == "after-error" and gaps[0].previous_file == "run.mcap"
+
+
+def test_restart_writes_a_new_file_and_marks_the_gap(procs, lcm_url, watch, tmp_path):
+    out = tmp_path / "run.mcap"
+    pub = Bus(lcm_url)
+    for run in range(2):
+        watch.beats.clear()
+        p = start_logger(procs, out)
+        watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+        for i in range(20):
+            pub.publish_raw(HAND_STATE, hand_state(run * 100 + i))
+        time.sleep(0.3)
+        assert stop_logger(p)[0] == 0
+    files = ml.series_paths(out)
+    assert [f.name for f in files] == ["run.mcap", "run.001.mcap"]
+    assert [m.msg.seq for m in recorded(files[0])] == list(range(20))
+    assert [m.msg.seq for m in recorded(files[1])] == list(range(100, 120))
+    (gap,) = ml.log_gaps(files)
+    assert gap.file == "run.001.mcap" and gap.previous_file == "run.mcap" and gap.reason == "restart"
+    last_first = max(m.log_time_ns for m in ml.iter_messages(files[0]))
+    assert gap.previous_end_ns == last_first and gap.previous_complete
+    assert 0 < gap.duration_s < 30
+
+
+def test_rotation_by_size(procs, lcm_url, watch, tmp_path):
+    out = tmp_path / "run.mcap"
+    p = start_logger(procs, out, "--rotate-mb", "0.05", "--chunk-kb", "8", "--compression", "none")
+    watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+    pub = Bus(lcm_url)
+    for i in range(2000):
+        pub.publish_raw(HAND_STATE, hand_state(i))
+        if i % 20 == 0:
+            time.sleep(0.002)
+    time.sleep(0.5)
+    assert stop_logger(p)[0] == 0
+    files = ml.series_paths(out)
+    assert len(files) >= 3
+    for f in files:
+        with open(f, "rb") as fh:
+            assert make_reader(fh).get_summary() is not None
+    assert [m.msg.seq for m in recorded(files)] == list(range(2000))
+
+
+def test_channel_filters(procs, lcm_url, watch, tmp_path):
+    out = tmp_path / "run.mcap"
+    p = start_logger(procs, out, "--channels", "HAND_.*", "--exclude", HAND_COMMAND)
+    watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+    pub = Bus(lcm_url)
+    for i in range(30):
+        pub.publish_raw(HAND_STATE, hand_state(i))
+        pub.publish(HAND_COMMAND, msgs.hand_command_t())
+        pub.publish_raw("OTHER", b"x" * 10)
+    time.sleep(0.3)
+    assert stop_logger(p)[0] == 0
+    assert {m.channel for m in ml.iter_messages(out)} == {HAND_STATE}
+    counters = dict(zip(watch.beats[-1].counter_names, watch.beats[-1].counter_values, strict=True))
+    assert counters["excluded"] == 30 and counters["written"] == 30 and counters["dropped"] == 0
+
+
+def test_bad_regex_and_help(procs, tmp_path):
+    p = start_logger(procs, tmp_path / "x.mcap", "--exclude", "([")
+    out, _ = p.communicate(timeout=10)
+    assert p.returncode == 2 and "bad --exclude regex" in out.decode()
+    r = subprocess.run([sys.executable, "procs/logger.py", "--help"], cwd=Path(__file__).resolve().parent.parent,
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "--rotate-mb" in r.stdout and "--flush-s" in r.stdout
