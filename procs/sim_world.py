@@ -105,15 +105,17 @@ def main(argv: list[str] | None = None) -> int:
     hb.set(HB.OK, f"object {spec.id} {spec.name}")
     while not stop:
         now = time.monotonic()
+        # Serial requests are answered before anything else, even when physics runs behind.
+        try:
+            ready, _, _ = select.select([pty_fd, lcm_fd], [], [], max(0.0, nxt - now))
+        except InterruptedError:
+            continue
+        if pty_fd in ready:
+            server.handle_readable()
+        if lcm_fd in ready:
+            bus.drain(100)
+        now = time.monotonic()
         if now < nxt:
-            try:
-                ready, _, _ = select.select([pty_fd, lcm_fd], [], [], nxt - now)
-            except InterruptedError:
-                continue
-            if pty_fd in ready:
-                server.handle_readable()
-            if lcm_fd in ready:
-                bus.drain(100)
             continue
         # -- one physics step ------------------------------------------------------------------
         m = arm["msg"]
