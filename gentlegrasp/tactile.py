@@ -16,9 +16,9 @@ Why it is fast and still exact:
 * After that every quantity is a sum of non-negative terms or a product/quotient, so the rest runs
   in float32 (twice the SIMD width of float64) with a bounded error: each per-pixel SSIM is off by
   at most about ten float32 roundings (~6e-7, typically ~1e-8), and the mean is accumulated in double.
-* All buffers are allocated once per frame size and reused, and kept full-size and contiguous
-  (the 3 px border is computed and ignored: cheaper than strided interior views); only the cropped
-  interior that skimage averages is summed. OpenCV releases the GIL in every call, so a
+* All buffers are allocated once per frame size and reused in place; a large frame is processed in
+  strips of rows so that the working set stays in cache. The box filters' 3 px borders are computed
+  and ignored; only the cropped interior that skimage averages is summed. OpenCV releases the GIL in every call, so a
   capture thread keeps running while a frame is measured.
 
 With window sums Sx, Sy, Sxx, Syy, Sxy over N = 49 pixels, skimage's map is
@@ -46,6 +46,8 @@ C2 = (0.03 * DATA_RANGE) ** 2
 _C1N = C1 * N * N  # C1 in units of (window sum)^2
 _C2N = C2 * N * (N - 1)  # C2 in units of variance numerators
 _KSIZE = (WIN, WIN)
+STRIP_ROWS = 64  # rows of SSIM map per strip for large frames (working set ~ 70 x width x 30 bytes)
+SINGLE_STRIP_PIXELS = 320 * 320  # frames up to this size are measured in one go
 log = logging.getLogger("gentlegrasp.tactile")
 
 
@@ -96,60 +98,68 @@ class Deformation:
         self._rb2[...] = (N * syy - sy * sy) + _C2N  # Vy + C2 N (N-1)
 
     def _alloc(self, shape: tuple[int, int]) -> None:
-        """Buffers of the full frame size, so every array is contiguous (faster than interior views).
+        """Work buffers for one strip of rows, reused for every strip and every frame.
 
-        The border pixels of the box filters see reflected windows: still 49 real pixel values, so
-        their variances are >= 0 and every denominator is > 0; they are computed and then ignored.
+        A large frame is measured in strips of STRIP_ROWS output rows (each read with its 3-row halo),
+        so the working set (about 30 bytes a pixel: four int32 buffers, each later viewed as float32)
+        stays in L2 cache; a frame up to SINGLE_STRIP_PIXELS is one strip. The box filters also fill
+        each strip's border rows and columns from reflected windows: those are still 49 real pixel
+        values, so every variance is >= 0 and every denominator > 0; they are computed and ignored.
         """
         h, w = shape
         self.shape = shape
         self.dtype = np.dtype(np.uint8)
-        self._inner = (slice(PAD, h - PAD), slice(PAD, w - PAD))
         self._count = (h - 2 * PAD) * (w - 2 * PAD)
-        self._bx = np.empty(shape, np.int32)  # window sums of the frame
-        self._bxx = np.empty(shape, np.int32)
-        self._bxy = np.empty(shape, np.int32)
-        self._p16 = np.empty(shape, np.uint16)
-        self._sy = np.empty(shape, np.int32)  # reference statistics
+        inner_rows = h - 2 * PAD
+        k = inner_rows if h * w <= SINGLE_STRIP_PIXELS else STRIP_ROWS
+        self._strips = [(r, min(r + k, inner_rows)) for r in range(0, inner_rows, k)]
+        self._sy = np.empty(shape, np.int32)  # reference statistics, whole frame
         self._rb1 = np.empty(shape, np.float32)
         self._rb2 = np.empty(shape, np.float32)
-        self._p = np.empty(shape, np.int32)  # work buffers
-        self._q = np.empty(shape, np.int32)
-        self._fa = np.empty(shape, np.float32)
-        self._fb = np.empty(shape, np.float32)
-        self._fc = np.empty(shape, np.float32)
+        self._w = [np.empty((k + 2 * PAD, w), np.int32) for _ in range(4)]  # work buffers, one strip
+        self._wf = [b.view(np.float32) for b in self._w]  # the same memory as float32
+        self._p16 = self._w[3].view(np.uint16)[:, :w]  # x*y lives in buffer 3 until Sx Sy overwrites it
 
     # -- measuring ---------------------------------------------------------------------------
     def ssim(self, frame: np.ndarray) -> float:
         """Mean SSIM of frame against the reference (skimage's value)."""
         x = _check_pair(frame, self.shape, self.dtype)
-        sx, sxx, sxy = self._bx, self._bxx, self._bxy
-        p, q, fa, fb, fc = self._p, self._q, self._fa, self._fb, self._fc
-        f32 = cv2.CV_32F
-        cv2.boxFilter(x, cv2.CV_32S, _KSIZE, dst=sx, normalize=False)
-        cv2.sqrBoxFilter(x, cv2.CV_32S, _KSIZE, dst=sxx, normalize=False)
-        cv2.multiply(x, self.reference, dst=self._p16, dtype=cv2.CV_16U)  # x*y <= 65025 fits uint16
-        cv2.boxFilter(self._p16, cv2.CV_32S, _KSIZE, dst=sxy, normalize=False)
-        np.multiply(sx, self._sy, out=p)  # Sx Sy, exact in int32 (<= 12495^2); numpy's is SIMD
-        np.multiply(sx, sx, out=q)  # Sx^2, exact
-        cv2.addWeighted(sxy, N, p, -1.0, _C2N / 2, dst=fa, dtype=f32)  # A2/2 = Vxy + C2N/2: exact, 1 rounding
-        cv2.add(p, _C1N / 2, dst=fb, dtype=f32)  # A1/2 = Sx Sy + C1N/2
-        cv2.multiply(fa, fb, dst=fa)  # numerator / 4
-        cv2.addWeighted(sxx, N, q, -1.0, 0.0, dst=fb, dtype=f32)  # Vx: exact, 1 rounding
-        cv2.add(fb, self._rb2, dst=fb)  # B2 = Vx + Vy + C2N
-        cv2.add(q, self._rb1, dst=fc, dtype=f32)  # B1 = Sx^2 + Sy^2 + C1N
-        cv2.multiply(fb, fc, dst=fb)  # denominator
-        cv2.divide(fa, fb, dst=fa, scale=4.0)  # SSIM map
-        interior = fa[self._inner]
-        if self._count <= 4:  # OpenCV's bindings would read a tiny array as a scalar
-            value = float(interior.sum(dtype=np.float64)) / self._count
-        else:
-            value = cv2.sumElems(interior)[0] / self._count  # accumulated in double
+        total = 0.0
+        for r0, r1 in self._strips:  # output rows r0..r1 of the interior = frame rows r0+3..r1+3
+            total += self._strip_sum(x, r0, r1 + 2 * PAD)
+        value = total / self._count
         # SSIM lies in [-1, 1]; float32 rounding can overshoot by ~1e-8 (identical frames: 1 + 4e-9), which
         # would make Delta slightly negative. Clamping only moves the value towards the exact one.
         value = min(1.0, max(-1.0, value))
         self.last_ssim = value
         return value
+
+    def _strip_sum(self, frame: np.ndarray, lo: int, hi: int) -> float:
+        """Sum of the SSIM map over the interior of frame rows lo..hi (their first and last 3 rows excluded)."""
+        n = hi - lo
+        x, y = frame[lo:hi], self.reference[lo:hi]
+        a, b, c, d = (w[:n] for w in self._w)
+        af, bf, cf, df = (w[:n] for w in self._wf)
+        f32 = cv2.CV_32F
+        cv2.boxFilter(x, cv2.CV_32S, _KSIZE, dst=a, normalize=False)  # a = Sx
+        cv2.sqrBoxFilter(x, cv2.CV_32S, _KSIZE, dst=b, normalize=False)  # b = Sxx
+        p16 = self._p16[:n]
+        cv2.multiply(x, y, dst=p16, dtype=cv2.CV_16U)  # x*y <= 65025 fits uint16
+        cv2.boxFilter(p16, cv2.CV_32S, _KSIZE, dst=c, normalize=False)  # c = Sxy
+        np.multiply(a, self._sy[lo:hi], out=d)  # d = Sx Sy, exact in int32 (<= 12495^2); numpy's is SIMD
+        np.multiply(a, a, out=a)  # a = Sx^2, exact
+        cv2.addWeighted(c, N, d, -1.0, _C2N / 2, dst=cf, dtype=f32)  # c = A2/2 = Vxy + C2N/2: exact, 1 rounding
+        cv2.add(d, _C1N / 2, dst=df, dtype=f32)  # d = A1/2 = Sx Sy + C1N/2
+        cv2.multiply(cf, df, dst=cf)  # c = numerator / 4
+        cv2.addWeighted(b, N, a, -1.0, 0.0, dst=bf, dtype=f32)  # b = Vx: exact, 1 rounding
+        cv2.add(bf, self._rb2[lo:hi], dst=bf)  # b = B2 = Vx + Vy + C2N
+        cv2.add(a, self._rb1[lo:hi], dst=df, dtype=f32)  # d = B1 = Sx^2 + Sy^2 + C1N
+        cv2.multiply(bf, df, dst=bf)  # b = denominator
+        cv2.divide(cf, bf, dst=cf, scale=4.0)  # c = SSIM map
+        interior = cf[PAD:n - PAD, PAD:cf.shape[1] - PAD]
+        if interior.size <= 4:  # OpenCV's bindings would read a tiny array as a scalar
+            return float(interior.sum(dtype=np.float64))
+        return cv2.sumElems(interior)[0]  # accumulated in double
 
     def __call__(self, frame: np.ndarray) -> float:
         """Delta = 1 - SSIM of frame against the reference; the SSIM is kept in last_ssim."""

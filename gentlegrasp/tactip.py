@@ -87,17 +87,23 @@ def pin_layout(rings: int, pitch: float = 1.0) -> np.ndarray:
     return np.asarray(pts, dtype=np.float64)
 
 
+MIN_INDENTATION_MM = 1e-6  # below a nanometre the skin is untouched (and a -> 0 would blow up r/a)
+
+
 def hertz_deflection(r: np.ndarray, indentation_mm: float, a_mm: float) -> np.ndarray:
     """Surface deflection w(r) of a Hertz sphere contact (Johnson): d (1 - r^2/2a^2) inside, decaying outside."""
     r = np.asarray(r, dtype=np.float64)
-    if indentation_mm <= 0.0 or a_mm <= 0.0:
+    if indentation_mm <= MIN_INDENTATION_MM or a_mm <= 0.0:
         return np.zeros_like(r)
     rho = r / a_mm
     w = np.empty_like(rho)
     inside = rho <= 1.0
     w[inside] = indentation_mm * (1.0 - 0.5 * rho[inside] ** 2)
-    ro = rho[~inside]
-    w[~inside] = indentation_mm / math.pi * ((2.0 - ro**2) * np.arcsin(1.0 / ro) + np.sqrt(ro**2 - 1.0))
+    near = ~inside & (rho < 50.0)
+    ro = rho[near]
+    w[near] = indentation_mm / math.pi * ((2.0 - ro**2) * np.arcsin(1.0 / ro) + np.sqrt(ro**2 - 1.0))
+    far = rho >= 50.0  # the exact form cancels badly there; its expansion is 4 / (3 pi rho)
+    w[far] = indentation_mm * 4.0 / (3.0 * math.pi * rho[far])
     return w
 
 
@@ -197,8 +203,15 @@ class TacTipRenderer:
         tip_rng = np.random.default_rng(c.seed)
         self.pin_level = c.pin_dn * (1.0 + c.pin_spread * tip_rng.standard_normal(c.n_pins))
         self.pin_level = np.clip(self.pin_level, 0.0, 255.0)
+        # Only the tip's bounding square (plus a margin for the blur) is rendered: the rest of the raw
+        # frame is the dark inside of the finger, which every preprocessing crops away. It stays 0.
+        m = c.image_radius_px + 6.0 * max(c.blur_px, 0.5) + 2.0
+        self.roi = (max(0, int(self.cx - m)), max(0, int(self.cy - m)),
+                    min(w, int(math.ceil(self.cx + m)) + 1), min(h, int(math.ceil(self.cy + m)) + 1))
+        x0, y0, x1, y1 = self.roi
+        rh, rw = y1 - y0, x1 - x0
         # lighting: LED fall-off towards the rim, dark outside the skin
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
         rr = np.hypot(xx - self.cx, yy - self.cy) / c.image_radius_px
         light = 1.0 - c.vignetting * np.clip(rr, 0.0, 1.0) ** 2
         light[rr > 1.0] *= np.exp(-((rr[rr > 1.0] - 1.0) / 0.05) ** 2)
@@ -210,14 +223,17 @@ class TacTipRenderer:
         self.z_lut = z.astype(np.float32).reshape(1, 256)
         sigma = np.sqrt(c.read_noise_dn**2 + c.shot_noise_dn2_per_dn * np.arange(256.0))
         self.sigma_lut = sigma.astype(np.float32).reshape(1, 256)
-        self._buf = _Frame(np.zeros((h, w), np.uint8), np.empty((h, w), np.float32), np.empty((h, w), np.float32))
+        self._buf = _Frame(np.zeros((rh, rw), np.uint8), np.empty((rh, rw), np.float32),
+                           np.empty((rh, rw), np.float32))
+        ksize = 2 * int(math.ceil(2.5 * c.blur_px)) + 1  # +-2.5 sigma is plenty for an 8-bit image
+        self._blur_ksize = (ksize, ksize)
 
     # -- geometry ------------------------------------------------------------------------------
     def pin_positions(self, contact: Contact = NO_CONTACT) -> tuple[np.ndarray, np.ndarray]:
         """Displaced pins in the skin plane (n, 2) mm, and each pin's Hertz deflection w (n,) mm."""
         c = self.config
         p = self.rest_mm
-        d = contact.indentation_mm
+        d = contact.indentation_mm if contact.indentation_mm > MIN_INDENTATION_MM else 0.0
         if d <= 0.0 and contact.shear_x_mm == 0.0 and contact.shear_y_mm == 0.0:
             return p.copy(), np.zeros(len(p))
         centre = np.array([contact.x, contact.y]) * self.outer_mm
@@ -246,7 +262,7 @@ class TacTipRenderer:
 
     # -- rendering -----------------------------------------------------------------------------
     def render_clean(self, contact: Contact = NO_CONTACT, light_gain: float = 1.0) -> np.ndarray:
-        """The noise-free raw frame (float32, DN): pins, blur, lighting, background."""
+        """The noise-free tip region (float32, DN, the roi of the raw frame): pins, blur, lighting, background."""
         c = self.config
         b = self._buf
         skin, w = self.pin_positions(contact)
@@ -259,12 +275,12 @@ class TacTipRenderer:
         canvas = b.canvas
         canvas.fill(0)
         shift = 4  # sub-pixel positions and radii in 1/16 px: motion stays smooth, not pixel steps
-        xy = np.rint(px * (1 << shift)).astype(np.int64).tolist()
+        xy = np.rint((px - (self.roi[0], self.roi[1])) * (1 << shift)).astype(np.int64).tolist()
         rad = np.maximum(np.rint(radius * (1 << shift)), 1).astype(np.int64).tolist()
         for (x, y), r16, lev in zip(xy, rad, self.pin_level.tolist(), strict=True):
             cv2.circle(canvas, (x, y), r16, lev, -1, cv2.LINE_AA, shift)
         if c.blur_px > 0:
-            cv2.GaussianBlur(canvas, (0, 0), c.blur_px, dst=canvas)
+            cv2.GaussianBlur(canvas, self._blur_ksize, c.blur_px, dst=canvas)
         cv2.multiply(canvas, self.light, dst=b.f, scale=light_gain, dtype=cv2.CV_32F)
         cv2.add(b.f, self.background, dst=b.f)
         return b.f
@@ -286,15 +302,19 @@ class TacTipRenderer:
         else:
             b.f.fill(0.5)
             clean = b.f
+        x0, y0, x1, y1 = self.roi
+        frame = np.zeros((self.height, self.width), np.uint8)
         if rng is None:
-            return cv2.add(clean, 0.0, dtype=cv2.CV_8U)
-        h, w = self.height, self.width
+            frame[y0:y1, x0:x1] = cv2.add(clean, 0.0, dtype=cv2.CV_8U)
+            return frame
+        h, w = clean.shape
         z = np.frombuffer(rng.bytes(h * w), dtype=np.uint8).reshape(h, w)
         cv2.LUT(z, self.z_lut, dst=b.g)  # standard normal
         level = cv2.add(clean, 0.0, dtype=cv2.CV_8U)
         sigma = cv2.LUT(level, self.sigma_lut)
         cv2.multiply(b.g, sigma, dst=b.g)
-        return cv2.add(clean, b.g, dtype=cv2.CV_8U)  # rounds and saturates to 0..255
+        cv2.add(clean, b.g, dst=frame[y0:y1, x0:x1], dtype=cv2.CV_8U)  # rounds and saturates to 0..255
+        return frame
 
 
 # Delta of the default simulated sensor (TacTipConfig(), sim_preprocess_config, reference = mean of 5

@@ -20,6 +20,7 @@ import re
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -126,6 +127,8 @@ def build_parser():
     g.add_argument("--dark-level", type=float, default=6.0, help="mean grey level below which a frame is dark")
     g.add_argument("--preview-hz", type=float, default=2.0, help="preview image rate (0 = none)")
     g.add_argument("--preview-size", type=int, default=96, help="preview image side, px")
+    g.add_argument("--cv-threads", type=int, default=1,
+                   help="OpenCV worker threads (1: five sensors share the cores; more only adds spin-waiting)")
     g = ap.add_argument_group("simulated TacTip")
     g.add_argument("--seed", type=int, default=None, help="camera noise seed (default: from the clock)")
     g.add_argument("--sim-rings", type=int, default=8, help="pin rings: 8 -> 217 pins, 10 -> 331")
@@ -220,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)
         return 1
 
+    cv2.setNumThreads(max(1, args.cv_threads))
     stop = StopFlag().install()
     hb = Heartbeat(bus, args.name)
     sensor = TactileSensor(scfg)
@@ -249,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     next_preview = 0.0
     preview_period = 1.0 / args.preview_hz if args.preview_hz > 0 else math.inf
-    pub_times: list[float] = []
+    pub_times: deque[float] = deque()
     try:
         while not stop:
             now_s = time.monotonic()
@@ -287,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
             if sensor.health == HEALTH_FAULT and err and err not in sensor.detail:
                 sensor.detail = f"{sensor.detail} ({err})"
             while pub_times and pub_times[0] < now_s - 2.0:
-                pub_times.pop(0)
+                pub_times.popleft()
             counters.update(sensor.counters)
             counters.update(published=seq, captured=source.captured, reconnects=source.reconnects,
                             rate_mhz=int(len(pub_times) / 2.0 * 1000), connected=int(connected))

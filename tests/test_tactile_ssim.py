@@ -87,12 +87,21 @@ def test_nearby_frames_against_one_reference(size, kind, seed) -> None:
     assert abs(d.ssim(ref) - 1.0) <= TOL
 
 
-@pytest.mark.parametrize("shape", [(7, 7), (7, 8), (8, 7), (7, 200), (200, 7), (9, 9), (255, 257), (480, 640)])
+@pytest.mark.parametrize("shape", [(7, 7), (7, 8), (8, 7), (7, 200), (200, 7), (9, 9), (255, 257), (480, 640),
+                                   (71, 2000), (70, 1500), (7, 16000), (135, 777)])
 def test_edge_sizes(shape) -> None:
     rng = np.random.default_rng(sum(shape))
     for ka, kb in [("random", "random"), ("flat", "flat"), ("bright", "saturated"), ("tactip", "textured")]:
         a, b = make_image(ka, *shape, rng), make_image(kb, *shape, rng)
         assert abs(ssim(a, b) - reference_ssim(a, b)) <= TOL, (shape, ka, kb)
+
+
+def test_full_hd() -> None:
+    """A 1080p frame: many strips, the last one short."""
+    rng = np.random.default_rng(9)
+    for ka, kb in [("random", "textured"), ("bright", "flat")]:
+        a, b = make_image(ka, 1080, 1920, rng), make_image(kb, 1080, 1920, rng)
+        assert abs(ssim(a, b) - reference_ssim(a, b)) <= TOL, (ka, kb)
 
 
 def test_extreme_flat_pairs() -> None:
