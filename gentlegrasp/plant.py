@@ -20,6 +20,7 @@ Model (see docs/physics.md):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -54,6 +55,8 @@ class SoftHandParams:
     # No-load closing current stays small (~40-60 mA until the hand is nearly closed).
     coulomb_current_ma: float = 18.0
     viscous_current_ma: float = 22.0
+    # [assumed] speed (fraction of the limit) over which the coulomb friction current builds up.
+    friction_smoothing: float = 0.02
     # [assumed] return-elastic (ligament) load: current to hold the fingers at closure q with no object
     # is return_current_ma x mean(q)^return_exponent (steep near full closure; "greater extension of the
     # elastic links when the hand is near closed", paper Sec. IV-A).
@@ -143,6 +146,12 @@ class ScriptedObject:
     def finger_forces(self, closure: np.ndarray) -> np.ndarray:
         return self.stiffness_n_per_mm * self.penetration_mm(np.asarray(closure, dtype=float))
 
+    def finger_forces_and_stiffness(self, closure: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Forces and dF/dq (the plant's solver uses it for Newton steps)."""
+        q = np.asarray(closure, dtype=float)
+        touching = self.touches & (q >= self.contact_closure)
+        return self.finger_forces(q), np.where(touching, self.stiffness_n_per_mm * self.travel_mm, 0.0)
+
 
 def _illinois(g, lo: np.ndarray, hi: np.ndarray, g_lo: np.ndarray, g_hi: np.ndarray, tol: float,
               iters: int = 60) -> np.ndarray:
@@ -168,28 +177,60 @@ def _illinois(g, lo: np.ndarray, hi: np.ndarray, g_lo: np.ndarray, g_hi: np.ndar
 
 
 def solve_link_equilibrium(
-    free_closure: np.ndarray, link_stiffness_n: float, contact: ContactModel
+    free_closure: np.ndarray,
+    link_stiffness_n: float,
+    contact: ContactModel,
+    guess: np.ndarray | None = None,
+    tol_n: float = 1e-9,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Finger closures q in [0, free] with k (free - q) = F(q) for every finger, and the forces F(q).
 
-    k (free - q) - F(q) is decreasing in q, so each finger has one root, found to 1e-9 N. Fingers
-    that do not touch at their free closure are detected first, so an empty hand costs a single
-    contact evaluation.
+    g(q) = k (free - q) - F(q) is decreasing in q, so each finger has one root. Safeguarded Newton,
+    warm-started from `guess` (the last solution: one or two iterations per step); a step that leaves
+    the bracket is replaced by bisection, so kinks (the moment of touching) cannot throw it off. The
+    contact model may offer finger_forces_and_stiffness(q) -> (F, dF/dq); otherwise dF/dq is taken by a
+    finite difference. Fingers that do not touch at their free closure are settled by a single
+    contact evaluation (an empty hand costs one call).
     """
     free = np.asarray(free_closure, dtype=float)
     f_free = np.asarray(contact.finger_forces(free), dtype=float)
     if not np.any(f_free > 0.0):
         return free.copy(), np.zeros(NUM_FINGERS)
     blocked = f_free > 0.0
+    fs = getattr(contact, "finger_forces_and_stiffness", None)
 
-    def g(q: np.ndarray) -> np.ndarray:
-        return link_stiffness_n * (free - q) - np.asarray(contact.finger_forces(q), dtype=float)
+    def eval_g(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if fs is not None:
+            f, df = fs(q)
+            f, df = np.asarray(f, dtype=float), np.asarray(df, dtype=float)
+        else:
+            f = np.asarray(contact.finger_forces(q), dtype=float)
+            h = 1e-7
+            df = (np.asarray(contact.finger_forces(q + h), dtype=float) - f) / h
+        return link_stiffness_n * (free - q) - f, -link_stiffness_n - np.maximum(df, 0.0), f
 
     lo = np.zeros(NUM_FINGERS)
-    q = _illinois(g, lo, free, g(lo), -f_free, tol=1e-9)
+    hi = free.copy()
+    q = free.copy() if guess is None else np.clip(np.asarray(guess, dtype=float), 0.0, free)
+    f = f_free
+    converged = False
+    for _ in range(60):
+        g, dg, f = eval_g(q)
+        done = (np.abs(g) <= tol_n) | ~blocked | (hi - lo <= 1e-13)
+        if np.all(done):
+            converged = True
+            break
+        pos = g > 0.0
+        lo = np.where(pos, q, lo)
+        hi = np.where(pos, hi, q)
+        newton = q - g / dg
+        inside = (newton > lo) & (newton < hi)
+        q = np.where(done, q, np.where(inside, newton, 0.5 * (lo + hi)))
     q = np.where(blocked, q, free)
-    force = np.asarray(contact.finger_forces(q), dtype=float)
-    return q, force
+    if not converged:
+        f = np.asarray(contact.finger_forces(q), dtype=float)
+    f = np.where(blocked, f, f_free)
+    return q, f
 
 
 class SoftHandPlant:
@@ -232,7 +273,7 @@ class SoftHandPlant:
         p = self.params
         s = motor_ticks / p.max_ticks
         free = np.minimum(1.0, p.synergy_arr * s)
-        return solve_link_equilibrium(free, p.link_stiffness_n, self.contact)
+        return solve_link_equilibrium(free, p.link_stiffness_n, self.contact, guess=self.finger_closure)
 
     def _load_current(self, q: np.ndarray, force: np.ndarray) -> float:
         """Current needed to hold the motor still against the ligaments and the link forces."""
@@ -303,7 +344,8 @@ class SoftHandPlant:
         self.motor_velocity = v
         self.finger_closure, self.finger_force = q1, f1
         speed = abs(v) / vmax
-        fric = (p.coulomb_current_ma + p.viscous_current_ma * speed) if abs(v) > 1e-6 * vmax else 0.0
+        # Coulomb friction, smoothed over small speeds (fine corrections draw little extra current).
+        fric = p.coulomb_current_ma * math.tanh(speed / p.friction_smoothing) + p.viscous_current_ma * speed
         if v >= 0.0:
             cur = load1 + fric
         else:  # opening: the ligaments and links help, friction opposes

@@ -1,0 +1,390 @@
+"""Contact between the SoftHand's fingertips and an object placed in the hand.
+
+A ContactModel (gentlegrasp.plant) built from an ObjectSpec and a placement:
+
+- Geometry -> which fingers touch and at what closure. Each finger sweeps an "aperture": the size of
+  the object its tip reaches at closure q, A(q) = A1 + (A0 - A1) (1 - q)^gamma (A0 open, A1 closed).
+  The object's size under finger i (its chord at the finger's lateral position, for the placement's
+  offset and yaw) gives the closure c_i at which that tip touches. A finger that misses the object
+  curls on until its tip meets the palm (palm_contact_closure), which the TacTip also feels.
+- After touching, the penetration p_i = (q_i - c_i) x travel + (object pushed towards the tip) is
+  shared by two springs in series: the fingertip skin (skin law from gentlegrasp.tactip) and the
+  object's surface (stiffness_n_per_mm). Soft objects take most of it, rigid ones none.
+- The object can move away from the palm by delta (mm; the world sets it from the load balance).
+  That pushes into finger i by its "support" s_i (how much of its contact normal faces the palm: high
+  for small objects the fingers curl over, low for large ones touched from the side); s_i fades to
+  zero once the object has moved delta_escape_i out (the tips have slid past its widest part).
+
+Pure and deterministic: the placement is drawn from a numpy Generator the caller seeds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from gentlegrasp.plant import FINGERTIP_TRAVEL_MM, NUM_FINGERS
+
+from .objects import ObjectSpec
+
+
+# -- the skin law ------------------------------------------------------------------------------
+# The tactile engineer owns the skin's force-indentation law (gentlegrasp.tactip). Until that module
+# exists this falls back to a Hertz-like F = k d^1.5 with the same role; the fallback is used only if
+# the import fails.
+def _fallback_skin_force_n(indentation_mm: float | np.ndarray) -> float | np.ndarray:
+    d = np.maximum(0.0, np.asarray(indentation_mm, dtype=float))
+    return 0.5 * d**1.5
+
+
+def default_skin_force() -> Callable[[float], float]:
+    """The skin law F(d) (N from mm) from gentlegrasp.tactip, or the fallback."""
+    try:
+        from gentlegrasp.tactip import skin_force_n  # type: ignore[attr-defined]
+    except ImportError:
+        return _fallback_skin_force_n  # type: ignore[return-value]
+    return skin_force_n
+
+
+class SeriesSpring:
+    """Fingertip skin in series with a linear surface stiffness k (N/mm): penetration p = d + F(d)/k.
+
+    Tabulated once (the skin law is monotonic), so a lookup is two np.interp calls whatever the law.
+    """
+
+    def __init__(self, k_n_per_mm: float, skin_force: Callable[[float], float], d_max_mm: float = 12.0) -> None:
+        if not k_n_per_mm > 0:
+            raise ValueError("surface stiffness must be positive")
+        self.k = float(k_n_per_mm)
+        d = d_max_mm * np.linspace(0.0, 1.0, 600) ** 2  # dense near zero, where the law bends
+        f = np.array([float(skin_force(float(x))) for x in d])
+        if np.any(np.diff(f) < 0):
+            raise ValueError("skin law must be non-decreasing in indentation")
+        self.d_grid = d
+        self.f_grid = f
+        self.p_grid = d + f / self.k
+        # beyond the table: keep the last slopes
+        self._dp = self.p_grid[-1] - self.p_grid[-2]
+        self._slope_d = (d[-1] - d[-2]) / self._dp
+        self._slope_f = (f[-1] - f[-2]) / self._dp
+        seg = np.diff(f) / np.diff(self.p_grid)
+        self._seg_slope = np.concatenate([seg, [self._slope_f]])
+
+    def skin_indentation_mm(self, p: np.ndarray) -> np.ndarray:
+        p = np.maximum(0.0, p)
+        d = np.interp(p, self.p_grid, self.d_grid)
+        over = p > self.p_grid[-1]
+        if np.any(over):
+            d = np.where(over, self.d_grid[-1] + (p - self.p_grid[-1]) * self._slope_d, d)
+        return d
+
+    def force_n(self, p: np.ndarray) -> np.ndarray:
+        p = np.maximum(0.0, p)
+        f = np.interp(p, self.p_grid, self.f_grid)
+        over = p > self.p_grid[-1]
+        if np.any(over):
+            f = np.where(over, self.f_grid[-1] + (p - self.p_grid[-1]) * self._slope_f, f)
+        return f
+
+    def stiffness(self, p: np.ndarray) -> np.ndarray:
+        """dF/dp (N/mm) of the table's segment at p, for Newton steps and the world's load balance."""
+        p = np.maximum(0.0, np.asarray(p, dtype=float))
+        idx = np.searchsorted(self.p_grid, p, side="right") - 1
+        return self._seg_slope[np.clip(idx, 0, self._seg_slope.size - 1)]
+
+    def force_and_stiffness(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.force_n(p), self.stiffness(p)
+
+
+@dataclass(frozen=True)
+class HandGeometry:
+    """SoftHand grasp geometry. All [assumed] from the SoftHand's size (palm ~85 mm wide, fingers
+    ~100 mm, power grasps of ~20-120 mm objects) - no published figures for these."""
+
+    # lateral position of each finger (thumb, index, middle, ring, little) across the palm, mm (+ = radial)
+    finger_y_mm: tuple[float, ...] = (24.0, 28.0, 8.0, -12.0, -30.0)
+    # a finger touches an object whose surface lies within this distance of the finger's centreline, mm
+    finger_halfwidth_mm: float = 9.0
+    # aperture (object size reached) at closure 0 and 1, per finger, mm; and the curve's exponent
+    aperture_open_mm: tuple[float, ...] = (115.0, 130.0, 135.0, 130.0, 120.0)
+    aperture_closed_mm: tuple[float, ...] = (18.0, 8.0, 8.0, 8.0, 8.0)
+    aperture_exponent: float = 1.2
+    # fingertip travel per unit closure, mm (same constant as the plant's scripted objects)
+    travel_mm: float = FINGERTIP_TRAVEL_MM
+    # a finger that misses the object meets the palm at this closure; the palm pad's stiffness, N/mm
+    palm_contact_closure: tuple[float, ...] = (0.86, 0.95, 0.95, 0.95, 0.95)  # thumb meets the index side
+    palm_pad_stiffness_n_per_mm: float = 6.0
+    # the palm under the object (series with the object's stiffness), N/mm
+    palm_stiffness_n_per_mm: float = 15.0
+    # object placed this much towards the fingertips (mm) reaches a tip as if this much bigger per mm
+    x_offset_gain: float = 0.6
+    # the thumb presses mostly from the side: its support is this fraction of a finger's
+    thumb_support_factor: float = 0.5
+    # support of a finger curled over an object of size w: clip(support_max - support_slope w/A0, lo, hi)
+    support_max: float = 0.95
+    support_slope: float = 1.1
+    support_min: float = 0.12
+    # how far the object must move out (as a fraction of w x support) for the tips to slide past it
+    escape_fraction: float = 0.6
+    escape_min_mm: float = 3.0
+    # fingertip radius for the contact position on the tip, mm
+    tip_radius_mm: float = 10.0
+
+    def closure_at_size(self, finger: int, size_mm: float) -> float:
+        """Closure at which finger's tip reaches an object of this size (under it)."""
+        a0, a1 = self.aperture_open_mm[finger], self.aperture_closed_mm[finger]
+        if size_mm >= a0:
+            return 0.0
+        if size_mm <= a1:
+            return 1.0
+        return 1.0 - ((size_mm - a1) / (a0 - a1)) ** (1.0 / self.aperture_exponent)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where the operator put the object in the hand: offset (mm) along the fingers (x) and across the
+    palm (y), and a yaw about the palm normal (deg)."""
+
+    x_mm: float = 0.0
+    y_mm: float = 0.0
+    yaw_deg: float = 0.0
+
+    @staticmethod
+    def nominal(spec: ObjectSpec) -> Placement:
+        """The "most natural position": small objects between thumb, index and middle; larger ones
+        centred on the palm."""
+        ext_y = spec.extent_mm[1]
+        y = 14.0 if ext_y < 45 else (6.0 if ext_y < 80 else 0.0)
+        return Placement(0.0, y, 0.0)
+
+    @staticmethod
+    def draw(spec: ObjectSpec, rng: np.random.Generator, sd_x_mm: float = 4.0, sd_y_mm: float = 5.0,
+             sd_yaw_deg: float = 6.0) -> Placement:
+        """Nominal placement plus a trial-to-trial scatter ("approximately the same orientation")."""
+        n = Placement.nominal(spec)
+        dx, dy, dyaw = rng.normal(0.0, 1.0, 3)
+        return Placement(n.x_mm + sd_x_mm * dx, n.y_mm + sd_y_mm * dy, n.yaw_deg + sd_yaw_deg * dyaw)
+
+
+def _chord(width: float, depth_size: float, offset: float) -> float:
+    """Size under a finger at lateral `offset` from the centre of a round section of lateral `width`
+    and wrap size `depth_size` (ellipse); 0 when the finger misses."""
+    r = 0.5 * width
+    if offset >= r:
+        return 0.0
+    return depth_size * math.sqrt(1.0 - (offset / r) ** 2)
+
+
+def size_under_finger(spec: ObjectSpec, placement: Placement, finger_y: float, halfwidth: float) -> tuple[float, float]:
+    """(wrap size, signed lateral offset object-finger) of the object under a finger at finger_y.
+
+    Wrap size = the dimension the finger curls around (0 = misses). The lateral offset says where on
+    the tip the contact is. Cylinders lie across the palm; yaw tilts their section and footprint.
+    """
+    s = spec.size
+    dy = finger_y - placement.y_mm
+    yaw = math.radians(placement.yaw_deg)
+    cy, sy = abs(math.cos(yaw)), abs(math.sin(yaw))
+    x_gain = 0.0  # applied by the caller
+    del x_gain
+    if spec.shape == "sphere":
+        off = max(0.0, abs(dy) - halfwidth)
+        return _chord(s[0], s[0], off), -dy
+    if spec.shape == "cluster":
+        d, n = s[0], int(s[1])
+        centres = (np.arange(n) - 0.5 * (n - 1)) * d * cy
+        k = int(np.argmin(np.abs(dy - centres)))
+        off = max(0.0, abs(dy - centres[k]) - halfwidth)
+        return _chord(d, d, off), -(dy - centres[k])
+    if spec.shape == "ellipsoid":
+        wx, wy, wz = s
+        lateral = wy * cy + wx * sy
+        off = max(0.0, abs(dy) - halfwidth)
+        return _chord(lateral, 0.5 * (wx * cy + wy * sy + wz), off), -dy
+    if spec.shape == "cylinder":
+        d, length = s
+        half = 0.5 * (length * cy + d * sy)
+        if abs(dy) - halfwidth >= half:
+            return 0.0, -dy
+        end = abs(dy) - (half - 0.5 * d)  # within d/2 of an end: the rounded/tilted end
+        wrap = d / max(cy, 0.3)
+        if end > 0:
+            wrap *= math.sqrt(max(0.0, 1.0 - (max(0.0, end - halfwidth) / (0.5 * d)) ** 2))
+        return wrap, 0.0 if end <= 0 else -math.copysign(end, dy)
+    # box: the fingers curl round its x-z section
+    wx, wy, wz = s
+    half = 0.5 * (wy * cy + wx * sy)
+    if abs(dy) - halfwidth >= half:
+        return 0.0, -dy
+    return 0.5 * (wx * cy + wy * sy + wz), 0.0
+
+
+@dataclass
+class FingerGeometry:
+    """Per-finger contact geometry for one placement (arrays of 5)."""
+
+    on_object: np.ndarray  # bool: the finger meets the object (else its tip meets the palm)
+    contact_closure: np.ndarray  # closure at first touch
+    support: np.ndarray  # s_i0: share of the contact normal facing the palm
+    escape_mm: np.ndarray  # delta at which the tip has slid past the object
+    lateral_mm: np.ndarray  # signed lateral offset of the object centre from the finger, mm
+    wrap_mm: np.ndarray  # object size under the finger, mm (0 if it misses)
+
+
+def finger_geometry(spec: ObjectSpec, placement: Placement, hand: HandGeometry) -> FingerGeometry:
+    on = np.zeros(NUM_FINGERS, dtype=bool)
+    c = np.array(hand.palm_contact_closure, dtype=float)
+    sup = np.zeros(NUM_FINGERS)
+    esc = np.full(NUM_FINGERS, np.inf)
+    lat = np.zeros(NUM_FINGERS)
+    wrap = np.zeros(NUM_FINGERS)
+    for i in range(NUM_FINGERS):
+        w, off = size_under_finger(spec, placement, hand.finger_y_mm[i], hand.finger_halfwidth_mm)
+        lat[i] = off
+        if w <= 0.0:
+            continue
+        w_eff = max(1.0, w + hand.x_offset_gain * placement.x_mm)
+        ci = hand.closure_at_size(i, w_eff)
+        if ci >= hand.palm_contact_closure[i]:
+            continue  # too thin under this finger: the tip reaches the palm first
+        on[i] = True
+        wrap[i] = w
+        c[i] = ci
+        s = hand.support_max - hand.support_slope * w / hand.aperture_open_mm[i]
+        s = min(max(s, hand.support_min), hand.support_max)
+        if i == 0:
+            s *= hand.thumb_support_factor
+        sup[i] = s
+        esc[i] = max(hand.escape_min_mm, hand.escape_fraction * w * s)
+    return FingerGeometry(on, c, sup, esc, lat, wrap)
+
+
+class ObjectContact:
+    """ContactModel for an object in the hand (gentlegrasp.plant.ContactModel).
+
+    State the world updates: delta_mm (object displacement away from the palm, + = out) and present
+    (False once the object has left the hand: no forces at all, the tips then meet the palm).
+    """
+
+    def __init__(
+        self,
+        spec: ObjectSpec,
+        placement: Placement | None = None,
+        hand: HandGeometry | None = None,
+        skin_force: Callable[[float], float] | None = None,
+    ) -> None:
+        self.spec = spec
+        self.placement = placement or Placement.nominal(spec)
+        self.hand = hand or HandGeometry()
+        law = skin_force or default_skin_force()
+        self.geometry = finger_geometry(spec, self.placement, self.hand)
+        self.object_spring = SeriesSpring(spec.stiffness_n_per_mm, law)
+        self.palm_spring = SeriesSpring(self.hand.palm_pad_stiffness_n_per_mm, law)
+        self._delta = 0.0
+        self._approach = self.approach_mm(0.0)
+        self._base_obj = -self.geometry.contact_closure * self.hand.travel_mm  # penetration offset at q=0
+        self.present = True
+        self._travel = self.hand.travel_mm
+        self._palm_c = np.array(self.hand.palm_contact_closure, dtype=float)
+
+    # -- geometry of the object's displacement ---------------------------------------------------
+    @property
+    def delta_mm(self) -> float:
+        """Object displacement away from the palm, mm (+ = out, - = pressed into the palm)."""
+        return self._delta
+
+    @delta_mm.setter
+    def delta_mm(self, value: float) -> None:
+        self._delta = float(value)
+        self._approach = self.approach_mm(self._delta)
+
+    def support_at(self, delta_mm: float | None = None) -> np.ndarray:
+        """s_i(delta): the share of each contact normal that faces the palm, fading as the object
+        moves out past the tips."""
+        d = self._delta if delta_mm is None else delta_mm
+        g = self.geometry
+        if d <= 0.0:
+            return g.support.copy()
+        return g.support * np.clip(1.0 - d / g.escape_mm, 0.0, 1.0)
+
+    def support_grid(self, deltas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(support, approach) for many deltas at once, shape (len(deltas), 5)."""
+        g = self.geometry
+        d = np.asarray(deltas, dtype=float)[:, None]
+        e = g.escape_mm[None, :]
+        dd = np.minimum(np.maximum(d, 0.0), e)
+        sup = np.where(d <= 0.0, g.support, g.support * np.clip(1.0 - d / e, 0.0, 1.0))
+        app = np.where(d <= 0.0, g.support * d, g.support * (dd - dd * dd / (2.0 * e)))
+        return sup, app
+
+    def approach_mm(self, delta_mm: float | None = None) -> np.ndarray:
+        """How far the object's displacement pushes into each finger: integral of s_i over delta."""
+        d = self._delta if delta_mm is None else delta_mm
+        g = self.geometry
+        if d <= 0.0:
+            return g.support * d
+        dd = np.minimum(d, g.escape_mm)
+        return g.support * (dd - dd * dd / (2.0 * g.escape_mm))
+
+    # -- ContactModel -------------------------------------------------------------------------
+    def penetration_mm(self, closure: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(penetration into the object, penetration into the palm) per finger, mm."""
+        q = np.asarray(closure, dtype=float)
+        g = self.geometry
+        if self.present:
+            raw = q * self._travel + self._base_obj + self._approach
+            p_obj = np.where(g.on_object, np.maximum(0.0, raw), 0.0)
+            p_palm = np.where(g.on_object, 0.0, np.maximum(0.0, (q - self._palm_c) * self._travel))
+        else:
+            p_obj = np.zeros(NUM_FINGERS)
+            p_palm = np.maximum(0.0, (q - self._palm_c) * self._travel)
+        return p_obj, p_palm
+
+    def finger_forces(self, closure: np.ndarray) -> np.ndarray:
+        p_obj, p_palm = self.penetration_mm(closure)
+        return self.object_spring.force_n(p_obj) + self.palm_spring.force_n(p_palm)
+
+    def finger_forces_and_stiffness(self, closure: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Forces and dF/dq, for the plant's Newton solve."""
+        p_obj, p_palm = self.penetration_mm(closure)
+        fo, ko = self.object_spring.force_and_stiffness(p_obj)
+        fp, kp = self.palm_spring.force_and_stiffness(p_palm)
+        g = self.geometry
+        on = g.on_object & self.present
+        dq = np.where(on, ko, kp) * self._travel
+        return fo + fp, dq
+
+    def skin_indentation_mm(self, closure: np.ndarray) -> np.ndarray:
+        """Fingertip skin indentation (the renderer's input), mm."""
+        p_obj, p_palm = self.penetration_mm(closure)
+        return self.object_spring.skin_indentation_mm(p_obj) + self.palm_spring.skin_indentation_mm(p_palm)
+
+    def object_touch(self, closure: np.ndarray) -> np.ndarray:
+        """Which fingers press on the object itself (not on the palm)."""
+        p_obj, _ = self.penetration_mm(closure)
+        return p_obj > 0.0
+
+    def contact_stiffness(self, closure: np.ndarray) -> np.ndarray:
+        """dF/dp of each finger's contact with the object (N/mm), 0 where it does not press."""
+        p_obj, _ = self.penetration_mm(closure)
+        return np.where(p_obj > 0.0, self.object_spring.stiffness(p_obj), 0.0)
+
+    def lateral_sine(self) -> np.ndarray:
+        """Sine of each contact normal's tilt across the palm (0 = square on, 1 = on the object's side)."""
+        g = self.geometry
+        reach = 0.5 * np.maximum(g.wrap_mm, 1.0) + self.hand.tip_radius_mm
+        return np.where(g.on_object & self.present, np.clip(g.lateral_mm / reach, -1.0, 1.0), 0.0)
+
+    def contact_position(self, closure: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Contact centre on each tip, (x along the finger -1 base .. +1 tip end, y across -1..1)."""
+        g = self.geometry
+        x0 = self.placement.x_mm
+        on = g.on_object & self.present
+        frac = np.where(np.isfinite(g.escape_mm), np.clip(self.delta_mm / g.escape_mm, 0.0, 1.0), 0.0)
+        cx = np.where(on, 0.8 * (g.support - 0.45) + x0 / 30.0 + 0.5 * frac, 0.8)
+        reach = 0.5 * np.maximum(g.wrap_mm, 1.0) + self.hand.tip_radius_mm
+        cy = np.where(on, 0.9 * g.lateral_mm / reach, 0.0)
+        return np.clip(cx, -1.0, 1.0), np.clip(cy, -1.0, 1.0)

@@ -1,0 +1,507 @@
+"""The simulated world: SoftHand plant + object contact + object state + load model, in lockstep.
+
+No bus and no clock of its own: step(dt, motion) advances simulated time, so batch experiments run
+faster than real time and the live world process can step it from its loop. Pure and deterministic:
+the only randomness (the placement of the object in the hand) comes from the seeded Generator.
+
+Frames: the hand frame is the TCP frame (the executive's convention): z = palm normal, out of the
+palm; x = along the fingers; y = across the palm. Palm-up = hand z along world +z.
+
+Load model (docs/physics.md):
+- The object's load in the hand frame is f = m (g - a) (gravity and the TCP's linear acceleration,
+  both rotated into the hand frame), plus torques from the COM's offset to the contact centroid and
+  from angular acceleration.
+- Along the palm normal: the palm pushes out (when the object is pressed on it), the fingertips push
+  in with their forces times their support s_i; the object moves out by delta until the balance holds.
+  Palm-down the weight presses on the fingertips, raising their indentation (what the grasp
+  controller reads as too much deformation). If no delta balances the load (the tips' support fades
+  as the object moves out), the rest must be carried by friction.
+- In the palm plane (and any unbalanced normal load): friction, capacity mu (sum of fingertip normal
+  forces) + mu_palm x palm force, against the tangential load plus torque / grip radius. Beyond it the
+  object slips (kinetic friction), accumulating slip; when it has slipped out (or moved past the
+  tips), it falls, ballistically, and lands in the bin (deposited) or not (dropped).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gentlegrasp.plant import NUM_FINGERS, SoftHandParams, SoftHandPlant
+
+from .contact import HandGeometry, ObjectContact, Placement
+from .objects import ObjectSpec
+
+G = 9.81
+
+# Object states (same codes as gentlegrasp_msgs.sim_object_t)
+ON_OPERATOR, IN_HAND, SLIPPING, FALLING, DROPPED, DEPOSITED, ON_TABLE = range(7)
+STATE_NAMES = {
+    ON_OPERATOR: "on_operator", IN_HAND: "in_hand", SLIPPING: "slipping", FALLING: "falling",
+    DROPPED: "dropped", DEPOSITED: "deposited", ON_TABLE: "on_table",
+}
+
+
+@dataclass(frozen=True)
+class WorldParams:
+    """Load-model and scene parameters; all [assumed] unless marked."""
+
+    dt_s: float = 0.001  # lockstep substep: plant + load balance
+    gravity_m_s2: float = G
+    kinetic_friction_ratio: float = 0.8  # kinetic / static friction
+    palm_friction_factor: float = 1.0  # palm pad friction = object friction x this (both rubber-like)
+    skin_shear_stiffness_n_per_mm: float = 0.8  # tangential stiffness of a TacTip skin (renderer's shear)
+    grip_radius_min_mm: float = 15.0  # smallest lever the contacts resist torque with
+    palm_radius_mm: float = 25.0  # lever of the palm's friction against in-plane rotation
+    # fingers on the side of a round object resist a lateral load with this multiple of their normal
+    # force's lateral component (they press harder through their links as the object pushes sideways)
+    enclosure_gain: float = 2.0
+    slip_escape_min_mm: float = 15.0  # an object that slid this far (or half its length) is out
+    slip_event_mm: float = 1.0  # a slip episode longer than this is reported as an event
+    slip_damping_s: float = 0.05  # slip velocity decays with this time constant once friction holds
+    max_delta_step_mm: float = 0.5  # quasi-static relaxation of delta: at most this per substep
+    # Placement scatter per trial ("approximately the same orientation", paper Sec. IV-A); long objects
+    # are placed less centrally (lateral sd grows with length).
+    placement_sd_x_mm: float = 4.0
+    placement_sd_y_mm: float = 5.0
+    placement_sd_y_per_length: float = 0.08
+    placement_sd_yaw_deg: float = 6.0
+    # Scene (metres, robot base frame). The executive's bin pose is (0.25, -0.50, 0.30) palm down.
+    bin_center_xy: tuple[float, float] = (0.25, -0.50)
+    bin_half_size_xy: tuple[float, float] = (0.18, 0.18)
+    bin_floor_z: float = 0.0
+    floor_z: float = 0.0
+    operator_palm_m: tuple[float, float, float] = (0.55, 0.10, 0.30)
+
+
+@dataclass
+class HandMotion:
+    """Where the hand is and how it moves this step (world = robot base frame)."""
+
+    position_m: np.ndarray = field(default_factory=lambda: np.array([0.40, -0.25, 0.35]))
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))  # world_from_hand; eye = palm up
+    velocity_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    accel_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    angular_accel_rad_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))  # world frame
+
+    @staticmethod
+    def from_tcp(
+        tcp_pose: Sequence[float],
+        tcp_speed: Sequence[float] | None = None,
+        tcp_accel: Sequence[float] | None = None,
+        angular_accel: Sequence[float] | None = None,
+    ) -> HandMotion:
+        """From the arm's TCP pose (x y z rx ry rz, axis-angle) and speeds, as in sim_arm_t."""
+        rv = np.asarray(tcp_pose[3:6], dtype=float)
+        return HandMotion(
+            position_m=np.asarray(tcp_pose[:3], dtype=float),
+            rotation=rotvec_matrix(rv),
+            velocity_m_s=np.zeros(3) if tcp_speed is None else np.asarray(tcp_speed[:3], dtype=float),
+            accel_m_s2=np.zeros(3) if tcp_accel is None else np.asarray(tcp_accel[:3], dtype=float),
+            angular_accel_rad_s2=np.zeros(3) if angular_accel is None else np.asarray(angular_accel, dtype=float),
+        )
+
+    @staticmethod
+    def turned_about_x(angle_rad: float, position_m: Sequence[float] = (0.40, -0.25, 0.35)) -> HandMotion:
+        """Palm up turned by angle about the world x axis (pi = palm down, the executive's carry)."""
+        return HandMotion(position_m=np.asarray(position_m, dtype=float), rotation=rotvec_matrix([angle_rad, 0, 0]))
+
+
+def rotvec_matrix(rv: Sequence[float]) -> np.ndarray:
+    """Rodrigues: axis-angle -> rotation matrix."""
+    v = np.asarray(rv, dtype=float)
+    th = float(np.linalg.norm(v))
+    if th < 1e-12:
+        return np.eye(3)
+    k = v / th
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(th) * kx + (1.0 - math.cos(th)) * (kx @ kx)
+
+
+def matrix_quaternion(r: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> unit quaternion (w, x, y, z), w >= 0."""
+    m = np.asarray(r, dtype=float)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s])
+    else:
+        i = int(np.argmax([m[0, 0], m[1, 1], m[2, 2]]))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1e-300, 1.0 + m[i, i] - m[j, j] - m[k, k]))
+        q = np.zeros(4)
+        q[0] = (m[k, j] - m[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (m[j, i] + m[i, j]) / s
+        q[1 + k] = (m[k, i] + m[i, k]) / s
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def _ratio(demand: float, capacity: float) -> float:
+    """demand / capacity, inf when something must be held by nothing."""
+    if capacity > 0.0:
+        return demand / capacity
+    return 0.0 if demand <= 1e-12 else math.inf
+
+
+@dataclass
+class FingerContact:
+    """One fingertip's contact, what the tactile renderer needs."""
+
+    in_contact: bool = False
+    indentation_mm: float = 0.0
+    contact_x: float = 0.0  # on the tip, -1 (base of the pad) .. 1 (tip end)
+    contact_y: float = 0.0  # across the tip, -1..1
+    shear_x: float = 0.0  # tangential skin displacement, mm
+    shear_y: float = 0.0
+    force_n: float = 0.0
+    closure: float = 0.0
+    on_object: bool = False  # pressing on the object (False: on the palm, or free)
+
+
+@dataclass
+class ObjectTruth:
+    """Object ground truth."""
+
+    object_id: int
+    name: str
+    state: int
+    position_m: np.ndarray
+    quaternion: np.ndarray  # w x y z
+    grip_margin_n: float  # friction capacity minus tangential load; < 0 slips
+    slip_mm: float  # accumulated slip
+    total_force_n: float  # sum of fingertip normal forces on the object
+    delta_mm: float  # displacement away from the palm
+    palm_force_n: float  # normal force between the object and the palm
+    load_n: np.ndarray  # load in the hand frame, N
+
+
+@dataclass(frozen=True)
+class WorldEvent:
+    time_s: float
+    kind: str  # placed, slip, falling, dropped, deposited
+    object_id: int
+    detail: str
+
+
+class World:
+    """One object, the SoftHand, the arm's motion as input."""
+
+    def __init__(
+        self,
+        spec: ObjectSpec,
+        seed: int = 0,
+        plant_params: SoftHandParams | None = None,
+        params: WorldParams | None = None,
+        hand: HandGeometry | None = None,
+        skin_force=None,
+        state: int = ON_OPERATOR,
+    ) -> None:
+        self.spec = spec
+        self.params = params or WorldParams()
+        self.hand = hand or HandGeometry()
+        self.rng = np.random.default_rng(seed)
+        self._skin_force = skin_force
+        self.plant = SoftHandPlant(plant_params)
+        self.contact: ObjectContact | None = None
+        self.state = state
+        self.time_s = 0.0
+        self.events: list[WorldEvent] = []
+        self.motion = HandMotion()
+        self.slip_mm = 0.0
+        self.slip_xy_mm = np.zeros(2)
+        self._slip_speed = 0.0  # mm/s
+        self._episode_slip = 0.0
+        self._slip_reported = False
+        self.grip_margin_n = 0.0
+        self._utilisation = 0.0
+        self.load_hand_n = np.zeros(3)
+        self._palm_force = 0.0
+        self._shear = np.zeros((NUM_FINGERS, 2))
+        self._position = np.asarray(self.params.operator_palm_m, dtype=float).copy()
+        self._velocity = np.zeros(3)
+        self._rotation = np.eye(3)
+
+    # -- scenario ---------------------------------------------------------------------------------
+    def draw_placement(self) -> Placement:
+        p = self.params
+        sd_y = p.placement_sd_y_mm + p.placement_sd_y_per_length * max(0.0, self.spec.extent_mm[1] - 60.0)
+        return Placement.draw(self.spec, self.rng, p.placement_sd_x_mm, sd_y, p.placement_sd_yaw_deg)
+
+    def place_in_hand(self, placement: Placement | None = None) -> Placement:
+        """The operator puts the object on the (open) hand's palm; placement drawn if not given."""
+        if self.state not in (ON_OPERATOR, ON_TABLE):
+            raise RuntimeError(f"cannot place: object is {STATE_NAMES[self.state]}")
+        pl = placement if placement is not None else self.draw_placement()
+        self.contact = ObjectContact(self.spec, pl, self.hand, self._skin_force)
+        self.plant.set_contact(self.contact)
+        self.state = IN_HAND
+        self.slip_mm, self.slip_xy_mm = 0.0, np.zeros(2)
+        self._event("placed", f"x={pl.x_mm:.1f} y={pl.y_mm:.1f} mm yaw={pl.yaw_deg:.1f} deg")
+        self._update_pose()
+        return pl
+
+    def _event(self, kind: str, detail: str = "") -> None:
+        self.events.append(WorldEvent(self.time_s, kind, self.spec.id, detail))
+
+    def pop_events(self) -> list[WorldEvent]:
+        out, self.events = self.events, []
+        return out
+
+    # -- stepping -----------------------------------------------------------------------------------
+    def step(self, dt: float, motion: HandMotion | None = None) -> None:
+        """Advance dt seconds with the hand moving as `motion` (kept from the last call if None)."""
+        if motion is not None:
+            self.motion = motion
+        n = max(1, int(math.ceil(dt / self.params.dt_s - 1e-9)))
+        h = dt / n
+        for _ in range(n):
+            self.plant.step(h)
+            self._substep(h)
+            self.time_s += h
+
+    def _substep(self, h: float) -> None:
+        if self.state in (IN_HAND, SLIPPING):
+            self._in_hand(h)
+        elif self.state == FALLING:
+            self._fall(h)
+        else:
+            self._update_pose()
+
+    def _object_forces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(force on the object, contact stiffness, closures) per finger."""
+        c = self.contact
+        q = self.plant.finger_closure
+        p_obj, _ = c.penetration_mm(q)
+        f = np.where(p_obj > 0.0, c.object_spring.force_n(p_obj), 0.0)
+        return f, c.contact_stiffness(q), q
+
+    def _in_hand(self, h: float) -> None:
+        p, c, spec = self.params, self.contact, self.spec
+        m = spec.mass_kg
+        r = self.motion.rotation
+        g_hand = r.T @ np.array([0.0, 0.0, -p.gravity_m_s2])
+        a_hand = r.T @ self.motion.accel_m_s2
+        load = m * (g_hand - a_hand)  # N, hand frame
+        self.load_hand_n = load
+        f, kc, _ = self._object_forces()
+        k_link = self.plant.params.link_stiffness_n / self.hand.travel_mm  # N/mm at the tip
+        k_ser = np.where(kc > 0, kc * k_link / np.maximum(kc + k_link, 1e-12), 0.0)
+
+        # --- normal balance (z): palm + fingertips' support vs the load -------------------------------
+        delta = c.delta_mm
+        s_now = c.support_at(delta)
+        k_palm = 1.0 / (1.0 / self.hand.palm_stiffness_n_per_mm + 1.0 / spec.stiffness_n_per_mm)
+        palm = k_palm * max(0.0, -delta)
+        fz = float(load[2])
+        support = float(np.sum(s_now * f))
+        # Largest support reachable by moving further out (the tips follow through their links).
+        esc = c.geometry.escape_mm[np.isfinite(c.geometry.escape_mm)]
+        far = max(delta, float(np.max(esc))) if esc.size else delta
+        cand = np.linspace(delta, far, 24)
+        a_now = c.approach_mm(delta)
+        sup_g, app_g = c.support_grid(cand)
+        sup_cand = np.sum(sup_g * np.maximum(0.0, f + k_ser * (app_g - a_now)), axis=1)
+        best = int(np.argmax(sup_cand))
+        sup_max = float(sup_cand[best])
+        leftover = 0.0
+        net_out = palm + fz - support  # net force pushing the object out of the palm (N)
+        kz = float(np.sum(s_now**2 * k_ser)) + (k_palm if delta <= 0.0 else 0.0) + 1e-3
+        if fz > sup_max and net_out > 0.0:
+            # No balance: the tips hold what they can at the best delta, friction must take the rest.
+            leftover = fz - sup_max
+            target = float(cand[best])
+            step = float(np.clip(target - delta, -p.max_delta_step_mm, p.max_delta_step_mm))
+        else:
+            step = float(np.clip(net_out / kz, -p.max_delta_step_mm, p.max_delta_step_mm))
+        delta_new = delta + step
+        self._palm_force = k_palm * max(0.0, -delta_new)
+
+        # --- friction: tangential load + unbalanced normal load + torques ----------------------------
+        mu = spec.friction
+        f_tot = float(np.sum(f))
+        palm_f = self._palm_force
+        mu_palm = mu * p.palm_friction_factor
+        cap_lin = mu * f_tot + mu_palm * palm_f
+        # Enclosure: fingers touching the object's side (lateral offset on a round section) push back
+        # on lateral loads with a share of their normal force; only the rest is left to friction.
+        sin_phi = c.lateral_sine()
+        side = -np.sign(load[1])  # fingers on the side the load pushes towards have lateral < 0 for +y
+        resisting = (np.sign(c.geometry.lateral_mm) == side) & (f > 0.0)
+        cap_y = p.enclosure_gain * float(np.sum(np.where(resisting, f * np.abs(sin_phi), 0.0)))
+        f_y = math.copysign(max(0.0, abs(float(load[1])) - cap_y), float(load[1]))
+        lin = np.array([load[0], f_y, leftover])
+        ys = np.asarray(self.hand.finger_y_mm)
+        if f_tot > 0:
+            yc = float(np.sum(f * ys) / f_tot)
+            spread = math.sqrt(float(np.sum(f * (ys - yc) ** 2) / f_tot))
+        else:
+            yc, spread = 0.0, 0.0
+        r_grip = max(p.grip_radius_min_mm, spread) * 1e-3
+        ex = (c.placement.x_mm + self.slip_xy_mm[0]) * 1e-3  # COM offset from the contact centroid, m
+        ey = (c.placement.y_mm + self.slip_xy_mm[1] - yc) * 1e-3
+        ext = np.asarray(spec.extent_mm) * 1e-3
+        inertia = m / 12.0 * np.array([ext[1] ** 2 + ext[2] ** 2, ext[0] ** 2 + ext[2] ** 2, ext[0] ** 2 + ext[1] ** 2])
+        alpha = r.T @ self.motion.angular_accel_rad_s2
+        # in-plane rotation (about the palm normal): friction of the spread contacts and the palm
+        tau_z = abs(ex * load[1] - ey * load[0] + inertia[2] * alpha[2])
+        cap_z = mu * f_tot * r_grip + mu_palm * palm_f * p.palm_radius_mm * 1e-3
+        lin_n = float(np.linalg.norm(lin))
+        util = math.hypot(_ratio(lin_n, cap_lin), _ratio(tau_z, cap_z))
+        # tilting (about in-plane axes): the palm takes it when loaded; else the fingertips' couple
+        if palm_f <= 0.0:
+            tau_t = math.hypot(ey * max(0.0, fz) + inertia[0] * alpha[0], ex * max(0.0, fz) + inertia[1] * alpha[1])
+            cap_t = float(np.sum(f * s_now * np.abs(ys - yc))) * 1e-3 + mu * f_tot * r_grip
+            util = max(util, _ratio(tau_t, cap_t))
+        self.grip_margin_n = cap_lin * (1.0 - util) if math.isfinite(util) else -lin_n
+        self._utilisation = util
+
+        # --- slip ------------------------------------------------------------------------------
+        was_slipping = self._slip_speed > 0.0
+        if util > 1.0 or was_slipping:
+            if math.isfinite(util) and cap_lin > 0.0:
+                excess = (util - p.kinetic_friction_ratio) * cap_lin
+            else:
+                excess = max(lin_n, m * p.gravity_m_s2 * 0.1)
+            if util > 1.0 or excess > 0.0:
+                self._slip_speed = max(0.0, self._slip_speed + 1e3 * excess / m * h)  # mm/s
+            else:
+                self._slip_speed *= math.exp(-h / p.slip_damping_s)
+                if self._slip_speed < 0.5:
+                    self._slip_speed = 0.0
+        ds = self._slip_speed * h
+        if ds > 0.0:
+            direction = lin / lin_n if lin_n > 1e-9 else np.array([1.0, 0.0, 0.0])
+            self.slip_xy_mm = self.slip_xy_mm + ds * direction[:2]
+            delta_new += ds * float(direction[2])
+            self.slip_mm += ds
+            self._episode_slip += ds
+            if self.state == IN_HAND:
+                self.state = SLIPPING
+            if not self._slip_reported and self._episode_slip > p.slip_event_mm:
+                self._slip_reported = True
+                self._event("slip", f"slipping, margin {self.grip_margin_n:.2f} N")
+        elif self.state == SLIPPING:
+            self.state = IN_HAND
+            if self._slip_reported:
+                self._event("slip", f"stopped after {self._episode_slip:.1f} mm")
+            self._episode_slip, self._slip_reported = 0.0, False
+        c.delta_mm = delta_new
+
+        # --- shear on each skin (renderer): the fingertips' share of the friction load ------------
+        if f_tot > 0 and cap_lin > 0:
+            tips = lin * min(1.0, mu * f_tot / cap_lin)  # the palm's friction carries the rest
+            t_tip = np.array([tips[0] + tips[2], tips[1]])  # normal load carried by friction runs along the finger
+            share = f[:, None] / f_tot * t_tip[None, :]
+            cap = (mu * f)[:, None]
+            mag = np.linalg.norm(share, axis=1, keepdims=True)
+            share = np.where(mag > cap, share * cap / np.maximum(mag, 1e-12), share)
+            self._shear = share / p.skin_shear_stiffness_n_per_mm
+        else:
+            self._shear = np.zeros((NUM_FINGERS, 2))
+
+        # --- has it left the hand? ------------------------------------------------------------
+        along = float(np.linalg.norm(self.slip_xy_mm))
+        d_xy = self.slip_xy_mm / max(along, 1e-12)
+        half_len = 0.5 * float(abs(d_xy[0]) * spec.extent_mm[0] + abs(d_xy[1]) * spec.extent_mm[1])
+        out_slip = along > max(p.slip_escape_min_mm, half_len)
+        holding = c.geometry.on_object & (c.delta_mm < c.geometry.escape_mm)
+        out_tips = c.delta_mm > 0.0 and not np.any(holding & (c.support_at() > 0.0))
+        off_palm = c.delta_mm > 0.0 and f_tot <= 0.0 and fz > 0.0
+        self._update_pose()
+        if out_slip or out_tips or off_palm:
+            why = "slipped out" if out_slip else ("passed the fingertips" if out_tips else "nothing holds it")
+            self._release(why)
+
+    def _release(self, why: str) -> None:
+        self.state = FALLING
+        self._velocity = np.asarray(self.motion.velocity_m_s, dtype=float).copy()
+        self.contact.present = False
+        self._shear = np.zeros((NUM_FINGERS, 2))
+        self.grip_margin_n = 0.0
+        self._slip_speed = 0.0
+        self._event("falling", why)
+
+    def _fall(self, h: float) -> None:
+        p = self.params
+        self._velocity = self._velocity + np.array([0.0, 0.0, -p.gravity_m_s2]) * h
+        self._position = self._position + self._velocity * h
+        cx, cy = p.bin_center_xy
+        hx, hy = p.bin_half_size_xy
+        in_bin = abs(self._position[0] - cx) <= hx and abs(self._position[1] - cy) <= hy
+        floor = p.bin_floor_z if in_bin else p.floor_z
+        if self._position[2] - 0.5e-3 * self.spec.extent_mm[2] <= floor:
+            self._position[2] = floor + 0.5e-3 * self.spec.extent_mm[2]
+            self._velocity = np.zeros(3)
+            if in_bin:
+                self.state = DEPOSITED
+                self._event("deposited", f"slip {self.slip_mm:.1f} mm")
+            else:
+                self.state = DROPPED
+                self._event("dropped", f"at ({self._position[0]:.2f}, {self._position[1]:.2f}) m")
+
+    def _update_pose(self) -> None:
+        if self.state in (IN_HAND, SLIPPING) and self.contact is not None:
+            c = self.contact
+            local = np.array([
+                c.placement.x_mm + self.slip_xy_mm[0],
+                c.placement.y_mm + self.slip_xy_mm[1],
+                0.5 * self.spec.extent_mm[2] + c.delta_mm,
+            ]) * 1e-3
+            r = self.motion.rotation
+            self._position = np.asarray(self.motion.position_m, dtype=float) + r @ local
+            self._rotation = r @ rotvec_matrix([0.0, 0.0, math.radians(c.placement.yaw_deg)])
+        elif self.state in (ON_OPERATOR, ON_TABLE):
+            self._position = np.asarray(self.params.operator_palm_m, dtype=float).copy()
+
+    # -- state for the renderer and ground truth ----------------------------------------------------
+    def finger_contacts(self) -> list[FingerContact]:
+        q = self.plant.finger_closure
+        force = self.plant.finger_force
+        if self.contact is None:
+            return [FingerContact(closure=float(q[i])) for i in range(NUM_FINGERS)]
+        c = self.contact
+        ind = c.skin_indentation_mm(q)
+        on = c.object_touch(q)
+        cx, cy = c.contact_position(q)
+        out = []
+        for i in range(NUM_FINGERS):
+            touching = bool(force[i] > 0.0)
+            out.append(FingerContact(
+                in_contact=touching,
+                indentation_mm=float(ind[i]),
+                contact_x=float(cx[i]) if touching else 0.0,
+                contact_y=float(cy[i]) if touching else 0.0,
+                shear_x=float(self._shear[i, 0]) if on[i] else 0.0,
+                shear_y=float(self._shear[i, 1]) if on[i] else 0.0,
+                force_n=float(force[i]),
+                closure=float(q[i]),
+                on_object=bool(on[i]),
+            ))
+        return out
+
+    def object_truth(self) -> ObjectTruth:
+        total = 0.0
+        if self.contact is not None and self.state in (IN_HAND, SLIPPING):
+            total = float(np.sum(self._object_forces()[0]))
+        return ObjectTruth(
+            object_id=self.spec.id,
+            name=self.spec.name,
+            state=self.state,
+            position_m=self._position.copy(),
+            quaternion=matrix_quaternion(self._rotation),
+            grip_margin_n=self.grip_margin_n if self.state in (IN_HAND, SLIPPING) else 0.0,
+            slip_mm=self.slip_mm,
+            total_force_n=total,
+            delta_mm=self.contact.delta_mm if self.contact is not None else 0.0,
+            palm_force_n=self._palm_force if self.state in (IN_HAND, SLIPPING) else 0.0,
+            load_n=self.load_hand_n.copy(),
+        )
+
+    @property
+    def in_hand(self) -> bool:
+        return self.state in (IN_HAND, SLIPPING)
