@@ -31,11 +31,11 @@ from gentlegrasp.ur5 import inv_transform, is_rotation, pose_to_matrix, rotation
 Array = np.ndarray
 
 # ---------------------------------------------------------------------- default geometry ----
-MARKER_LENGTH_M = 0.05  # side of the black square
+MARKER_LENGTH_M = 0.08  # side of the black square (8 cm: ~5 mm BD error at 1 m, docs/perf-arm.md)
 MARKER_A_ID = 1  # wrist marker (DICT_4X4_50)
 MARKER_C_ID = 2  # glove marker
 DICTIONARY = "DICT_4X4_50"
-DY_AB = -0.08  # B is 8 cm from A along -y_A (the direction of the printed bottom edge)
+DY_AB = 0.08  # B is 8 cm from A along +y_A: A sits below the wrist, clear of the glove at the handover
 DZ_AB = -0.02  # and 2 cm behind the marker face
 DZ_CD = -0.04  # D (palm centre) is 4 cm behind the glove-back marker C
 CAMERA_EYE = (0.50, -1.00, 0.60)  # camera position, robot base frame (m): ~1 m from the zone

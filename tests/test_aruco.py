@@ -88,14 +88,15 @@ def _scene(rng: np.random.Generator, p_B: np.ndarray, p_D: np.ndarray):
 
 def test_tracker_bd_end_to_end():
     r = MarkerRenderer(CameraModel(), supersample=3, noise_sigma=2.0, seed=2)
-    tr = at.Tracker(r.cam.K, r.cam.dist)
+    L = 0.05  # this scene (markers 0.5-0.7 m away) was laid out for 5 cm markers
+    tr = at.Tracker(r.cam.K, r.cam.dist, marker_length_m=L)
     rng = np.random.default_rng(4)
     u0 = now_utime()
     for k in range(10):
         p_B = np.array([-0.1, 0.05, 0.55]) + rng.normal(scale=0.03, size=3)
         p_D = np.array([0.12, -0.03, 0.65]) + rng.normal(scale=0.03, size=3)
         T_a, T_c = _scene(rng, p_B, p_D)
-        img = r.render([(ho.MARKER_A_ID, T_a, ho.MARKER_LENGTH_M), (ho.MARKER_C_ID, T_c, ho.MARKER_LENGTH_M)])
+        img = r.render([(ho.MARKER_A_ID, T_a, L), (ho.MARKER_C_ID, T_c, L)])
         tr.filter.reset()  # independent scenes: no jump check between them
         u = u0 + k * 33_333
         am, ht = tr.process(img, u, now=u + 15_000)
