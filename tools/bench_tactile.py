@@ -6,13 +6,15 @@
 
 SSIM: the same TacTip-like frame pairs for both implementations at each size; ms per frame is the
 median over repetitions, the ratio is skimage / ours, the difference the largest over the pairs.
-Processes: simulated sensors (procs/tactile_sensor.py --source sim) on a private LCM URL; CPU from
-/proc/<pid>/stat over a measuring window after warm-up; the rate from the capture utimes received.
+Processes: simulated sensors (procs/tactile_sensor.py --source sim) on a private LCM URL, fed SIM_CONTACT
+at 100 Hz (every finger pressing 0..2 mm and back, 0.5 Hz); CPU from /proc/<pid>/stat over a 4 s window
+after a 3 s warm-up; the rate from the capture utimes received in the window.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import subprocess
@@ -58,6 +60,7 @@ def frame_pairs(width: int, height: int, n: int = 3, seed: int = 0) -> list[tupl
 
 
 def bench_ssim() -> list[dict]:
+    """Interleaved: each round times skimage once and ours several times, so both see the same load."""
     from skimage.metrics import structural_similarity
 
     rows = []
@@ -66,12 +69,22 @@ def bench_ssim() -> list[dict]:
         big = w * h > 1e6
         diff = max(abs(ssim(a, b) - structural_similarity(a, b, data_range=255)) for a, b in pairs)
         a, b = pairs[0]
-        t_sk = _timeit(lambda a=a, b=b: structural_similarity(a, b, data_range=255), 3 if big else 15)
         d = Deformation(b)
-        t_us = _timeit(lambda a=a, d=d: d.ssim(a), 20 if big else 200)
-        t_once = _timeit(lambda a=a, b=b: ssim(a, b), 10 if big else 100)
-        rows.append(dict(size=f"{w}x{h}", skimage_ms=t_sk * 1e3, ours_ms=t_us * 1e3, ratio=t_sk / t_us,
-                         oneshot_ms=t_once * 1e3, max_diff=diff))
+        t_sk, t_us, t_once = [], [], []
+        for _ in range(5 if big else 30):
+            t = time.perf_counter()
+            structural_similarity(a, b, data_range=255)
+            t_sk.append(time.perf_counter() - t)
+            for _ in range(3):
+                t = time.perf_counter()
+                d.ssim(a)
+                t_us.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            ssim(a, b)
+            t_once.append(time.perf_counter() - t)
+        sk, us = statistics.median(t_sk), statistics.median(t_us)
+        rows.append(dict(size=f"{w}x{h}", skimage_ms=sk * 1e3, ours_ms=us * 1e3, ratio=sk / us,
+                         oneshot_ms=statistics.median(t_once) * 1e3, max_diff=diff))
     return rows
 
 
@@ -118,15 +131,30 @@ def bench_processes(fingers: list[str], warmup_s: float = 3.0, window_s: float =
             got[channels.FINGERS[msg.finger]].append(msg.utime)
 
     bus.subscribe("TACTILE_(THUMB|INDEX|MIDDLE|RING|LITTLE)", msgs.tactile_state_t, on_state, queue=500)
+    contact = msgs.sim_contact_t()
+    contact.fingers = [msgs.sim_finger_contact_t() for _ in range(5)]
+
+    def run_for(seconds: float) -> None:
+        """Handle the bus and play the world's part: SIM_CONTACT at 100 Hz, fingers pressing 0..2 mm at 0.5 Hz."""
+        end = time.monotonic() + seconds
+        next_pub = time.monotonic()
+        while time.monotonic() < end:
+            now = time.monotonic()
+            if now >= next_pub:
+                next_pub += 0.01
+                depth = 1.0 - math.cos(math.pi * now)
+                for f in contact.fingers:
+                    f.in_contact, f.indentation_mm, f.force_n = depth > 0.01, depth, 0.4 * depth**1.5
+                contact.utime = int(time.time() * 1e6)
+                bus.publish(channels.SIM_CONTACT, contact)
+            bus.handle(max(0.0, next_pub - time.monotonic()))
+
     try:
-        t_end = time.monotonic() + warmup_s
-        while time.monotonic() < t_end:
-            bus.handle(0.05)
+        run_for(warmup_s)
         cpu0 = {f: _cpu_s(p.pid) for f, p in procs.items()}
         t0 = time.monotonic()
         measuring[0] = True
-        while time.monotonic() < t0 + window_s:
-            bus.handle(0.05)
+        run_for(window_s)
         measuring[0] = False
         elapsed = time.monotonic() - t0
         cpu1 = {f: _cpu_s(p.pid) for f, p in procs.items()}
@@ -192,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {p:.2f} | {skin_force_n(p):.3f} | {m:.4f} | {s:.4f} |")
         return 0
     parts = set(args.only.split(","))
-    print(f"machine: {os.cpu_count()} cores, {_cpu_model()}")
+    print(f"machine: {os.cpu_count()} cores, {_cpu_model()}; load average {os.getloadavg()[0]:.2f} at start")
     if "ssim" in parts:
         print("\n## SSIM (ms per frame; ours = Deformation with the reference's statistics cached)\n")
         print(_table(bench_ssim()))
@@ -212,6 +240,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = bench_processes(list(FINGERS))
         print(_table(rows))
         print(f"\ntotal CPU {sum(r['cpu_percent'] for r in rows):.1f} % of one core")
+    print(f"\nload average {os.getloadavg()[0]:.2f} at the end")
     return 0
 
 
