@@ -24,6 +24,16 @@ PALM_UP = (0.0, 0.0, 0.0)  # tool z (the palm normal) along base +z
 PALM_DOWN = (np.pi, 0.0, 0.0)  # turned 180 degrees about base x
 
 
+def at_pose(pose: np.ndarray, target: tuple[float, ...], tol_m: float = 0.01, tol_rad: float = 0.05) -> bool:
+    """Within tol of a TCP pose (position, and orientation by the angle between the two rotations)."""
+    from gentlegrasp.ur5 import rotation_angle, rotvec_to_matrix
+
+    if np.linalg.norm(np.asarray(pose[:3]) - np.asarray(target[:3])) > tol_m:
+        return False
+    r = rotvec_to_matrix(np.asarray(pose[3:6])).T @ rotvec_to_matrix(np.asarray(target[3:6]))
+    return rotation_angle(r) <= tol_rad
+
+
 @dataclass
 class ExecutiveConfig:
     home: tuple[float, ...] = (0.40, -0.25, 0.35, *PALM_UP)  # TCP pose, base frame (m, axis-angle)
@@ -101,6 +111,7 @@ class Executive:
     target_utime_used: int = 0
     _no_contact_since: int = 0
     _lost: bool = False
+    _homing: bool = False
 
     def _enter(self, phase: int, now: int, detail: str = "") -> None:
         self.phase, self.phase_since, self.detail = phase, now, detail or self.detail
@@ -153,6 +164,14 @@ class Executive:
         if self.phase == S.IDLE:
             if (now - self.started) * 1e-6 < cfg.start_delay_s:
                 return []
+            if self._homing:
+                if not x.motion_done:
+                    return []
+                self._homing = False
+            elif not at_pose(x.tcp_pose, cfg.home):
+                self._homing = True
+                self.detail = "moving home first"
+                return self._move(now, cfg.home, cfg.fast_speed)
             self._enter(S.APPROACH, now, "moving to the operator")
             self.stage = 0
             return self._approach_stage(x)

@@ -125,3 +125,14 @@ def test_contact_lost_while_carrying_is_a_failure() -> None:
     w.run(exe, 40, motion_done=False)
     w.run(exe, 1)
     assert exe.phase == S.RELEASE and exe.outcome == S.OUTCOME_FAILURE
+
+
+def test_moves_home_first_when_not_at_home() -> None:
+    w, exe = World(), Executive()
+    w.tcp = np.array([-0.49, -0.11, 0.43, 2.2214, 2.2214, 0.0])  # a UR's usual start, tool down
+    acts = w.run(exe, 51)
+    assert isinstance(acts[0], Move) and acts[0].pose == exe.cfg.home
+    assert exe.phase == S.IDLE and "home" in exe.detail
+    w.bd = np.array([0.20, 0.10, 0.15])  # the operator, seen from home
+    w.run(exe, 60)
+    assert exe.phase == S.WAIT_OBJECT
