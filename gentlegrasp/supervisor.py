@@ -84,6 +84,7 @@ class Supervisor:
         self.colour = sys.stdout.isatty() if colour is None else colour
         self.procs: dict[str, ManagedProcess] = {}
         self.failed_required: str | None = None
+        self.shutting_down = False
         self._lock = threading.Lock()
         self._table_next = 0.0
         self._table_dirty = True
@@ -201,7 +202,7 @@ class Supervisor:
 
     def _health(self, mp: ManagedProcess, now: float) -> None:
         spec = mp.spec
-        if not spec.heartbeat:
+        if not spec.heartbeat or self.shutting_down:
             return
         age = mp.heartbeat_age(now)
         if age < 0:
@@ -285,6 +286,7 @@ class Supervisor:
 
         The hand is released just before the first group at or above release_before_priority, so
         that whatever commands the grasp (the executive) has stopped and the controller still runs."""
+        self.shutting_down = True
         order = sorted(
             enumerate(self.procs.values()), key=lambda im: (im[1].spec.stop_priority, -im[0])
         )
@@ -312,6 +314,8 @@ class Supervisor:
             deadline = time.monotonic() + (max(mp.spec.stop_timeout_s for mp in live) if sig != signal.SIGKILL else 5)
             while live and time.monotonic() < deadline:
                 time.sleep(0.01)
+                if self.bus:
+                    self.bus.drain()
                 live = [mp for mp in live if mp.popen.poll() is None]
             if live and sig != signal.SIGKILL:
                 self.say(f"{', '.join(m.spec.name for m in live)} still running after {sig.name}")
