@@ -51,6 +51,7 @@ class ExecutiveConfig:
     near_distance_m: float = 0.15  # the last stretch starts this far from the goal
     accel: float = 0.5  # m/s^2
     wait_object_timeout_s: float = 15.0
+    grasp_after_s: float = 2.0  # close anyway this long after arriving (0 = only on tactile contact)
     grasp_timeout_s: float = 8.0
     release_time_s: float = 1.5
     release_open_ticks: float = 1500.0  # hand considered open below this
@@ -184,7 +185,12 @@ class Executive:
             return []
         if self.phase == S.WAIT_OBJECT:
             if x.contact:
-                self._enter(S.GRASP, now, "grasping")
+                self._enter(S.GRASP, now, "grasping (object felt)")
+                return [Grasp(msgs.grasp_request_t.GRASP)]
+            if cfg.grasp_after_s > 0 and self._elapsed(now) > cfg.grasp_after_s:
+                # An object laid on the palm of the open hand touches no fingertip: close on it; the
+                # controller's approach phase finds it (or the grasp times out on an empty hand).
+                self._enter(S.GRASP, now, "grasping (object laid on the palm)")
                 return [Grasp(msgs.grasp_request_t.GRASP)]
             if self._elapsed(now) > cfg.wait_object_timeout_s:
                 self.outcome = S.OUTCOME_FAILURE

@@ -136,3 +136,16 @@ def test_moves_home_first_when_not_at_home() -> None:
     w.bd = np.array([0.20, 0.10, 0.15])  # the operator, seen from home
     w.run(exe, 60)
     assert exe.phase == S.WAIT_OBJECT
+
+
+def test_grasps_on_contact_or_after_the_grace_time() -> None:
+    w, exe = World(), Executive(ExecutiveConfig(grasp_after_s=2.0))
+    w.run(exe, 60)
+    assert exe.phase == S.WAIT_OBJECT
+    w.run(exe, 150)
+    assert exe.phase == S.WAIT_OBJECT
+    acts = w.run(exe, 60)
+    assert exe.phase == S.GRASP and any(isinstance(a, Grasp) and a.mode == R.GRASP for a in acts)
+    w, exe = World(), Executive(ExecutiveConfig(grasp_after_s=0))
+    w.run(exe, 60 + 500)
+    assert exe.phase == S.WAIT_OBJECT
