@@ -77,6 +77,8 @@ class Recorder:
         self._rx_done = threading.Event()
         self._stop_wr = threading.Event()
         self.sub = bus.lc.subscribe(channels, self._on_message)
+        if self.sub is None:  # LCM returns no subscription for a regex it cannot compile
+            raise re.error(f"LCM refused the channel regex {channels!r}")
         self.sub.set_queue_capacity(100_000)
         self._rx = threading.Thread(target=self._rx_loop, name="logger-rx", daemon=True)
         self._wr = threading.Thread(target=self._wr_loop, name="logger-wr", daemon=True)
@@ -96,11 +98,11 @@ class Recorder:
         if self.exclude is not None and self.exclude.fullmatch(channel):
             self.excluded += 1
             return
+        seq = self._seq.get(channel, 0)  # per channel, counts drops too: a gap in sequence = dropped here
+        self._seq[channel] = seq + 1
         if self.bytes_in - self.bytes_out + len(data) > self.max_queue_bytes:
             self.dropped += 1
             return
-        seq = self._seq.get(channel, 0)
-        self._seq[channel] = seq + 1
         self.bytes_in += len(data)
         self.q.append((channel, data, t, seq))
 
@@ -241,6 +243,12 @@ def main(argv: list[str] | None = None) -> int:
     if hasattr(signal, "SIGXFSZ"):
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     stop = StopFlag().install()
+    for opt, rx in (("--channels", args.channels), ("--exclude", args.exclude)):
+        try:
+            re.compile(rx or "")
+        except re.error as exc:
+            print(f"{args.name}: error: bad {opt} regex {rx!r}: {exc}", file=sys.stderr)
+            return 2
     url = with_recv_buffer(resolve_url(args.lcm_url), int(args.recv_buf_mb * 1024 * 1024))
     try:
         bus = Bus(url, name=args.name)
@@ -267,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
         rec = Recorder(bus, writer, channels=args.channels, exclude=args.exclude, flush_s=args.flush_s,
                        max_queue_bytes=int(args.max_queue_mb * 1e6), retry_s=args.retry_s)
     except re.error as exc:
-        print(f"{args.name}: error: bad --exclude regex: {exc}", file=sys.stderr)
+        print(f"{args.name}: error: bad --channels/--exclude regex: {exc}", file=sys.stderr)
+        writer.close()
         return 2
     rec.start()
     log.info("recording %s to %s%s", args.channels, writer.path, " (+ JSON copies)" if args.json else "")

@@ -273,9 +273,31 @@ def test_channel_filters(procs, lcm_url, watch, tmp_path):
 
 
 def test_bad_regex_and_help(procs, tmp_path):
-    p = start_logger(procs, tmp_path / "x.mcap", "--exclude", "([")
-    out, _ = p.communicate(timeout=10)
-    assert p.returncode == 2 and "bad --exclude regex" in out.decode()
+    for opt in ("--exclude", "--channels"):
+        p = start_logger(procs, tmp_path / f"x{opt}.mcap", opt, "([")
+        out, _ = p.communicate(timeout=20)
+        assert p.returncode == 2 and "regex" in out.decode() and "Traceback" not in out.decode(), out
+        assert not (tmp_path / f"x{opt}.mcap").exists()  # bad configuration: no file
     r = subprocess.run([sys.executable, "procs/logger.py", "--help"], cwd=Path(__file__).resolve().parent.parent,
                        capture_output=True, text=True)
     assert r.returncode == 0 and "--rotate-mb" in r.stdout and "--flush-s" in r.stdout
+
+
+def test_queue_overflow_drops_are_counted_and_visible_as_sequence_gaps(procs, lcm_url, watch, tmp_path):
+    out = tmp_path / "run.mcap"
+    p = start_logger(procs, out, "--max-queue-mb", "0.003")  # room for ~30 messages
+    watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+    pub = Bus(lcm_url)
+    for i in range(3000):  # one burst, faster than the writer thread takes them off
+        pub.publish_raw(HAND_STATE, hand_state(i))
+    watch.wait_state(msgs.heartbeat_t.DEGRADED, proc=p)
+    time.sleep(0.3)
+    code, err = stop_logger(p)
+    assert code == 0
+    c = dict(zip(watch.beats[-1].counter_names, watch.beats[-1].counter_values, strict=True))
+    assert c["dropped"] > 0 and c["written"] + c["dropped"] == c["received"]
+    got = [m for m in ml.iter_messages(out, channels=[HAND_STATE])]
+    seqs = [m.sequence for m in got]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    assert 0 < seqs[-1] + 1 - len(seqs) <= c["dropped"]  # each gap is a counted drop
+    assert [m.msg.seq for m in got] == seqs  # the logger's sequence counts every received message

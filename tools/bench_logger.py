@@ -114,9 +114,52 @@ def start_loggers(tmp: Path, tag: str, json_copy: bool, extra: list[str] | None 
          "--json" if json_copy else "--no-json", *(extra or [])],
         stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )
-    theirs = subprocess.Popen([lcm_logger_bin(), "-q", "-f", str(lcmfile)], cwd=ROOT)
-    time.sleep(1.0)  # both subscribed
+    theirs = subprocess.Popen([lcm_logger_bin(), "-q", "-f", "-l", lcm_logger_url(), str(lcmfile)], cwd=ROOT)
+    wait_ready(ours, lcmfile)
     return ours, theirs, out, lcmfile
+
+
+def wait_ready(ours: subprocess.Popen, lcmfile: Path | None = None, timeout: float = 60.0) -> None:
+    """Until our logger reports OK and lcm-logger has written a probe message (a loaded machine can
+    take seconds to start Python): no benchmark traffic may go out before both listen."""
+    import lcm
+
+    import gentlegrasp_msgs as msgs
+
+    lc = lcm.LCM()
+    ok = []
+
+    def on_hb(_ch: str, data: bytes) -> None:
+        try:
+            hb = msgs.heartbeat_t.decode(data)
+        except ValueError:
+            return
+        if hb.pid == ours.pid and hb.state == msgs.heartbeat_t.OK:
+            ok.append(hb)
+
+    sub = lc.subscribe("HEARTBEAT", on_hb)
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        lc.handle_timeout(100)
+        if ours.poll() is not None:
+            raise SystemExit(f"logger exited: {ours.stderr.read() if ours.stderr else ''}")
+        if ok and (lcmfile is None or (lcmfile.exists() and lcmfile.stat().st_size > 0)):
+            lc.unsubscribe(sub)
+            time.sleep(0.2)
+            return
+        if ok:
+            lc.publish("BENCH_PROBE", b"probe")
+    raise SystemExit(f"loggers did not start within {timeout:.0f} s")
+
+
+LCM_LOGGER_BUF = True  # give lcm-logger the same 4 MB socket buffer as our logger (fair comparison)
+
+
+def lcm_logger_url() -> str:
+    url = os.environ["LCM_DEFAULT_URL"]
+    if LCM_LOGGER_BUF and "recv_buf_size" not in url:
+        url += ("&" if "?" in url else "?") + "recv_buf_size=4194304"
+    return url
 
 
 def stop(p: subprocess.Popen, sig: int = signal.SIGTERM) -> str:
@@ -216,7 +259,7 @@ def bench_kill(trials: int, rate: float, tmp: Path, flush_s: float = 0.25) -> di
             [PY, str(ROOT / "procs/logger.py"), "--out", str(out), "--log-level", "WARNING",
              "--flush-s", str(flush_s)], cwd=ROOT, stderr=subprocess.DEVNULL,
         )
-        time.sleep(1.0)
+        wait_ready(ours)
         rec = tmp / f"kill{k}.json"
         pub = subprocess.Popen([PY, __file__, "_publish", "small", str(rate), "4", "4", "0", str(rec)],
                                stdout=subprocess.PIPE, text=True, cwd=ROOT)
@@ -248,20 +291,21 @@ def bench_replay(mcap: Path, tmp: Path) -> dict:
     from gentlegrasp import mcaplog
 
     n = sum(1 for _ in mcaplog.iter_messages(mcap, decode=False, on_problem=None))
-    lcmfile = tmp / "replay_capture.lcm"
-    theirs = subprocess.Popen([lcm_logger_bin(), "-q", "-f", str(lcmfile)], cwd=ROOT)
-    time.sleep(0.5)
+    n_bench = sum(count_mcap(mcap, "BENCH_").values())
+    ours, theirs, out, lcmfile = start_loggers(tmp, "replay_capture", False)
     t0 = time.monotonic()
     r = subprocess.run([PY, str(ROOT / "tools/replay.py"), "--fast", str(mcap)],
                        capture_output=True, text=True, cwd=ROOT)
     wall = time.monotonic() - t0
-    time.sleep(0.5)
+    time.sleep(1.0)
+    stop(ours)
     stop(theirs)
     m = re.search(r"published (\d+) messages in ([\d.]+) s \((\d+) msg/s\)", r.stderr)
-    got = sum(1 for _ in mcaplog.iter_lcm_log(lcmfile, on_problem=None))
+    got = sum(count_lcm(lcmfile, "BENCH_").values())
+    got_ours = sum(count_mcap(mcaplog.series_paths(out), "BENCH_").values())
     return {"bench": "replay --fast", "messages": n, "published": int(m.group(1)) if m else None,
             "replay_rate_msg_s": int(m.group(3)) if m else None, "wall_s_incl_startup": round(wall, 2),
-            "lcm_logger_captured": got}
+            "bench_messages": n_bench, "ours_captured": got_ours, "lcm_logger_captured": got}
 
 
 def bench_system(seconds: float, json_copy: bool, tmp: Path) -> dict:
@@ -304,9 +348,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--both", action="store_true", help="run small/large with and without JSON")
     ap.add_argument("--trials", type=int, default=5)
     ap.add_argument("--kill-rate", type=float, default=2000)
+    ap.add_argument("--lcm-logger-default-buffer", action="store_true",
+                    help="run lcm-logger with the URL as is (LCM's default 208 kB socket buffer)")
     ap.add_argument("--keep", type=Path, default=None, help="keep the recordings in this directory")
     ap.add_argument("--out", type=Path, default=None, help="also write the results as JSON here")
     args = ap.parse_args(argv)
+    global LCM_LOGGER_BUF
+    LCM_LOGGER_BUF = not args.lcm_logger_default_buffer
     os.environ.setdefault("LCM_DEFAULT_URL", f"udpm://239.255.76.67:{7800 + os.getpid() % 100}?ttl=0")
     results = {"machine": machine(), "lcm_url": os.environ["LCM_DEFAULT_URL"], "results": []}
     print(f"# {results['machine']}", flush=True)
