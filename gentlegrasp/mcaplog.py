@@ -21,6 +21,7 @@ every message that is intact.
 from __future__ import annotations
 
 import base64
+import errno
 import heapq
 import json
 import logging
@@ -471,8 +472,6 @@ class LogWriteError(OSError):
 
 
 def _describe_oserror(exc: OSError) -> str:
-    import errno
-
     hints = {
         errno.ENOSPC: "disk full",
         errno.EDQUOT: "disk quota exceeded",

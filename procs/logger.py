@@ -47,11 +47,13 @@ class Recorder:
 
     def __init__(
         self, bus: Bus, writer: mcaplog.LogWriter, *, channels: str, exclude: str | None,
-        flush_s: float, max_queue_bytes: int, retry_s: float,
+        flush_s: float, max_queue_bytes: int, retry_s: float, json_exclude: str | None = None,
     ) -> None:
         self.bus = bus
         self.writer = writer
         self.exclude = re.compile(exclude) if exclude else None
+        self._json_rx = re.compile(json_exclude) if json_exclude else None
+        self._json_ok: dict[str, bool] = {}  # per channel: write a JSON copy?
         self.flush_s = flush_s
         self.max_queue_bytes = max_queue_bytes
         self.json_high_water = max_queue_bytes // 8  # above this backlog, skip JSON copies
@@ -139,8 +141,9 @@ class Recorder:
                 if now >= retry_at:
                     retry_at = self._retry(now)
                 continue
-            want_json = w.json and (self.bytes_in - self.bytes_out) < self.json_high_water
-            if w.json and not want_json:
+            want_json = w.json and self._json_wanted(channel)
+            if want_json and (self.bytes_in - self.bytes_out) >= self.json_high_water:
+                want_json = False
                 self.json_skipped += 1
             try:
                 w.write(channel, data, t, sequence=seq, json=want_json)
@@ -155,6 +158,12 @@ class Recorder:
                 next_flush = now + self.flush_s
                 self._flush()
         self._flush()
+
+    def _json_wanted(self, channel: str) -> bool:
+        ok = self._json_ok.get(channel)
+        if ok is None:
+            ok = self._json_ok[channel] = self._json_rx is None or self._json_rx.fullmatch(channel) is None
+        return ok
 
     def _flush(self) -> None:
         if self.writer.broken is not None:
@@ -220,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--json", action=argparse.BooleanOptionalAction, default=False,
                     help="also write decoded JSON copies (<CHANNEL>/json) for Foxglove (default off; "
                          "the supervisor turns it on in simulation)")
+    ap.add_argument("--json-exclude", default=None, metavar="REGEX",
+                    help="channels recorded raw only, without a JSON copy (e.g. 'TACTILE_PREVIEW_.*')")
     ap.add_argument("--rotate-mb", type=float, default=None, help="start a new file after N MB")
     ap.add_argument("--rotate-s", type=float, default=None, help="start a new file after S seconds")
     ap.add_argument("--chunk-kb", type=float, default=64, help="MCAP chunk size (default 64 KB)")
@@ -243,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     if hasattr(signal, "SIGXFSZ"):
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     stop = StopFlag().install()
-    for opt, rx in (("--channels", args.channels), ("--exclude", args.exclude)):
+    for opt, rx in (("--channels", args.channels), ("--exclude", args.exclude), ("--json-exclude", args.json_exclude)):
         try:
             re.compile(rx or "")
         except re.error as exc:
@@ -273,7 +284,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         rec = Recorder(bus, writer, channels=args.channels, exclude=args.exclude, flush_s=args.flush_s,
-                       max_queue_bytes=int(args.max_queue_mb * 1e6), retry_s=args.retry_s)
+                       max_queue_bytes=int(args.max_queue_mb * 1e6), retry_s=args.retry_s,
+                       json_exclude=args.json_exclude)
     except re.error as exc:
         print(f"{args.name}: error: bad --channels/--exclude regex: {exc}", file=sys.stderr)
         writer.close()

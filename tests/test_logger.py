@@ -13,7 +13,10 @@ import time
 from pathlib import Path
 
 import pytest
+from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp import mcaplog as ml
@@ -124,11 +127,12 @@ def test_records_every_channel_byte_exact_and_finishes_cleanly(procs, lcm_url, w
 
 def test_json_copies(procs, lcm_url, watch, tmp_path):
     out = tmp_path / "run.mcap"
-    p = start_logger(procs, out, "--json")
+    p = start_logger(procs, out, "--json", "--json-exclude", "TACTILE_PREVIEW_.*")
     watch.wait_state(msgs.heartbeat_t.OK, proc=p)
     pub = Bus(lcm_url)
     for i in range(50):
         pub.publish_raw(HAND_STATE, hand_state(i))
+        pub.publish("TACTILE_PREVIEW_THUMB", msgs.tactile_preview_t())
         time.sleep(0.001)
     time.sleep(0.3)
     code, err = stop_logger(p)
@@ -136,6 +140,8 @@ def test_json_copies(procs, lcm_url, watch, tmp_path):
     js = [m for m in ml.iter_messages(out, include_json=True) if m.channel == HAND_STATE + ml.JSON_SUFFIX]
     assert [m.msg["seq"] for m in js] == list(range(50))
     assert js[3].msg["position"] == [3, 0, 0] and js[3].encoding == "json"
+    topics = {m.channel for m in ml.iter_messages(out, include_json=True)}
+    assert "TACTILE_PREVIEW_THUMB" in topics and "TACTILE_PREVIEW_THUMB/json" not in topics
 
 
 def test_sigkill_loses_at_most_the_documented_bound(procs, lcm_url, watch, tmp_path):
@@ -166,6 +172,16 @@ def test_sigkill_loses_at_most_the_documented_bound(procs, lcm_url, watch, tmp_p
     problems: list[ml.LogProblem] = []
     got = [m.msg.seq for m in ml.iter_messages(out, channels=[HAND_STATE], on_problem=problems.append)]
     assert [pr.kind for pr in problems] == ["unfinished"]  # readable, nothing damaged
+    # the mcap library's own stream reader reads the same messages (it ends with EndOfFile: no footer)
+    theirs = []
+    with open(out, "rb") as f:
+        try:
+            for rec in StreamReader(f).records:
+                if isinstance(rec, McapMessage):
+                    theirs.append(rec)
+        except EndOfFile:
+            pass
+    assert len([m for m in theirs if m.data[:8] == msgs.hand_state_t._get_packed_fingerprint()]) == len(got)
     assert got == list(range(len(got))), "what survives a SIGKILL is a prefix, without holes"
     before = [(s, u) for s, u in sent if u <= t_kill]
     lost = [(s, u) for s, u in before if s >= len(got)]
