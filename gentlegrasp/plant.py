@@ -211,7 +211,7 @@ def solve_link_equilibrium(
 
     lo = np.zeros(NUM_FINGERS)
     hi = free.copy()
-    q = free.copy() if guess is None else np.clip(np.asarray(guess, dtype=float), 0.0, free)
+    q = free.copy() if guess is None else np.minimum(np.maximum(np.asarray(guess, dtype=float), 0.0), free)
     f = f_free
     converged = False
     for _ in range(60):
@@ -231,6 +231,10 @@ def solve_link_equilibrium(
         f = np.asarray(contact.finger_forces(q), dtype=float)
     f = np.where(blocked, f, f_free)
     return q, f
+
+
+def _clamp(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else (hi if x > hi else float(x))
 
 
 class SoftHandPlant:
@@ -313,12 +317,12 @@ class SoftHandPlant:
             self._filter_estimate(h)
             return
         vmax = p.max_speed_ticks_s
-        v_cmd = float(np.clip(p.position_gain_per_s * (self.reference - m0), -vmax, vmax))
+        v_cmd = _clamp(p.position_gain_per_s * (self.reference - m0), -vmax, vmax)
         if v_cmd > 0.0:  # closing works against the load: torque-speed line
             v_cmd *= max(0.0, 1.0 - load0 / p.stall_current_ma)
-        dv = float(np.clip(v_cmd - self.motor_velocity, -p.max_accel_ticks_s2 * h, p.max_accel_ticks_s2 * h))
+        dv = _clamp(v_cmd - self.motor_velocity, -p.max_accel_ticks_s2 * h, p.max_accel_ticks_s2 * h)
         v = self.motor_velocity + dv
-        m1 = float(np.clip(m0 + v * h, 0.0, float(p.max_ticks)))
+        m1 = _clamp(m0 + v * h, 0.0, float(p.max_ticks))
         q1, f1 = self._fingers_at(m1)
         load1 = p.idle_current_ma + self._load_current(q1, f1)
         if load1 > p.current_limit_ma and m1 >= m0:

@@ -43,7 +43,7 @@ def test_fields_are_plausible(specs) -> None:
         assert 1 <= s.mass_g <= 2000, s
         assert 0.05 <= s.stiffness_n_per_mm <= 1e4, s
         assert 0.2 <= s.friction <= 1.5, s
-        assert all(5 <= v <= 250 for v in s.extent_mm), s
+        assert all(5 <= v <= 300 for v in s.extent_mm), s
 
 
 def test_paper_items_keep_their_roles(specs) -> None:

@@ -93,7 +93,7 @@ class SeriesSpring:
         """dF/dp (N/mm) of the table's segment at p, for Newton steps and the world's load balance."""
         p = np.maximum(0.0, np.asarray(p, dtype=float))
         idx = np.searchsorted(self.p_grid, p, side="right") - 1
-        return self._seg_slope[np.clip(idx, 0, self._seg_slope.size - 1)]
+        return self._seg_slope[np.minimum(np.maximum(idx, 0), self._seg_slope.size - 1)]
 
     def force_and_stiffness(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.force_n(p), self.stiffness(p)
@@ -308,7 +308,7 @@ class ObjectContact:
         g = self.geometry
         if d <= 0.0:
             return g.support.copy()
-        return g.support * np.clip(1.0 - d / g.escape_mm, 0.0, 1.0)
+        return g.support * np.minimum(np.maximum(1.0 - d / g.escape_mm, 0.0), 1.0)
 
     def support_grid(self, deltas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(support, approach) for many deltas at once, shape (len(deltas), 5)."""
@@ -316,7 +316,7 @@ class ObjectContact:
         d = np.asarray(deltas, dtype=float)[:, None]
         e = g.escape_mm[None, :]
         dd = np.minimum(np.maximum(d, 0.0), e)
-        sup = np.where(d <= 0.0, g.support, g.support * np.clip(1.0 - d / e, 0.0, 1.0))
+        sup = np.where(d <= 0.0, g.support, g.support * np.minimum(np.maximum(1.0 - d / e, 0.0), 1.0))
         app = np.where(d <= 0.0, g.support * d, g.support * (dd - dd * dd / (2.0 * e)))
         return sup, app
 

@@ -71,7 +71,7 @@ class WorldParams:
     placement_sd_yaw_deg: float = 6.0
     # Scene (metres, robot base frame). The executive's bin pose is (0.25, -0.50, 0.30) palm down.
     bin_center_xy: tuple[float, float] = (0.25, -0.50)
-    bin_half_size_xy: tuple[float, float] = (0.18, 0.18)
+    bin_half_size_xy: tuple[float, float] = (0.15, 0.15)
     bin_floor_z: float = 0.0
     floor_z: float = 0.0
     operator_palm_m: tuple[float, float, float] = (0.55, 0.10, 0.30)
@@ -200,13 +200,16 @@ class World:
         hand: HandGeometry | None = None,
         skin_force=None,
         state: int = ON_OPERATOR,
+        plant: SoftHandPlant | None = None,
     ) -> None:
         self.spec = spec
         self.params = params or WorldParams()
         self.hand = hand or HandGeometry()
         self.rng = np.random.default_rng(seed)
         self._skin_force = skin_force
-        self.plant = SoftHandPlant(plant_params)
+        # A new trial may carry on with the same hand (the one behind the firmware emulator's pty).
+        self.plant = plant if plant is not None else SoftHandPlant(plant_params)
+        self.plant.set_contact(None)  # no object in the hand until place_in_hand()
         self.contact: ObjectContact | None = None
         self.state = state
         self.time_s = 0.0
@@ -315,9 +318,9 @@ class World:
             # No balance: the tips hold what they can at the best delta, friction must take the rest.
             leftover = fz - sup_max
             target = float(cand[best])
-            step = float(np.clip(target - delta, -p.max_delta_step_mm, p.max_delta_step_mm))
+            step = min(max(target - delta, -p.max_delta_step_mm), p.max_delta_step_mm)
         else:
-            step = float(np.clip(net_out / kz, -p.max_delta_step_mm, p.max_delta_step_mm))
+            step = min(max(net_out / kz, -p.max_delta_step_mm), p.max_delta_step_mm)
         delta_new = delta + step
         self._palm_force = k_palm * max(0.0, -delta_new)
 
@@ -350,7 +353,7 @@ class World:
         # in-plane rotation (about the palm normal): friction of the spread contacts and the palm
         tau_z = abs(ex * load[1] - ey * load[0] + inertia[2] * alpha[2])
         cap_z = mu * f_tot * r_grip + mu_palm * palm_f * p.palm_radius_mm * 1e-3
-        lin_n = float(np.linalg.norm(lin))
+        lin_n = math.sqrt(float(lin[0] * lin[0] + lin[1] * lin[1] + lin[2] * lin[2]))
         util = math.hypot(_ratio(lin_n, cap_lin), _ratio(tau_z, cap_z))
         # tilting (about in-plane axes): the palm takes it when loaded; else the fingertips' couple
         if palm_f <= 0.0:
@@ -405,7 +408,7 @@ class World:
             self._shear = np.zeros((NUM_FINGERS, 2))
 
         # --- has it left the hand? ------------------------------------------------------------
-        along = float(np.linalg.norm(self.slip_xy_mm))
+        along = math.hypot(float(self.slip_xy_mm[0]), float(self.slip_xy_mm[1]))
         d_xy = self.slip_xy_mm / max(along, 1e-12)
         half_len = 0.5 * float(abs(d_xy[0]) * spec.extent_mm[0] + abs(d_xy[1]) * spec.extent_mm[1])
         out_slip = along > max(p.slip_escape_min_mm, half_len)
