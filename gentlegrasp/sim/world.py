@@ -228,6 +228,7 @@ class World:
         self._position = np.asarray(self.params.operator_palm_m, dtype=float).copy()
         self._velocity = np.zeros(3)
         self._rotation = np.eye(3)
+        self._yaw = np.eye(3)
 
     # -- scenario ---------------------------------------------------------------------------------
     def draw_placement(self) -> Placement:
@@ -241,6 +242,7 @@ class World:
             raise RuntimeError(f"cannot place: object is {STATE_NAMES[self.state]}")
         pl = placement if placement is not None else self.draw_placement()
         self.contact = ObjectContact(self.spec, pl, self.hand, self._skin_force)
+        self._yaw = rotvec_matrix([0.0, 0.0, math.radians(pl.yaw_deg)])
         self.plant.set_contact(self.contact)
         self.state = IN_HAND
         self.slip_mm, self.slip_xy_mm = 0.0, np.zeros(2)
@@ -280,8 +282,9 @@ class World:
         c = self.contact
         q = self.plant.finger_closure
         p_obj, _ = c.penetration_mm(q)
-        f = np.where(p_obj > 0.0, c.object_spring.force_n(p_obj), 0.0)
-        return f, c.contact_stiffness(q), q
+        pressing = p_obj > 0.0
+        f, k = c.object_spring.force_and_stiffness(p_obj)
+        return np.where(pressing, f, 0.0), np.where(pressing, k, 0.0), q
 
     def _in_hand(self, h: float) -> None:
         p, c, spec = self.params, self.contact, self.spec
@@ -302,23 +305,26 @@ class World:
         palm = k_palm * max(0.0, -delta)
         fz = float(load[2])
         support = float(np.sum(s_now * f))
-        # Largest support reachable by moving further out (the tips follow through their links).
-        esc = c.geometry.escape_mm[np.isfinite(c.geometry.escape_mm)]
-        far = max(delta, float(np.max(esc))) if esc.size else delta
-        cand = np.linspace(delta, far, 24)
-        a_now = c.approach_mm(delta)
-        sup_g, app_g = c.support_grid(cand)
-        sup_cand = np.sum(sup_g * np.maximum(0.0, f + k_ser * (app_g - a_now)), axis=1)
-        best = int(np.argmax(sup_cand))
-        sup_max = float(sup_cand[best])
+        # Largest support reachable by moving further out (the tips follow through their links); only
+        # needed when the present support does not already carry the load.
+        if fz > support:
+            esc = c.geometry.escape_mm[np.isfinite(c.geometry.escape_mm)]
+            far = max(delta, float(np.max(esc))) if esc.size else delta
+            cand = np.linspace(delta, far, 24)
+            a_now = c.approach_mm(delta)
+            sup_g, app_g = c.support_grid(cand)
+            sup_cand = np.sum(sup_g * np.maximum(0.0, f + k_ser * (app_g - a_now)), axis=1)
+            best = int(np.argmax(sup_cand))
+            sup_max, best_delta = float(sup_cand[best]), float(cand[best])
+        else:
+            sup_max, best_delta = support, delta
         leftover = 0.0
         net_out = palm + fz - support  # net force pushing the object out of the palm (N)
         kz = float(np.sum(s_now**2 * k_ser)) + (k_palm if delta <= 0.0 else 0.0) + 1e-3
         if fz > sup_max and net_out > 0.0:
             # No balance: the tips hold what they can at the best delta, friction must take the rest.
             leftover = fz - sup_max
-            target = float(cand[best])
-            step = min(max(target - delta, -p.max_delta_step_mm), p.max_delta_step_mm)
+            step = min(max(best_delta - delta, -p.max_delta_step_mm), p.max_delta_step_mm)
         else:
             step = min(max(net_out / kz, -p.max_delta_step_mm), p.max_delta_step_mm)
         delta_new = delta + step
@@ -457,7 +463,7 @@ class World:
             ]) * 1e-3
             r = self.motion.rotation
             self._position = np.asarray(self.motion.position_m, dtype=float) + r @ local
-            self._rotation = r @ rotvec_matrix([0.0, 0.0, math.radians(c.placement.yaw_deg)])
+            self._rotation = r @ self._yaw
         elif self.state in (ON_OPERATOR, ON_TABLE):
             self._position = np.asarray(self.params.operator_palm_m, dtype=float).copy()
 
