@@ -200,29 +200,41 @@ def _fit(text: str, width: int) -> str:
 CHANNEL_HEADER = ("CHANNEL", "TYPE", "MSGS", "HZ", "PERIOD", "JITTER", "MAXGAP", "BANDWIDTH", "UNDEC", "AGE")
 
 
-def channel_table(rows: Sequence[ChannelRow], width: int = 120) -> list[str]:
-    """The channel table as text lines (header first); the type column takes what width is left."""
-    name_w = max([7] + [len(r.name) for r in rows])
-    name_w = min(name_w, 28)
-    fixed = [8, 7, 8, 8, 8, 10, 5, 5]  # MSGS HZ PERIOD JITTER MAXGAP BANDWIDTH UNDEC AGE
-    type_w = max(8, min(26, width - name_w - sum(fixed) - len(fixed) - 2))
+_COLUMN_W = {"MSGS": 8, "HZ": 7, "PERIOD": 8, "JITTER": 8, "MAXGAP": 8, "BANDWIDTH": 10, "UNDEC": 5, "AGE": 5}
+_DROP_FIRST = ("MAXGAP", "PERIOD", "AGE")  # left out, in this order, when the screen is too narrow
 
-    def line(cells: Sequence[str]) -> str:
-        widths = [name_w, type_w, *fixed]
-        parts = [_fit(cells[0], widths[0]).ljust(widths[0]), _fit(cells[1], widths[1]).ljust(widths[1])]
-        parts += [_fit(c, w).rjust(w) for c, w in zip(cells[2:], widths[2:], strict=True)]
+
+def channel_table(rows: Sequence[ChannelRow], width: int = 120) -> list[str]:
+    """The channel table as text lines (header first). The type column takes what width is left; on
+    narrow screens MAXGAP, then PERIOD, then AGE are left out so that the rest stays readable."""
+    name_w = min(28, max([7] + [len(r.name) for r in rows]))
+    cols = list(CHANNEL_HEADER[2:])
+    min_type = 12
+
+    def need(cs: list[str]) -> int:
+        return name_w + min_type + sum(_COLUMN_W[c] + 1 for c in cs) + 1
+
+    for c in _DROP_FIRST:
+        if need(cols) <= width:
+            break
+        cols.remove(c)
+    type_w = max(8, min(26, width - need(cols) + min_type))
+
+    def line(cells: dict[str, str]) -> str:
+        parts = [_fit(cells["CHANNEL"], name_w).ljust(name_w), _fit(cells["TYPE"], type_w).ljust(type_w)]
+        parts += [_fit(cells[c], _COLUMN_W[c]).rjust(_COLUMN_W[c]) for c in cols]
         return " ".join(parts)[:width]
 
-    out = [line(CHANNEL_HEADER)]
+    out = [line({c: c for c in CHANNEL_HEADER})]
     for r in rows:
         s = r.stats
         ms = lambda x: f"{x * 1e3:.1f}ms" if x else "-"  # noqa: E731
-        out.append(line((
-            r.name, short_type(r.type_name), str(s.count),
-            f"{s.rate_hz:.1f}" if not s.stale else "stale",
-            ms(s.period_s), ms(s.jitter_s), ms(s.max_gap_s), fmt_bytes_rate(s.bandwidth_Bps),
-            str(r.undecodable), fmt_age(s.age_s),
-        )))
+        out.append(line({
+            "CHANNEL": r.name, "TYPE": short_type(r.type_name), "MSGS": str(s.count),
+            "HZ": f"{s.rate_hz:.1f}" if not s.stale else "stale", "PERIOD": ms(s.period_s),
+            "JITTER": ms(s.jitter_s), "MAXGAP": ms(s.max_gap_s), "BANDWIDTH": fmt_bytes_rate(s.bandwidth_Bps),
+            "UNDEC": str(r.undecodable), "AGE": fmt_age(s.age_s),
+        }))
     return out
 
 

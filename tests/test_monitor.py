@@ -111,6 +111,10 @@ def test_tables_and_message_tree():
     assert lines[0].split()[:4] == ["CHANNEL", "TYPE", "MSGS", "HZ"]
     assert lines[1].split()[:4] == [HAND_STATE, "hand_state_t", "11", "500.0"]
     assert all(len(x) <= 100 for x in lines)
+    narrow = ms.channel_table(tt.rows(0.02), width=80)
+    assert all(len(x) <= 80 for x in narrow)
+    assert narrow[0].split() == ["CHANNEL", "TYPE", "MSGS", "HZ", "JITTER", "BANDWIDTH", "UNDEC", "AGE"]
+    assert narrow[1].split()[1] == "hand_state_t"  # the type still fits
     assert all(len(x) <= 60 for x in ms.channel_table(tt.rows(0.02), width=60))
 
     pt = msgs.process_table_t()
