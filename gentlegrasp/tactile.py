@@ -4,27 +4,31 @@ The numbers equal scikit-image's ``structural_similarity(image, reference, data_
 defaults (7x7 uniform window, sample covariance, K1 = 0.01, K2 = 0.03, mean over the map with a 3 px
 border cropped) to well within 1e-6, for any pair of uint8 greyscale images of the same size.
 
-Why it is fast and still exact:
-
-* The reference frame does not change during a grasp, so its window statistics are computed once
-  (:class:`Deformation`); a frame then costs three box filters and a handful of array operations.
-* Every window statistic of uint8 data is an integer, so the box filters run on integers
-  (``cv2.boxFilter``/``sqrBoxFilter`` to CV_32S, ``normalize=False``) and the variance/covariance
-  numerators ``N*sum(x^2) - sum(x)^2`` are formed exactly (they fit in int32; ``addWeighted``
-  computes in double before rounding). This removes the cancellation ``E[x^2] - mu^2`` that makes
-  naive float32 SSIM fail on bright, flat images.
-* After that every quantity is a sum of non-negative terms or a product/quotient, so the rest runs
-  in float32 (twice the SIMD width of float64) with a bounded error: each per-pixel SSIM is off by
-  at most about ten float32 roundings (~6e-7, typically ~1e-8), and the mean is accumulated in double.
-* All buffers are allocated once per frame size and reused in place; a large frame is processed in
-  strips of rows so that the working set stays in cache. The box filters' 3 px borders are computed
-  and ignored; only the cropped interior that skimage averages is summed. OpenCV releases the GIL in every call, so a
-  capture thread keeps running while a frame is measured.
-
 With window sums Sx, Sy, Sxx, Syy, Sxy over N = 49 pixels, skimage's map is
 ``S = (2 Sx Sy + C1 N^2)(2 Vxy + C2 N(N-1)) / ((Sx^2 + Sy^2 + C1 N^2)(Vx + Vy + C2 N(N-1)))`` where
 ``Vx = N Sxx - Sx^2``, ``Vy = N Syy - Sy^2``, ``Vxy = N Sxy - Sx Sy`` (the 1/N^2 and 1/(N(N-1))
 factors cancel between numerator and denominator).
+
+Why it is fast and still exact:
+
+* The reference frame does not change during a grasp, so its window statistics (Sy, Syy) are
+  computed once (:class:`Deformation`); a frame costs its own three window sums and the formula.
+* Every window statistic of uint8 data is an integer, and so are the variance/covariance numerators
+  ``N*sum(x^2) - sum(x)^2``: they are formed exactly (in int32 or float64, both exact here). That
+  removes the cancellation ``E[x^2] - mu^2`` that makes a naive float32 SSIM fail on bright flat images.
+* Two interchangeable kernels (``backend``):
+
+  - ``"numba"`` (the default when numba is installed): one compiled pass over the frame with
+    running column sums, 7-tap row sums and the formula in float64, fused so nothing full-size is
+    written; it releases the GIL. Error ~1e-15.
+  - ``"opencv"`` (always available): integer box filters (``cv2.boxFilter``/``sqrBoxFilter`` to
+    CV_32S) and then the formula in float32 over in-place reused buffers, in strips of rows for large
+    frames so the working set stays in cache. After the exact integer part every factor is a sum of
+    non-negative terms, a product or a quotient, so float32 is safe: at most about ten roundings per
+    pixel, |error| < 6e-7 (typically 1e-8); the mean is accumulated in double. OpenCV releases the
+    GIL in every call.
+
+  ``GENTLEGRASP_SSIM_BACKEND=opencv|numba`` overrides the default for a whole process.
 
 A :class:`Deformation` reuses buffers, so one instance must not be called from two threads at once.
 """
@@ -32,6 +36,7 @@ A :class:`Deformation` reuses buffers, so one instance must not be called from t
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 
 import cv2
@@ -73,31 +78,10 @@ def _check_pair(image: np.ndarray, reference_shape: tuple[int, ...], reference_d
     return _check_frame(a)
 
 
-class Deformation:
-    """Delta = 1 - SSIM of frames against one reference frame, whose statistics are computed once.
+class _OpenCVKernel:
+    """Integer box filters + float32 formula (see the module docstring); works on any frame size."""
 
-    ``d = Deformation(ref); delta = d(frame)`` (``d.last_ssim`` then holds the SSIM), or
-    ``d.ssim(frame)``. ``d.set_reference(frame)`` re-references (after a re-reference request).
-    """
-
-    def __init__(self, reference: np.ndarray) -> None:
-        self.last_ssim = float("nan")
-        self.set_reference(reference)
-
-    # -- reference ---------------------------------------------------------------------------
-    def set_reference(self, reference: np.ndarray) -> None:
-        """Take a new reference frame; buffers are reallocated only if the size changed."""
-        ref = np.ascontiguousarray(_check_frame(reference, "reference"))
-        if getattr(self, "shape", None) != ref.shape:
-            self._alloc(ref.shape)
-        self.reference = ref.copy()  # the caller may reuse its frame buffer
-        cv2.boxFilter(ref, cv2.CV_32S, _KSIZE, dst=self._sy, normalize=False)
-        sy = self._sy.astype(np.float64)
-        syy = cv2.sqrBoxFilter(ref, cv2.CV_64F, _KSIZE, normalize=False)
-        self._rb1[...] = sy * sy + _C1N  # Sy^2 + C1 N^2 (exact in float64, then one rounding)
-        self._rb2[...] = (N * syy - sy * sy) + _C2N  # Vy + C2 N (N-1)
-
-    def _alloc(self, shape: tuple[int, int]) -> None:
+    def __init__(self, shape: tuple[int, int]) -> None:
         """Work buffers for one strip of rows, reused for every strip and every frame.
 
         A large frame is measured in strips of STRIP_ROWS output rows (each read with its 3-row halo),
@@ -107,9 +91,6 @@ class Deformation:
         values, so every variance is >= 0 and every denominator > 0; they are computed and ignored.
         """
         h, w = shape
-        self.shape = shape
-        self.dtype = np.dtype(np.uint8)
-        self._count = (h - 2 * PAD) * (w - 2 * PAD)
         inner_rows = h - 2 * PAD
         k = inner_rows if h * w <= SINGLE_STRIP_PIXELS else STRIP_ROWS
         self._strips = [(r, min(r + k, inner_rows)) for r in range(0, inner_rows, k)]
@@ -119,20 +100,22 @@ class Deformation:
         self._w = [np.empty((k + 2 * PAD, w), np.int32) for _ in range(4)]  # work buffers, one strip
         self._wf = [b.view(np.float32) for b in self._w]  # the same memory as float32
         self._p16 = self._w[3].view(np.uint16)[:, :w]  # x*y lives in buffer 3 until Sx Sy overwrites it
+        self.reference: np.ndarray | None = None
 
-    # -- measuring ---------------------------------------------------------------------------
-    def ssim(self, frame: np.ndarray) -> float:
-        """Mean SSIM of frame against the reference (skimage's value)."""
-        x = _check_pair(frame, self.shape, self.dtype)
+    def set_reference(self, ref: np.ndarray) -> None:
+        self.reference = ref
+        cv2.boxFilter(ref, cv2.CV_32S, _KSIZE, dst=self._sy, normalize=False)
+        sy = self._sy.astype(np.float64)
+        syy = cv2.sqrBoxFilter(ref, cv2.CV_64F, _KSIZE, normalize=False)
+        self._rb1[...] = sy * sy + _C1N  # Sy^2 + C1 N^2 (exact in float64, then one rounding)
+        self._rb2[...] = (N * syy - sy * sy) + _C2N  # Vy + C2 N (N-1)
+
+    def map_sum(self, x: np.ndarray) -> float:
+        """Sum of the SSIM map over the interior."""
         total = 0.0
         for r0, r1 in self._strips:  # output rows r0..r1 of the interior = frame rows r0+3..r1+3
             total += self._strip_sum(x, r0, r1 + 2 * PAD)
-        value = total / self._count
-        # SSIM lies in [-1, 1]; float32 rounding can overshoot by ~1e-8 (identical frames: 1 + 4e-9), which
-        # would make Delta slightly negative. Clamping only moves the value towards the exact one.
-        value = min(1.0, max(-1.0, value))
-        self.last_ssim = value
-        return value
+        return total
 
     def _strip_sum(self, frame: np.ndarray, lo: int, hi: int) -> float:
         """Sum of the SSIM map over the interior of frame rows lo..hi (their first and last 3 rows excluded)."""
@@ -161,12 +144,170 @@ class Deformation:
             return float(interior.sum(dtype=np.float64))
         return cv2.sumElems(interior)[0]  # accumulated in double
 
+
+_NUMBA_SUM = None
+
+
+def _numba_map_sum():
+    """The compiled kernel (compiled on first use, cached on disk by numba)."""
+    global _NUMBA_SUM
+    if _NUMBA_SUM is not None:
+        return _NUMBA_SUM
+    import numba
+
+    c1n, c2n, n_win = _C1N, _C2N, float(N)
+
+    # reassoc lets the row sums vectorise; every integer-valued intermediate stays exact in float64
+    # (< 2^53) whatever the association, so only the last few roundings can move (by ~1e-16).
+    @numba.njit(cache=True, nogil=True, boundscheck=False, fastmath={"reassoc", "contract", "nsz"})
+    def map_sum(x, y, sy, rb1, rb2, cx, cxx, cxy, hx, hxx, hxy, row):  # pragma: no cover - compiled
+        height, width = x.shape
+        h = height - 6
+        w = width - 6
+        for j in range(width):  # column sums over the first 7 rows (int32: <= 7 * 65025)
+            cx[j] = 0
+            cxx[j] = 0
+            cxy[j] = 0
+        for r in range(7):
+            for j in range(width):
+                a = np.int32(x[r, j])
+                cx[j] += a
+                cxx[j] += a * a
+                cxy[j] += a * np.int32(y[r, j])
+        total = 0.0
+        for i in range(h):
+            if i > 0:  # slide the column sums down one row
+                xa = x[i + 6]
+                xb = x[i - 1]
+                ya = y[i + 6]
+                yb = y[i - 1]
+                for j in range(width):
+                    a = np.int32(xa[j])
+                    b = np.int32(xb[j])
+                    cx[j] += a - b
+                    cxx[j] += a * a - b * b
+                    cxy[j] += a * np.int32(ya[j]) - b * np.int32(yb[j])
+            for j in range(w):  # 7-tap row sums: the window sums (int32: <= 49 * 65025)
+                hx[j] = cx[j] + cx[j + 1] + cx[j + 2] + cx[j + 3] + cx[j + 4] + cx[j + 5] + cx[j + 6]
+            for j in range(w):
+                hxx[j] = cxx[j] + cxx[j + 1] + cxx[j + 2] + cxx[j + 3] + cxx[j + 4] + cxx[j + 5] + cxx[j + 6]
+            for j in range(w):
+                hxy[j] = cxy[j] + cxy[j + 1] + cxy[j + 2] + cxy[j + 3] + cxy[j + 4] + cxy[j + 5] + cxy[j + 6]
+            syi = sy[i]
+            r1 = rb1[i]
+            r2 = rb2[i]
+            for j in range(w):
+                sx = np.float64(hx[j])
+                p = sx * syi[j]  # Sx Sy, exact
+                q = sx * sx
+                num = (2.0 * p + c1n) * (2.0 * (n_win * np.float64(hxy[j]) - p) + c2n)
+                den = (q + r1[j]) * ((n_win * np.float64(hxx[j]) - q) + r2[j])
+                row[j] = num / den
+            s = 0.0
+            for j in range(w):
+                s += row[j]
+            total += s
+        return total
+
+    _NUMBA_SUM = map_sum
+    return map_sum
+
+
+class _NumbaKernel:
+    """One fused compiled pass (see the module docstring)."""
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        h, w = shape
+        self._fn = _numba_map_sum()
+        self._cols = [np.zeros(w, np.int32) for _ in range(3)]
+        self._rows = [np.zeros(w - 2 * PAD, np.int32) for _ in range(3)]
+        self._row = np.zeros(w - 2 * PAD, np.float64)
+        self.reference: np.ndarray | None = None
+
+    def set_reference(self, ref: np.ndarray) -> None:
+        self.reference = ref
+        inner = (slice(PAD, ref.shape[0] - PAD), slice(PAD, ref.shape[1] - PAD))
+        sy = np.ascontiguousarray(cv2.boxFilter(ref, cv2.CV_64F, _KSIZE, normalize=False)[inner])
+        syy = cv2.sqrBoxFilter(ref, cv2.CV_64F, _KSIZE, normalize=False)[inner]
+        self._sy = sy
+        self._rb1 = sy * sy + _C1N
+        self._rb2 = (N * syy - sy * sy) + _C2N
+
+    def map_sum(self, x: np.ndarray) -> float:
+        return self._fn(np.ascontiguousarray(x), self.reference, self._sy, self._rb1, self._rb2,
+                        *self._cols, *self._rows, self._row)
+
+
+def _numba_available() -> bool:
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+BACKENDS = ("numba", "opencv")
+
+
+def default_backend() -> str:
+    """GENTLEGRASP_SSIM_BACKEND if set, else numba when it is installed, else opencv."""
+    env = os.environ.get("GENTLEGRASP_SSIM_BACKEND", "").strip().lower()
+    if env:
+        if env not in BACKENDS:
+            raise ValueError(f"GENTLEGRASP_SSIM_BACKEND must be one of {', '.join(BACKENDS)}, got {env!r}")
+        return env
+    return "numba" if _numba_available() else "opencv"
+
+
+def available_backends() -> tuple[str, ...]:
+    return BACKENDS if _numba_available() else ("opencv",)
+
+
+class Deformation:
+    """Delta = 1 - SSIM of frames against one reference frame, whose statistics are computed once.
+
+    ``d = Deformation(ref); delta = d(frame)`` (``d.last_ssim`` then holds the SSIM), or
+    ``d.ssim(frame)``. ``d.set_reference(frame)`` re-references (after a re-reference request).
+    ``backend`` is "numba" or "opencv" (default: :func:`default_backend`); both give skimage's value.
+    """
+
+    def __init__(self, reference: np.ndarray, backend: str | None = None) -> None:
+        self.backend = backend or default_backend()
+        if self.backend not in BACKENDS:
+            raise ValueError(f"unknown SSIM backend {self.backend!r}; expected one of {', '.join(BACKENDS)}")
+        if self.backend == "numba" and not _numba_available():
+            raise ValueError("SSIM backend 'numba' needs the numba package (pip install numba)")
+        self.last_ssim = float("nan")
+        self.shape: tuple[int, int] | None = None
+        self.dtype = np.dtype(np.uint8)
+        self.set_reference(reference)
+
+    def set_reference(self, reference: np.ndarray) -> None:
+        """Take a new reference frame; buffers are reallocated only if the size changed."""
+        ref = np.ascontiguousarray(_check_frame(reference, "reference")).copy()  # the caller may reuse it
+        if self.shape != ref.shape:
+            self.shape = ref.shape
+            self._count = (ref.shape[0] - 2 * PAD) * (ref.shape[1] - 2 * PAD)
+            self._kernel = (_NumbaKernel if self.backend == "numba" else _OpenCVKernel)(ref.shape)
+        self.reference = ref
+        self._kernel.set_reference(ref)
+
+    def ssim(self, frame: np.ndarray) -> float:
+        """Mean SSIM of frame against the reference (skimage's value)."""
+        x = _check_pair(frame, self.shape, self.dtype)
+        value = self._kernel.map_sum(x) / self._count
+        # SSIM lies in [-1, 1]; float32 rounding can overshoot by ~1e-8 (identical frames: 1 + 4e-9), which
+        # would make Delta slightly negative. Clamping only moves the value towards the exact one.
+        value = min(1.0, max(-1.0, value))
+        self.last_ssim = value
+        return value
+
     def __call__(self, frame: np.ndarray) -> float:
         """Delta = 1 - SSIM of frame against the reference; the SSIM is kept in last_ssim."""
         return 1.0 - self.ssim(frame)
 
 
-def ssim(image: np.ndarray, reference: np.ndarray) -> float:
+def ssim(image: np.ndarray, reference: np.ndarray, backend: str | None = None) -> float:
     """skimage's structural_similarity(image, reference, data_range=255) for uint8 greyscale images.
 
     For many frames against one reference use :class:`Deformation`, which computes the reference's
@@ -174,12 +315,12 @@ def ssim(image: np.ndarray, reference: np.ndarray) -> float:
     """
     ref = np.asarray(reference)
     _check_pair(image, ref.shape, ref.dtype)
-    return Deformation(ref).ssim(image)
+    return Deformation(ref, backend).ssim(image)
 
 
-def deformation(image: np.ndarray, reference: np.ndarray) -> float:
+def deformation(image: np.ndarray, reference: np.ndarray, backend: str | None = None) -> float:
     """Delta = 1 - SSIM (the paper's deformation measure)."""
-    return 1.0 - ssim(image, reference)
+    return 1.0 - ssim(image, reference, backend)
 
 
 # -- the sensor's logic: reference, frame checks, readings (pure; the process shell adds I/O) ------------

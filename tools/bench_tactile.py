@@ -60,31 +60,40 @@ def frame_pairs(width: int, height: int, n: int = 3, seed: int = 0) -> list[tupl
 
 
 def bench_ssim() -> list[dict]:
-    """Interleaved: each round times skimage once and ours several times, so both see the same load."""
+    """Interleaved: each round times skimage once and every backend three times, so all see the same load."""
     from skimage.metrics import structural_similarity
+
+    from gentlegrasp.tactile import available_backends
 
     rows = []
     for w, h in SIZES:
         pairs = frame_pairs(w, h)
         big = w * h > 1e6
-        diff = max(abs(ssim(a, b) - structural_similarity(a, b, data_range=255)) for a, b in pairs)
         a, b = pairs[0]
-        d = Deformation(b)
-        t_sk, t_us, t_once = [], [], []
+        backends = available_backends()
+        ds = {be: Deformation(b, be) for be in backends}
+        diff = {be: max(abs(ssim(x, y, be) - structural_similarity(x, y, data_range=255)) for x, y in pairs)
+                for be in backends}
+        t_sk: list[float] = []
+        t_us: dict[str, list[float]] = {be: [] for be in backends}
+        t_once: dict[str, list[float]] = {be: [] for be in backends}
         for _ in range(5 if big else 30):
             t = time.perf_counter()
             structural_similarity(a, b, data_range=255)
             t_sk.append(time.perf_counter() - t)
-            for _ in range(3):
+            for be, d in ds.items():
+                for _ in range(3):
+                    t = time.perf_counter()
+                    d.ssim(a)
+                    t_us[be].append(time.perf_counter() - t)
                 t = time.perf_counter()
-                d.ssim(a)
-                t_us.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            ssim(a, b)
-            t_once.append(time.perf_counter() - t)
-        sk, us = statistics.median(t_sk), statistics.median(t_us)
-        rows.append(dict(size=f"{w}x{h}", skimage_ms=sk * 1e3, ours_ms=us * 1e3, ratio=sk / us,
-                         oneshot_ms=statistics.median(t_once) * 1e3, max_diff=diff))
+                ssim(a, b, be)
+                t_once[be].append(time.perf_counter() - t)
+        sk = statistics.median(t_sk)
+        for be in backends:
+            us = statistics.median(t_us[be])
+            rows.append(dict(size=f"{w}x{h}", backend=be, skimage_ms=sk * 1e3, ours_ms=us * 1e3, ratio=sk / us,
+                             oneshot_ms=statistics.median(t_once[be]) * 1e3, max_diff=diff[be]))
     return rows
 
 
@@ -222,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
     parts = set(args.only.split(","))
     print(f"machine: {os.cpu_count()} cores, {_cpu_model()}; load average {os.getloadavg()[0]:.2f} at start")
     if "ssim" in parts:
-        print("\n## SSIM (ms per frame; ours = Deformation with the reference's statistics cached)\n")
+        print("\n## SSIM (median ms per frame; ours = Deformation with the reference's statistics cached,"
+              " oneshot = ssim(image, reference))\n")
         print(_table(bench_ssim()))
     if "render" in parts:
         print("\n## TacTip renderer (ms per frame)\n")
