@@ -340,6 +340,7 @@ class SensorConfig:
     dark_level: float = 6.0  # mean grey level below which a frame is dark (LEDs off, lens covered)
     dark_fraction: float = 0.25  # ... or below this fraction of the reference's mean
     rate_hz: float = 30.0  # the camera's nominal rate
+    backend: str | None = None  # SSIM kernel; None = default_backend()
 
     def validate(self) -> SensorConfig:
         if not 0.0 < self.threshold < 1.0:
@@ -348,6 +349,8 @@ class SensorConfig:
             raise ValueError("reference frames and tries must be >= 1, frozen frames >= 2")
         if not (self.frame_timeout_s > 0 and self.rate_hz > 0):
             raise ValueError("frame timeout and rate must be positive")
+        if self.backend is not None and self.backend not in available_backends():
+            raise ValueError(f"SSIM backend {self.backend!r} is not available here ({', '.join(available_backends())})")
         return self
 
 
@@ -459,7 +462,7 @@ class TactileSensor:
         frames, self._collect = self._collect, []
         ref = np.rint(np.mean(np.stack(frames), axis=0, dtype=np.float32)).astype(np.uint8)
         self._tries += 1
-        d = Deformation(ref)
+        d = Deformation(ref, c.backend)
         worst = max(d(f) for f in frames) if len(frames) > 1 else 0.0
         if worst > c.still_delta and self._tries < c.reference_tries:
             self._retake = f"reference frames not still (Delta {worst:.3f}); retaking"

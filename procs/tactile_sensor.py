@@ -52,6 +52,7 @@ from gentlegrasp.tactile import (
     HEALTH_STARTING,
     SensorConfig,
     TactileSensor,
+    default_backend,
 )
 from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 
@@ -127,6 +128,8 @@ def build_parser():
     g.add_argument("--dark-level", type=float, default=6.0, help="mean grey level below which a frame is dark")
     g.add_argument("--preview-hz", type=float, default=2.0, help="preview image rate (0 = none)")
     g.add_argument("--preview-size", type=int, default=96, help="preview image side, px")
+    g.add_argument("--ssim-backend", choices=("auto", "numba", "opencv"), default="auto",
+                   help="SSIM kernel (auto: numba if installed); both give skimage's value")
     g.add_argument("--cv-threads", type=int, default=1,
                    help="OpenCV worker threads (1: five sensors share the cores; more only adds spin-waiting)")
     g = ap.add_argument_group("simulated TacTip")
@@ -208,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--rate must be between 1 and 240 Hz, got {args.rate}")
         scfg = SensorConfig(threshold=args.threshold, reference_frames=args.reference_frames,
                             frame_timeout_s=args.frame_timeout, frozen_frames=args.frozen_frames,
-                            dark_level=args.dark_level, rate_hz=args.rate).validate()
+                            dark_level=args.dark_level, rate_hz=args.rate,
+                            backend=None if args.ssim_backend == "auto" else args.ssim_backend).validate()
         schedule = [ScheduledFault.parse(s) for s in args.sim_fault]
         if schedule and args.source != "sim":
             raise ConfigError("--sim-fault needs --source sim")
@@ -246,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
         bus.close()
         return 2
     bus.start_thread()
-    log.info("%s: %s at %g Hz -> %s", args.finger, source.name, args.rate, channel)
+    log.info("%s: %s at %g Hz -> %s (SSIM %s)", args.finger, source.name, args.rate, channel,
+             scfg.backend or default_backend())
 
     counters = hb.counters
     seq = 0
