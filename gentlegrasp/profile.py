@@ -43,6 +43,7 @@ class ProcessSpec:
     env: dict[str, str] = field(default_factory=dict)
     enabled: bool = True
     hand_driver: bool = False  # the hand is released (GRASP_REQUEST open) before this one stops
+    nice: int = 0  # scheduling niceness for the process (negative needs privilege; ignored if refused)
 
 
 @dataclass
@@ -74,7 +75,7 @@ _PROC_TYPES: dict[str, Any] = {
     "heartbeat_timeout_s": (int, float), "restart_on_unhealthy": bool, "max_restarts": int,
     "restart_window_s": (int, float), "backoff_initial_s": (int, float), "backoff_max_s": (int, float),
     "stop_timeout_s": (int, float), "stop_priority": int, "start_delay_s": (int, float), "env": dict,
-    "enabled": bool, "hand_driver": bool,
+    "enabled": bool, "hand_driver": bool, "nice": int,
 }
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_\-]*$")
 

@@ -124,10 +124,19 @@ class Supervisor:
         env = dict(os.environ, PYTHONUNBUFFERED="1", **mp.spec.env)
         if self.bus:
             env["LCM_DEFAULT_URL"] = self.bus.url
+        nice = mp.spec.nice
+
+        def preexec() -> None:
+            if nice:
+                try:
+                    os.setpriority(os.PRIO_PROCESS, 0, nice)
+                except OSError:
+                    pass  # not permitted: run at normal priority
+
         try:
             mp.popen = subprocess.Popen(
                 mp.argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL, start_new_session=True,
+                stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=preexec if nice else None,
             )
         except OSError as exc:
             self.say(f"{mp.spec.name}: cannot start {mp.argv[0]}: {exc.strerror}")

@@ -98,11 +98,13 @@ class InputCache:
             return self._reject(f"grasp request with unknown mode {msg.mode} from {msg.source!r}")
         if msg.has_setpoint and not (math.isfinite(msg.setpoint) and 0.0 < msg.setpoint < 1.0):
             return self._reject(f"grasp request with setpoint {msg.setpoint} from {msg.source!r}")
-        self.mode = int(msg.mode)
-        self.setpoint = float(msg.setpoint) if msg.has_setpoint else None
+        mode, setpoint = int(msg.mode), (float(msg.setpoint) if msg.has_setpoint else None)
+        changed = (mode, setpoint) != (self.mode, self.setpoint)
+        self.mode, self.setpoint = mode, setpoint
         self.counters["requests"] += 1
-        log.info("mode %s%s (from %r)", MODE_NAMES[self.mode],
-                 f", setpoint {self.setpoint:g}" if self.setpoint is not None else "", msg.source)
+        if changed:  # requests are repeated (stateless senders): log only what changes
+            log.info("mode %s%s (from %r)", MODE_NAMES[self.mode],
+                     f", setpoint {self.setpoint:g}" if self.setpoint is not None else "", msg.source)
 
     def on_estop(self, msg, _channel: str, _recv: int) -> None:
         if bool(msg.engaged) != self.estop:
@@ -122,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = base_parser(__doc__.splitlines()[0], "grasp_controller")
     ap.add_argument("--rate", type=float, default=1000.0, help="control loop rate, Hz")
     ap.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0 = normal scheduling)")
+    ap.add_argument("--spin-us", type=float, default=-1,
+                    help="busy-wait before each cycle, us (default 50 under SCHED_FIFO, else 300)")
     ap.add_argument("--nice", type=int, default=0, help="niceness to ask for (negative needs privilege)")
     ap.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     ap.add_argument("--max-cycles", type=int, default=0,
@@ -163,7 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     log.info("running at %g Hz (%s); mode open until a GRASP_REQUEST", args.rate, notes)
     counters = hb.counters
     counters.update(cycles=0, lagging=0, commands=0, **{v: 0 for v in SAFETY_COUNTERS.values()})
-    rk = RateKeeper(args.rate)
+    # Under SCHED_FIFO a sleep wakes within tens of microseconds, so the busy-wait tail can be short.
+    spin_us = args.spin_us if args.spin_us >= 0 else (50 if args.priority > 0 else 300)
+    rk = RateKeeper(args.rate, spin_s=spin_us * 1e-6)
     seq = 0
     prev_flags: frozenset[int] = frozenset()
     hb.set(msgs.heartbeat_t.OK, "mode open")
