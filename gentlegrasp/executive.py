@@ -50,6 +50,8 @@ class ExecutiveConfig:
     near_speed: float = 0.06  # m/s for the last stretch near the operator
     near_distance_m: float = 0.15  # the last stretch starts this far from the goal
     accel: float = 0.5  # m/s^2
+    joint_speed: float = 0.8  # rad/s, joint moves home
+    joint_accel: float = 1.2  # rad/s^2
     wait_object_timeout_s: float = 15.0
     grasp_after_s: float = 2.0  # close anyway this long after arriving (0 = only on tactile contact)
     grasp_timeout_s: float = 8.0
@@ -63,6 +65,7 @@ class ExecutiveConfig:
 class Inputs:
     now: int  # utime
     tcp_pose: np.ndarray | None = None  # (6,)
+    q: np.ndarray | None = None  # (6,) joint angles, for joint moves
     arm_utime: int = 0
     arm_fault: str = ""  # protective stop, emergency stop, disconnected ("" = fine)
     motion_done: bool = True
@@ -84,6 +87,16 @@ class Move:
     pose: tuple[float, ...]
     speed: float
     accel: float
+
+
+@dataclass
+class MoveJ:
+    """A joint-space move: used for home, where a straight line could pass near a singularity."""
+
+    q: tuple[float, ...]
+    pose: tuple[float, ...]  # the TCP pose it reaches (checked against the workspace)
+    speed: float  # rad/s
+    accel: float  # rad/s^2
 
 
 @dataclass
@@ -141,6 +154,20 @@ class Executive:
         self.goal = pose
         return [Move(pose, speed, self.cfg.accel)]
 
+    def _home(self, now: int, x: Inputs) -> list:
+        """Home by a joint move (inverse kinematics from the current joints); linear if none is found."""
+        from gentlegrasp.ur5 import ik, pose_to_matrix
+
+        home = self.cfg.home
+        why = self.check_target(home)
+        if why:
+            return self._abort(now, why)
+        q = ik(pose_to_matrix(home), x.q) if x.q is not None else None
+        if q is None:
+            return self._move(now, home, self.cfg.fast_speed)
+        self.goal = home
+        return [MoveJ(tuple(float(v) for v in q), home, self.cfg.joint_speed, self.cfg.joint_accel)]
+
     def step(self, x: Inputs) -> list:
         """Advance the task by one tick; returns the actions to carry out now."""
         cfg, now = self.cfg, x.now
@@ -172,7 +199,7 @@ class Executive:
             elif not at_pose(x.tcp_pose, cfg.home):
                 self._homing = True
                 self.detail = "moving home first"
-                return self._move(now, cfg.home, cfg.fast_speed)
+                return self._home(now, x)
             self._enter(S.APPROACH, now, "moving to the operator")
             self.stage = 0
             return self._approach_stage(x)
@@ -195,7 +222,7 @@ class Executive:
             if self._elapsed(now) > cfg.wait_object_timeout_s:
                 self.outcome = S.OUTCOME_FAILURE
                 self._enter(S.RETURN, now, "no object offered")
-                return self._move(now, cfg.home, cfg.fast_speed)
+                return self._home(now, x)
             return []
         if self.phase == S.GRASP:
             if x.stable:
@@ -224,7 +251,7 @@ class Executive:
         if self.phase == S.RELEASE:
             if x.hand_position < cfg.release_open_ticks or self._elapsed(now) > cfg.release_time_s:
                 self._enter(S.RETURN, now, "returning home")
-                return self._move(now, cfg.home, cfg.fast_speed)
+                return self._home(now, x)
             return []
         if self.phase == S.RETURN:
             if x.motion_done:

@@ -23,7 +23,7 @@ from gentlegrasp.channels import (
     HANDOVER_STATUS,
     HANDOVER_TARGET,
 )
-from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, Stop
+from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, setup_logging
 
 log = logging.getLogger("executive")
@@ -100,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             if not rcv.isConnected():
                 rcv.reconnect()
             x.tcp_pose = np.asarray(rcv.getActualTCPPose())
+            x.q = np.asarray(rcv.getActualQ())
             x.arm_utime = now
             if rcv.isProtectiveStopped():
                 x.arm_fault = "protective stop"
@@ -124,8 +125,11 @@ def main(argv: list[str] | None = None) -> int:
             x.hand_position, x.current_ma = float(hs.position[0]), int(hs.current_ma[0])
         x.estop = estop["engaged"]
         for act in exe.step(x):
-            if isinstance(act, Move):
-                ok = ctl.moveL(list(act.pose), act.speed, act.accel, True)
+            if isinstance(act, (Move, MoveJ)):
+                if isinstance(act, Move):
+                    ok = ctl.moveL(list(act.pose), act.speed, act.accel, True)
+                else:
+                    ok = ctl.moveJ(list(act.q), act.speed, act.accel, True)
                 moving = bool(ok)
                 if not ok:
                     exe.step(Inputs(now=now, arm_fault="move refused by the controller", tcp_pose=x.tcp_pose,
@@ -172,7 +176,7 @@ def publish_arm(bus: Bus, rcv, now: int, x: Inputs) -> None:
     m = msgs.arm_state_t()
     m.utime = now
     m.tcp_pose = list(x.tcp_pose)
-    m.q = list(rcv.getActualQ())
+    m.q = list(x.q) if x.q is not None else [0.0] * 6
     m.tcp_speed = list(rcv.getActualTCPSpeed())
     m.protective_stop = x.arm_fault == "protective stop"
     m.emergency_stop = x.arm_fault == "emergency stop"

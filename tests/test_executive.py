@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp.executive import PALM_DOWN, Executive, ExecutiveConfig, Grasp, Inputs, Move, Stop
+from gentlegrasp.executive import PALM_DOWN, Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 
 S = msgs.handover_status_t
 R = msgs.grasp_request_t
 HOME = np.array([0.40, -0.25, 0.35, 0, 0, 0])
+HOME_Q = np.array([-0.325085, -1.703243, 4.177581, -0.903542, -1.570796, -1.245711])
 
 
 class World:
@@ -24,7 +25,7 @@ class World:
         self.actions: list = []
 
     def inputs(self, **kw) -> Inputs:
-        x = Inputs(now=self.t, tcp_pose=self.tcp.copy(), arm_utime=self.t, motion_done=True,
+        x = Inputs(now=self.t, tcp_pose=self.tcp.copy(), q=HOME_Q, arm_utime=self.t, motion_done=True,
                    target_bd=self.bd.copy(), target_valid=True, target_quality=0.9, target_utime=self.t - 30_000,
                    contact=self.contact, stable=self.stable, grasp_utime=self.t, settle_time_s=1.4,
                    hand_position=8000.0, current_ma=200)
@@ -38,7 +39,7 @@ class World:
             self.t += 10_000
             acts = exe.step(self.inputs(**kw))
             for a in acts:
-                if isinstance(a, Move):
+                if isinstance(a, (Move, MoveJ)):
                     self.moves.append(a)
                     self.bd = self.bd - (np.asarray(a.pose[:3]) - self.tcp[:3])  # the operator stays put
                     self.tcp[:] = a.pose  # the move completes by the next tick
@@ -66,6 +67,10 @@ def test_full_handover_in_order() -> None:
     assert exe.phase == S.RELEASE and any(isinstance(a, Grasp) and a.mode == R.RELEASE for a in acts)
     w.run(exe, 1, hand_position=100.0)
     assert exe.phase == S.RETURN
+    home = w.moves[-1]
+    assert isinstance(home, MoveJ) and home.pose == exe.cfg.home  # home by a joint move
+    from gentlegrasp.ur5 import fk_pose
+    np.testing.assert_allclose(fk_pose(home.q)[:3], exe.cfg.home[:3], atol=1e-6)
     w.run(exe, 1)
     assert exe.phase == S.DONE and exe.outcome == S.OUTCOME_SUCCESS
     assert exe.settle_time_s == 1.4 and exe.peak_current_ma == 200
@@ -131,7 +136,7 @@ def test_moves_home_first_when_not_at_home() -> None:
     w, exe = World(), Executive()
     w.tcp = np.array([-0.49, -0.11, 0.43, 2.2214, 2.2214, 0.0])  # a UR's usual start, tool down
     acts = w.run(exe, 51)
-    assert isinstance(acts[0], Move) and acts[0].pose == exe.cfg.home
+    assert isinstance(acts[0], MoveJ) and acts[0].pose == exe.cfg.home
     assert exe.phase == S.IDLE and "home" in exe.detail
     w.bd = np.array([0.20, 0.10, 0.15])  # the operator, seen from home
     w.run(exe, 60)
