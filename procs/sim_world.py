@@ -100,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         args.object_rate)
     lcm_fd, pty_fd = bus.fileno(), server.fileno()
     steps = late = 0
+    truth, holds = world.object_truth(), False
     nxt = time.monotonic()
     log.info("object %d %s, seed %d, pty %s", spec.id, spec.name, args.seed, args.pty_link)
     hb.set(HB.OK, f"object {spec.id} {spec.name}")
@@ -129,19 +130,19 @@ def main(argv: list[str] | None = None) -> int:
             nxt = now + dt
         tcp = np.asarray(m.tcp_pose[:3]) if m is not None else np.full(3, np.inf)
         speed = float(np.linalg.norm(m.tcp_speed[:3])) if m is not None else 0.0
-        truth = world.object_truth()
-        holds = world.in_hand and truth.total_force_n > 0 and truth.grip_margin_n > 0
-        if op.step(dt, tcp, speed, holds) == "place":
-            world.place_in_hand()
         u = now_utime()
         t = world.time_s
+        if object_tick.due(t):  # ground truth (and what the operator feels) at the object rate
+            truth = world.object_truth()
+            holds = world.in_hand and truth.total_force_n > 0 and truth.grip_margin_n > 0
+            bus.publish(SIM_OBJECT, sim_object_msg(world, u))
+        if op.step(dt, tcp, speed, holds) == "place":
+            world.place_in_hand()
         for ev in world.pop_events():
             bus.publish(SIM_EVENT, sim_event_msg(ev, u))
             log.info("event %s %s", ev.kind, ev.detail)
         if contact_tick.due(t):
             bus.publish(SIM_CONTACT, sim_contact_msg(world, u))
-        if object_tick.due(t):
-            bus.publish(SIM_OBJECT, sim_object_msg(world, u))
         if marker_tick.due(t):
             mk = msgs.sim_markers_t()
             mk.utime = u

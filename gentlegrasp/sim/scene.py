@@ -110,16 +110,29 @@ class Operator:
 
     def marker_c_base(self) -> np.ndarray:
         """T_base_C: the glove marker, facing the camera, with D at (0, 0, dz_cd) in its frame."""
-        return hg.marker_for_point(pose_matrix(self.palm, R_FACING), (0.0, 0.0, self.cfg.dz_cd))
+        return _marker_for_point(pose_matrix(self.palm, R_FACING), (0.0, 0.0, self.cfg.dz_cd))
+
+
+def _marker_for_point(T_point: np.ndarray, offset: tuple[float, float, float]) -> np.ndarray:
+    """handover.marker_for_point without its input validation: this runs at the marker rate in the
+    world's real-time loop on transforms built here (test_scene checks the two agree)."""
+    T = T_point.copy()
+    T[:3, 3] -= T_point[:3, :3] @ np.asarray(offset)
+    return T
 
 
 def marker_a_base(tcp_T: np.ndarray, cfg: SceneConfig) -> np.ndarray:
     """T_base_A: the wrist marker, rigidly on the hand, facing the camera when palm up."""
-    return hg.marker_for_point(tcp_T @ pose_matrix(np.zeros(3), R_FACING), (0.0, cfg.dy_ab, cfg.dz_ab))
+    T = tcp_T.copy()
+    T[:3, :3] = tcp_T[:3, :3] @ R_FACING
+    return _marker_for_point(T, (0.0, cfg.dy_ab, cfg.dz_ab))
 
 
 def markers_in_camera(tcp_T: np.ndarray, operator: Operator) -> tuple[np.ndarray, np.ndarray]:
     """(T_camera_A, T_camera_C) for the simulated camera."""
     cfg = operator.cfg
-    return (hg.camera_from_base(cfg.T_base_camera, marker_a_base(tcp_T, cfg)),
-            hg.camera_from_base(cfg.T_base_camera, operator.marker_c_base()))
+    R, p = cfg.T_base_camera[:3, :3], cfg.T_base_camera[:3, 3]
+    camera_T_base = np.eye(4)
+    camera_T_base[:3, :3] = R.T
+    camera_T_base[:3, 3] = -R.T @ p
+    return camera_T_base @ marker_a_base(tcp_T, cfg), camera_T_base @ operator.marker_c_base()

@@ -1,0 +1,47 @@
+"""End to end: one simulated handover through launch.py with the default profile; every core channel logged."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from gentlegrasp import channels
+from gentlegrasp.mcaplog import iter_messages
+
+ROOT = Path(__file__).resolve().parent.parent
+CORE = [
+    *channels.TACTILE_CHANNELS, channels.HAND_STATE, channels.HAND_COMMAND, channels.GRASP_STATE,
+    channels.GRASP_REQUEST, channels.ARUCO_MARKERS, channels.HANDOVER_TARGET, channels.ARM_STATE,
+    channels.HANDOVER_STATUS, channels.HEARTBEAT, channels.PROCESS_TABLE,
+]
+
+
+@pytest.mark.system
+@pytest.mark.timeout(400)
+def test_one_simulated_handover_through_launch(tmp_path: Path, lcm_url: str) -> None:
+    log = tmp_path / "run.mcap"
+    r = subprocess.run(
+        [sys.executable, "launch.py", "--no-colour", "--log", str(log), "--duration", "240"],
+        cwd=ROOT, env=dict(os.environ, LCM_DEFAULT_URL=lcm_url), capture_output=True, text=True, timeout=380,
+    )
+    out = r.stdout + r.stderr
+    tail = "\n".join(out.splitlines()[-60:])
+    assert "handover finished" in out, tail  # it ended by itself, not by the duration limit
+    m = re.search(r"OUTCOME: (\w[\w ]*); settle time ([\d.]+) s; peak motor current (\d+) mA", out)
+    assert m, tail
+    assert m.group(1) == "success", tail
+    assert 0.2 < float(m.group(2)) < 8.0 and 0 < int(m.group(3)) < 750
+    assert f"MCAP log: {log}" in out
+    seen: dict[str, int] = {}
+    for msg in iter_messages(log, decode=False):
+        seen[msg.channel] = seen.get(msg.channel, 0) + 1
+    missing = [c for c in CORE if not seen.get(c)]
+    assert not missing, f"channels missing from the log: {missing}; seen {sorted(seen)}"
+    events = [m.msg.kind for m in iter_messages(log, channels={channels.SIM_EVENT})]
+    assert "placed" in events and "deposited" in events, events
+    assert r.returncode == 0, tail
