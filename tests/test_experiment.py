@@ -1,0 +1,307 @@
+"""gentlegrasp.experiment (batch trials of the paper's experiments) and tools/experiment.py (CSV, JSON,
+figures, live scoring). The batch subset is a few objects, one trial each, with a short hold."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gentlegrasp import experiment as ex
+from gentlegrasp.sim.objects import object_by_id
+from gentlegrasp.sim.world import DEPOSITED, DROPPED, World
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _tool():
+    spec = importlib.util.spec_from_file_location("experiment_tool", ROOT / "tools" / "experiment.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+tool = _tool()
+FAST = ex.TrialConfig(hold_s=1.0)
+
+
+# ------------------------------------------------------------------------------------ metrics ----
+def test_settle_time_is_first_contact_to_the_last_entry_into_the_band():
+    t = np.arange(0.0, 5.0, 0.001)
+    mu = np.zeros_like(t)
+    eps = (t >= 1.0).astype(float)
+    mu[t >= 1.0] = 0.60  # overshoot
+    mu[t >= 1.5] = 0.51  # in band (0.475..0.525)
+    mu[(t >= 2.0) & (t < 2.2)] = 0.40  # leaves it once
+    mu[t >= 2.2] = 0.50  # and stays
+    cur = 100 + 50 * (t > 1.2)
+    g = ex.grasp_metrics(t, mu, eps, cur, t_start=0.5, t_end=5.0)
+    assert g.first_contact_s == pytest.approx(0.5)
+    assert g.settle_time_s == pytest.approx(1.2, abs=1e-6)
+    assert g.oscillation == 1
+    assert g.overshoot_pct == pytest.approx(20.0)
+    assert g.pmc_ma == 150
+    assert g.in_band_at_end
+
+
+def test_not_settled_when_the_window_ends_outside_the_band():
+    t = np.arange(0.0, 3.0, 0.001)
+    mu = np.where(t > 1.0, 0.5, 0.0)
+    mu[t > 2.9] = 0.7
+    g = ex.grasp_metrics(t, mu, (t > 1.0).astype(float), np.full_like(t, 80.0), 0.0, 3.0)
+    assert math.isnan(g.settle_time_s) and not g.in_band_at_end
+
+
+def test_no_contact_gives_no_settle_but_a_peak_current():
+    t = np.linspace(0, 1, 100)
+    g = ex.grasp_metrics(t, np.zeros(100), np.zeros(100), np.linspace(0, 60, 100), 0.0, 1.0)
+    assert math.isnan(g.first_contact_s) and math.isnan(g.settle_time_s) and g.pmc_ma == 60
+
+
+def test_handover_score_follows_the_paper():
+    assert ex.score_handover(DEPOSITED, 0, True, True) == ("deposited", 1.0)
+    assert ex.score_handover(DEPOSITED, 2, True, True) == ("deposited_after_slip", 0.5)
+    assert ex.score_handover(DROPPED, 1, True, True) == ("dropped", 0.0)
+    assert ex.score_handover(DROPPED, 0, False, True) == ("not_stabilised", 0.0)
+    assert ex.score_handover(0, 0, False, False) == ("not_placed", 0.0)
+
+
+def test_slips_after_the_release_do_not_count():
+    evs = [(1.0, "slip", "slipping, margin -0.1 N"), (1.2, "slip", "stopped after 2.0 mm"),
+           (5.0, "slip", "slipping, margin -1 N")]
+    assert ex.slip_starts(evs, before_s=4.0) == 1
+    assert ex.slip_starts(evs) == 2
+
+
+def test_live_world_seed_mapping():
+    # procs/sim_world.py: World(spec, seed=args.seed * 1000 + trial), first trial = 1
+    assert ex.world_seed(7) == 7001
+    assert len({ex.trial_seed(1, o, k) for o in range(1, 44) for k in range(20)}) == 43 * 20
+
+
+# ---------------------------------------------------------------------------------- the arm ----
+def test_arm_follows_the_moveL_profile_to_rest():
+    arm = ex.Arm((0.40, -0.25, 0.35, 0.0, 0.0, 0.0))
+    arm.move(0.0, (0.25, -0.50, 0.30, math.pi, 0.0, 0.0), 0.25, 0.5)
+    dur = arm.traj.duration
+    peak = 0.0
+    for t in np.arange(0.0, dur + 0.01, 0.001):
+        arm.sample(float(t))
+        peak = max(peak, float(np.linalg.norm(arm.speed[:3])))
+    assert arm.done
+    assert np.allclose(arm.pose[:3], (0.25, -0.50, 0.30), atol=1e-9)
+    m = arm.motion()
+    assert np.allclose(m.rotation @ [0, 0, 1], [0, 0, -1], atol=1e-9)  # palm down
+    assert peak == pytest.approx(0.25, rel=1e-3)  # cruises at the executive's fast speed
+    assert np.all(arm.speed == 0)
+
+
+# ---------------------------------------------------------------------------------- sensors ----
+class _FC:
+    def __init__(self, ind: float = 0.0) -> None:
+        self.in_contact = ind > 0
+        self.indentation_mm, self.contact_x, self.contact_y, self.shear_x, self.shear_y = ind, 0.0, 0.0, 0.0, 0.0
+
+
+def test_sensors_read_the_calibrated_deformation_after_the_latency():
+    cfg = ex.TactileConfig(latency_s=0.010)
+    s = ex.FingerSensors(cfg, seed=5)
+    assert all(0.0 <= p < 1 / 30 for p in s.next_t)  # staggered phases within one frame
+    untouched = [_FC()] * 5
+    for k in range(51):  # the rig polls every cycle (1 ms)
+        s.poll(k * 0.001, untouched)
+    assert all(0 < d < 0.02 for d in s.deformation)  # camera noise only (~0.004), well below contact
+    first_utime = list(s.utimes)
+    pressed = [_FC(2.3)] * 5  # the calibrated gentle-grasp indentation: Delta ~ 0.5
+    t = 0.05
+    captured_at: dict[int, float] = {}
+    while t < 0.2:
+        t += 0.001
+        before = list(s.utimes)
+        s.poll(t, pressed)
+        for i in range(5):
+            if s.utimes[i] != before[i] and i not in captured_at and s.deformation[i] > 0.3:
+                captured_at[i] = (s.utimes[i] - ex.EPOCH_US) * 1e-6
+                assert t - captured_at[i] == pytest.approx(0.010, abs=0.0011)  # arrives latency after capture
+    assert sorted(captured_at) == [0, 1, 2, 3, 4]
+    assert all(0.45 < d < 0.55 for d in s.deformation)
+    assert all(u > f for u, f in zip(s.utimes, first_utime, strict=True))
+
+
+def test_sensors_are_deterministic_per_seed():
+    def run(seed):
+        s = ex.FingerSensors(ex.TactileConfig(untouched_bank=2), seed)
+        out = []
+        for k in range(40):
+            s.poll(k * 0.005, [_FC(1.0 + 0.01 * k)] * 5)
+            out.append(tuple(s.deformation))
+        return out
+
+    assert run(3) == run(3)
+    assert run(3) != run(4)
+
+
+# ----------------------------------------------------------------------------- batch trials ----
+@pytest.fixture(scope="module")
+def exp1_apple():
+    return ex.run_exp1(object_by_id(28), ex.trial_seed(1, 28, 0), 0, replace(FAST, trace_every=5))
+
+
+def test_exp1_trial_settles_gently(exp1_apple):
+    r = exp1_apple
+    assert r.outcome == "stable" and r.score == 1.0
+    assert 0.2 < r.settle_time_s < 4.0
+    assert 30 < r.pmc_ma < 350  # the paper's gentle-grasp threshold
+    assert abs(r.final_mu - 0.5) <= 0.025
+    assert r.n_contacts >= 2 and len(r.contacts) == 5
+    # the world placed it with the live mapping's seed
+    w = World(object_by_id(28), seed=ex.world_seed(r.seed))
+    w.place_in_hand()
+    assert r.placement == w.events[-1].detail
+    tr = r.trace
+    assert set(ex.TRACE_FIELDS) <= set(tr) and np.all(np.diff(tr["t"]) > 0)
+    assert np.nanmax(tr["current"]) == r.pmc_ma
+
+
+def test_exp1_is_deterministic():
+    cfg = replace(FAST, hold_s=0.3)
+    a = ex.run_exp1(object_by_id(13), 77, 0, cfg).row()
+    b = ex.run_exp1(object_by_id(13), 77, 0, cfg).row()
+    assert a == b
+
+
+def test_exp1_reference_limit_is_the_hand_drivers():
+    # A hand-driver hard limit below the grasp's current must hold the squeeze back (safety applied)
+    lim = replace(FAST, hold_s=0.3, exp1_timeout_s=3.0,
+                  hand_safety=replace(FAST.hand_safety, warn_current_ma=40.0, hard_current_ma=60.0))
+    r = ex.run_exp1(object_by_id(13), 77, 0, lim)
+    assert r.pmc_ma < 120  # without the limit this small object draws ~230 mA
+    assert r.outcome != "stable"
+
+
+def test_exp2_handover_of_a_light_object_deposits_it():
+    r = ex.run_exp2(object_by_id(28), ex.trial_seed(1, 28, 0))
+    assert (r.outcome, r.score) == ("deposited", 1.0)
+    assert math.isfinite(r.settle_time_s) and r.pmc_ma < 350
+    assert math.isfinite(r.pmc_carry_ma) and 0.4 < r.carry_mu_min <= r.carry_mu_max < 0.7
+    assert r.placement.startswith("x=")
+
+
+def test_exp2_heavy_object_slips_out_in_the_turn():
+    # The paper's item 9: its weight, palm down, reads as over-deformation, the controller opens, it falls
+    r = ex.run_exp2(object_by_id(9), ex.trial_seed(1, 9, 0))
+    assert r.score == 0.0 and r.outcome == "dropped"
+    assert r.slip_events >= 1 and r.exec_phase == "carry"
+    assert r.carry_mu_max > 0.525  # mu rose above the band during the turn
+
+
+def test_weightless_heavy_object_succeeds():
+    # The mechanism, not a script: the same trial without the mass is deposited
+    spec = replace(object_by_id(9), mass_g=1.0)
+    r = ex.run_exp2(spec, ex.trial_seed(1, 9, 0))
+    assert r.score == 1.0
+
+
+# -------------------------------------------------------------------------------- the tool ----
+@pytest.fixture(scope="module")
+def exp1_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp1")
+    rc = tool.main(["exp1", "--objects", "13,20", "--trials", "1", "--out", str(out), "--hold-s", "0.5"])
+    assert rc == 0
+    return out
+
+
+def test_tool_writes_a_well_formed_csv(exp1_run):
+    rows = list(csv.DictReader(open(exp1_run / "trials.csv")))
+    assert [int(r["object"]) for r in rows] == [13, 20]
+    for r in rows:
+        assert set(tool.CSV_FIELDS) == set(r)
+        assert r["experiment"] == "exp1" and r["mode"] == "batch"
+        assert r["category"] in ("household", "soft")
+        float(r["settle_time_s"]), float(r["pmc_ma"]), int(r["oscillation"]), int(r["slip_events"])
+        assert len(r["contacts"]) == 5 and set(r["contacts"]) <= {"0", "1"}
+        assert int(r["seed"]) == ex.trial_seed(1, int(r["object"]), 0)
+
+
+def test_tool_writes_a_summary(exp1_run):
+    s = json.loads((exp1_run / "summary.json").read_text())
+    assert s["experiment"] == "exp1" and s["trials"] == 2 and s["objects"] == 2
+    rows = list(csv.DictReader(open(exp1_run / "trials.csv")))
+    assert s["pmc_ma"]["max"] == max(float(r["pmc_ma"]) for r in rows)
+    assert set(s["per_object"]) == {"13", "20"}
+    assert s["machine"]["nproc"] >= 1 and s["wall_s"] > 0
+
+
+def test_tool_writes_the_figures(exp1_run):
+    for name in ("exp1_responses.png", "exp1_pmc.png", "exp1_settle.png"):
+        p = exp1_run / name
+        assert p.stat().st_size > 5000 and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (exp1_run / "traces.npz").exists()
+
+
+def _labelled(fig) -> None:
+    """Every axis with data has an x label (or shares x with one that has) and a y label in its row."""
+    axes = [a for a in fig.axes if a.has_data()]
+    for a in axes:
+        xs = a.get_shared_x_axes().get_siblings(a)
+        assert any(b.get_xlabel() for b in xs), f"no x label for {a.get_title()!r}"
+        row = a.get_subplotspec().rowspan
+        same_row = [b for b in fig.axes if b.get_subplotspec().rowspan == row]
+        assert a.get_ylabel() or any(b.get_ylabel() for b in same_row[:1]), f"no y label for {a.get_title()!r}"
+
+
+def test_figures_have_labelled_axes_with_units(exp1_apple):
+    import matplotlib.pyplot as plt
+
+    rs = [exp1_apple, replace(exp1_apple, object=13, category="household", pmc_ma=220.0, settle_time_s=0.8)]
+    fig = tool.fig_pmc(rs, "t")
+    ax_bar, ax_box = fig.axes
+    assert ax_bar.get_xlabel() == "object ID" and "(mA)" in ax_bar.get_ylabel()
+    assert ax_box.get_xlabel() == "category" and "(mA)" in ax_box.get_ylabel()
+    _labelled(fig)
+    plt.close(fig)
+    fig = tool.fig_responses({"fruit_veg": exp1_apple}, "t")
+    labels = [a.get_ylabel() for a in fig.axes]
+    assert any("Δ" in y for y in labels) and any("(ticks)" in y for y in labels) and any("(mA)" in y for y in labels)
+    assert fig.axes[-1].get_xlabel() == "time from GRASP request (s)"
+    _labelled(fig)
+    plt.close(fig)
+    two = [replace(exp1_apple, experiment="exp2", score=1.0),
+           replace(exp1_apple, experiment="exp2", trial=1, score=0.5)]
+    fig = tool.fig_scores(two, "t")
+    assert fig.axes[0].get_xlabel() == "object ID" and "out of 2" in fig.axes[0].get_ylabel()
+    bars = [p.get_height() for p in fig.axes[0].patches]
+    assert sorted(bars) == [0.5, 1.0]  # one full success and one partial (0.5) stacked on it
+    plt.close(fig)
+    fig = tool.fig_settle(rs, "t")
+    assert "(s)" in fig.axes[0].get_ylabel()
+    plt.close(fig)
+
+
+def test_bad_object_list_is_a_clear_error():
+    with pytest.raises(SystemExit, match="no object"):
+        tool.parse_objects("1,99")
+    assert [s.id for s in tool.parse_objects("3-5,9")] == [3, 4, 5, 9]
+
+
+# ------------------------------------------------------------------------------------- live ----
+@pytest.mark.system
+@pytest.mark.slow
+def test_live_trial_agrees_with_batch(tmp_path):
+    try:
+        prefix = tool.netns_prefix()
+    except tool.LiveUnavailable as exc:
+        pytest.skip(f"no private network namespace for the live system: {exc}")
+    spec = object_by_id(28)
+    seed = ex.trial_seed(1, 28, 0)
+    live = tool.run_live_trial(spec, 0, seed, "exp2", tmp_path, 300.0, prefix)
+    batch = ex.run_exp2(spec, seed)
+    assert live.placement == batch.placement  # same world seed: the same placement
+    assert live.outcome == batch.outcome, (live.row(), batch.row())
+    assert abs(live.settle_time_s - batch.settle_time_s) <= 0.5, (live.settle_time_s, batch.settle_time_s)
