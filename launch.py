@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 import gentlegrasp_msgs as msgs  # noqa: E402
 from gentlegrasp.bus import Bus, BusError  # noqa: E402
-from gentlegrasp.channels import HANDOVER_STATUS  # noqa: E402
+from gentlegrasp.channels import HANDOVER_STATUS, SIM_EVENT  # noqa: E402
 from gentlegrasp.profile import ProfileError, load_profile  # noqa: E402
 from gentlegrasp.supervisor import Supervisor  # noqa: E402
 
@@ -110,6 +110,11 @@ def main(argv: list[str] | None = None) -> int:
     sup = Supervisor(profile, variables, bus, colour=not args.no_colour and None)
     watch = HandoverWatch(sup)
     bus.subscribe(HANDOVER_STATUS, msgs.handover_status_t, watch)
+    # In simulation, the ground truth says where the object really ended (for the demo's summary only;
+    # launch is not a control process).
+    truth: list[str] = []
+    bus.subscribe(SIM_EVENT, msgs.sim_event_t,
+                  lambda m, _c, _t: truth.append(m.kind) if m.kind in ("deposited", "dropped", "slip") else None)
 
     stop = threading.Event()
     reason = ["duration elapsed"]
@@ -152,6 +157,12 @@ def main(argv: list[str] | None = None) -> int:
             f"OUTCOME: {OUTCOMES.get(f.outcome, f.outcome)}; settle time {settle}; "
             f"peak motor current {f.peak_current_ma} mA; {f.detail}"
         )
+        if truth:
+            slipped = "slip" in truth
+            where = "in the bin" if "deposited" in truth else ("dropped" if "dropped" in truth else "?")
+            score = {"in the bin": 0.5 if slipped else 1.0, "dropped": 0.0}.get(where, 0.0)
+            sup.say(f"simulation truth: object {where}{' after slipping' if slipped else ''}; "
+                    f"paper's handover score {score:g}")
         if f.outcome == msgs.handover_status_t.OUTCOME_FAILURE and profile.stop_when:
             code = code or 3
     if any(p.name == "logger" for p in profile.processes):
