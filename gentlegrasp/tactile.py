@@ -371,8 +371,9 @@ class TactileSensor:
 
     * Reference: the mean of ``reference_frames`` consecutive good frames (rounded to uint8). A mean
       rather than one frame because it divides the reference's camera noise by sqrt(n), so an untouched
-      sensor's Delta is only the live frame's noise (about half that of a single-frame reference), and
-      a mean rather than a median because a median of few frames removes less Gaussian noise. If any
+      sensor's Delta is mostly the live frame's noise (simulated tip: 0.0044, against 0.0072 with a
+      single-frame reference); a mean rather than a median because a median of few frames removes less
+      Gaussian noise. If any
       of the frames is more than ``still_delta`` from their mean the tip moved while it was taken, and
       it is retaken (``reference_tries`` times, then kept and reported as degraded).
     * A re-reference request collects a new reference while readings continue against the old one.

@@ -59,6 +59,21 @@ def frame_pairs(width: int, height: int, n: int = 3, seed: int = 0) -> list[tupl
     return [(pp(r.render(Contact(0.4 + 1.2 * i, 0.2 * i, -0.1 * i), rng)), ref) for i in range(n)]
 
 
+def baseline_ssim(a: np.ndarray, b: np.ndarray) -> float:
+    """The 'before': skimage's formula with cv2.boxFilter in float64, nothing cached or reused."""
+    import cv2
+
+    x, y = a.astype(np.float64), b.astype(np.float64)
+    k = (7, 7)
+    ux, uy = cv2.boxFilter(x, -1, k), cv2.boxFilter(y, -1, k)
+    uxx, uyy, uxy = cv2.boxFilter(x * x, -1, k), cv2.boxFilter(y * y, -1, k), cv2.boxFilter(x * y, -1, k)
+    cn = 49 / 48
+    vx, vy, vxy = cn * (uxx - ux * ux), cn * (uyy - uy * uy), cn * (uxy - ux * uy)
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    s = (2 * ux * uy + c1) * (2 * vxy + c2) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))
+    return float(s[3:-3, 3:-3].mean())
+
+
 def bench_ssim() -> list[dict]:
     """Interleaved: each round times skimage once and every backend three times, so all see the same load."""
     from skimage.metrics import structural_similarity
@@ -77,10 +92,15 @@ def bench_ssim() -> list[dict]:
         t_sk: list[float] = []
         t_us: dict[str, list[float]] = {be: [] for be in backends}
         t_once: dict[str, list[float]] = {be: [] for be in backends}
+        t_base: list[float] = []
+        base_diff = max(abs(baseline_ssim(x, y) - structural_similarity(x, y, data_range=255)) for x, y in pairs)
         for _ in range(5 if big else 30):
             t = time.perf_counter()
             structural_similarity(a, b, data_range=255)
             t_sk.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            baseline_ssim(a, b)
+            t_base.append(time.perf_counter() - t)
             for be, d in ds.items():
                 for _ in range(3):
                     t = time.perf_counter()
@@ -90,6 +110,9 @@ def bench_ssim() -> list[dict]:
                 ssim(a, b, be)
                 t_once[be].append(time.perf_counter() - t)
         sk = statistics.median(t_sk)
+        base = statistics.median(t_base)
+        rows.append(dict(size=f"{w}x{h}", backend="before: cv2 float64", skimage_ms=sk * 1e3, ours_ms=base * 1e3,
+                         ratio=sk / base, oneshot_ms=base * 1e3, max_diff=base_diff))
         for be in backends:
             us = statistics.median(t_us[be])
             rows.append(dict(size=f"{w}x{h}", backend=be, skimage_ms=sk * 1e3, ours_ms=us * 1e3, ratio=sk / us,
