@@ -225,7 +225,9 @@ class World:
         self.load_hand_n = np.zeros(3)
         self._palm_force = 0.0
         self._shear = np.zeros((NUM_FINGERS, 2))
-        self._position = np.asarray(self.params.operator_palm_m, dtype=float).copy()
+        # Where the object waits before the handover; the live world sets it from its operator model.
+        self.operator_position_m = np.asarray(self.params.operator_palm_m, dtype=float).copy()
+        self._position = self.operator_position_m.copy()
         self._velocity = np.zeros(3)
         self._rotation = np.eye(3)
         self._yaw = np.eye(3)
@@ -465,7 +467,7 @@ class World:
             self._position = np.asarray(self.motion.position_m, dtype=float) + r @ local
             self._rotation = r @ self._yaw
         elif self.state in (ON_OPERATOR, ON_TABLE):
-            self._position = np.asarray(self.params.operator_palm_m, dtype=float).copy()
+            self._position = np.asarray(self.operator_position_m, dtype=float).copy()
 
     # -- state for the renderer and ground truth ----------------------------------------------------
     def finger_contacts(self) -> list[FingerContact]:
