@@ -20,8 +20,16 @@ from gentlegrasp.sim.world import (
     ON_OPERATOR,
     SLIPPING,
     HandMotion,
-    World,
+    WorldParams,
 )
+from gentlegrasp.sim.world import World as _World
+
+FAST = WorldParams(dt_s=0.002)  # 2 ms lockstep keeps the tests quick; the plant still substeps at 1 ms
+
+
+def World(spec: ObjectSpec, seed: int = 0) -> _World:  # noqa: N802 - stands in for the class
+    return _World(spec, seed=seed, params=FAST)
+
 
 BIN_ABOVE = (0.25, -0.50, 0.30)  # the executive's bin pose (palm down there)
 AWAY = (0.60, 0.20, 0.30)
