@@ -157,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
             world, op = new_trial()
             old.plant.set_contact(None)
             world.plant = old.plant  # the same hand, behind the same pty, carries on
-
+            for tick in (contact_tick, marker_tick, object_tick):  # the new world's clock starts at 0
+                tick.next = 0.0
             log.info("trial %d: new object offered", trial[0])
         if steps % 250 == 0:
             hb.counters.update(steps=steps, late=late, trial=trial[0], object_state=truth.state)
