@@ -5,16 +5,21 @@ fingers, hand state, grasp request, e-stop), step gentlegrasp.control.GraspContr
 HAND_COMMAND (once the first hand state has set the command) and GRASP_STATE (the cycle's complete
 inputs and outputs, for replay). The loop rate is independent of the 30 Hz tactile frames.
 
-Starts in OPEN mode: the hand opens (from wherever it is, at the open rate) until a GRASP_REQUEST
-says otherwise. Every ControllerConfig field is a flag, e.g. --kp-mu 1500 --tactile-stale-s 0.1.
+Until the first GRASP_REQUEST it holds where the hand is, for at most --request-wait-s; then, with no
+request, OPEN is in force: the hand opens (from wherever it is, at the open rate) until a GRASP_REQUEST
+says otherwise. The wait is what lets a controller restarted mid-grasp (by the supervisor) resume: the
+executive repeats its request every 0.1 s, and opening at once would drop the object before it arrives.
+Every ControllerConfig field is a flag, e.g. --kp-mu 1500 --tactile-stale-s 0.1.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
 import sys
+import time
 from pathlib import Path
 
 if __package__ in (None, ""):  # run as a script: make the repository importable
@@ -24,6 +29,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp import channels
 from gentlegrasp.bus import Bus, BusError, now_utime
 from gentlegrasp.control import (
+    HOLD,
     MODE_NAMES,
     N_FINGERS,
     OPEN,
@@ -64,7 +70,8 @@ class InputCache:
         self.position = 0.0
         self.hand_utime = 0
         self.current_ma = 0
-        self.mode = OPEN
+        self.mode = OPEN  # the default once --request-wait-s has passed without a request
+        self.requested = False  # a valid GRASP_REQUEST has arrived
         self.setpoint: float | None = None
         self.estop = False
         self.counters = {"tactile_frames": 0, "hand_states": 0, "requests": 0, "rejected": 0}
@@ -101,6 +108,7 @@ class InputCache:
         mode, setpoint = int(msg.mode), (float(msg.setpoint) if msg.has_setpoint else None)
         changed = (mode, setpoint) != (self.mode, self.setpoint)
         self.mode, self.setpoint = mode, setpoint
+        self.requested = True
         self.counters["requests"] += 1
         if changed:  # requests are repeated (stateless senders): log only what changes
             log.info("mode %s%s (from %r)", MODE_NAMES[self.mode],
@@ -128,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="busy-wait before each cycle, us (default 50 under SCHED_FIFO, else 300)")
     ap.add_argument("--nice", type=int, default=0, help="niceness to ask for (negative needs privilege)")
     ap.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    ap.add_argument("--request-wait-s", type=float, default=0.5,
+                    help="hold where the hand is until the first GRASP_REQUEST, at most this long; then OPEN")
     ap.add_argument("--max-cycles", type=int, default=0,
                     help="stop after this many cycles (0 = run until signal)")
     add_config_flags(ap)
@@ -164,7 +174,8 @@ def main(argv: list[str] | None = None) -> int:
             notes += f", nice {args.nice}"
         except OSError as exc:
             notes += f", no nice {args.nice} ({exc.strerror})"
-    log.info("running at %g Hz (%s); mode open until a GRASP_REQUEST", args.rate, notes)
+    log.info("running at %g Hz (%s); holding for a GRASP_REQUEST (%g s), then open until one", args.rate, notes,
+             args.request_wait_s)
     counters = hb.counters
     counters.update(cycles=0, lagging=0, commands=0, **{v: 0 for v in SAFETY_COUNTERS.values()})
     # Under SCHED_FIFO a sleep wakes within tens of microseconds, so the busy-wait tail can be short.
@@ -172,13 +183,21 @@ def main(argv: list[str] | None = None) -> int:
     rk = RateKeeper(args.rate, spin_s=spin_us * 1e-6)
     seq = 0
     prev_flags: frozenset[int] = frozenset()
-    hb.set(msgs.heartbeat_t.OK, "mode open")
+    hb.set(msgs.heartbeat_t.OK, "waiting for a grasp request")
+    default_at = time.monotonic() + max(0.0, args.request_wait_s)
+    default_logged = False
     try:
         while not stop:
             period_s = rk.wait()
             bus.drain()
+            waiting = not cache.requested and time.monotonic() < default_at
+            if not waiting and not cache.requested and not default_logged:
+                default_logged = True
+                log.info("no grasp request within %g s: mode open", args.request_wait_s)
             now = now_utime()
             x = cache.inputs(now)
+            if waiting:  # a restarted controller holds until the executive's repeated request arrives
+                x = dataclasses.replace(x, mode=HOLD)
             y = ctl.step(x)
             if y.initialized:
                 bus.publish(channels.HAND_COMMAND, command_message(y, now))
