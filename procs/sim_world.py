@@ -74,9 +74,10 @@ def main(argv: list[str] | None = None) -> int:
     hb = Heartbeat(bus, args.name)
     trial = [0]
 
-    def new_trial() -> tuple[World, Operator]:
+    def new_trial(plant=None) -> tuple[World, Operator]:
+        """A fresh object and operator; the same hand (behind the same pty) carries on."""
         trial[0] += 1
-        w = World(spec, seed=args.seed * 1000 + trial[0])
+        w = World(spec, seed=args.seed * 1000 + trial[0], plant=plant)
         return w, Operator(SceneConfig())
 
     world, op = new_trial()
@@ -153,10 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             bus.publish(SIM_MARKERS, mk)
         if ended["at"] is not None and args.next_trial_s > 0 and time.monotonic() - ended["at"] > args.next_trial_s:
             ended["at"] = None
-            old = world
-            world, op = new_trial()
-            old.plant.set_contact(None)
-            world.plant = old.plant  # the same hand, behind the same pty, carries on
+            world, op = new_trial(world.plant)
             for tick in (contact_tick, marker_tick, object_tick):  # the new world's clock starts at 0
                 tick.next = 0.0
             log.info("trial %d: new object offered", trial[0])
