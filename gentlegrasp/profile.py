@@ -44,6 +44,7 @@ class ProcessSpec:
     enabled: bool = True
     hand_driver: bool = False  # the hand is released (GRASP_REQUEST open) before this one stops
     nice: int = 0  # scheduling niceness for the process (negative needs privilege; ignored if refused)
+    rt_priority: int = 0  # SCHED_FIFO priority 1..99 (needs privilege; normal scheduling if refused)
 
 
 @dataclass
@@ -75,7 +76,7 @@ _PROC_TYPES: dict[str, Any] = {
     "heartbeat_timeout_s": (int, float), "restart_on_unhealthy": bool, "max_restarts": int,
     "restart_window_s": (int, float), "backoff_initial_s": (int, float), "backoff_max_s": (int, float),
     "stop_timeout_s": (int, float), "stop_priority": int, "start_delay_s": (int, float), "env": dict,
-    "enabled": bool, "hand_driver": bool, "nice": int,
+    "enabled": bool, "hand_driver": bool, "nice": int, "rt_priority": int,
 }
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_\-]*$")
 
@@ -165,6 +166,8 @@ def parse_profile(text: str, path: str = "<profile>") -> Profile:
                 path, loc.line("restart", i), f"{name}.restart",
                 f"{merged['restart']!r} is not one of {', '.join(RESTART_POLICIES)}",
             )
+        if not 0 <= merged.get("rt_priority", 0) <= 99:
+            raise ProfileError(path, loc.line("rt_priority", i), f"{name}.rt_priority", "must be 0..99")
         for k in ("max_restarts", "restart_window_s", "backoff_initial_s", "backoff_max_s", "stop_timeout_s",
                   "heartbeat_timeout_s", "start_delay_s"):
             if k in merged and merged[k] < 0:

@@ -124,19 +124,25 @@ class Supervisor:
         env = dict(os.environ, PYTHONUNBUFFERED="1", **mp.spec.env)
         if self.bus:
             env["LCM_DEFAULT_URL"] = self.bus.url
-        nice = mp.spec.nice
+        nice, rt = mp.spec.nice, mp.spec.rt_priority
 
         def preexec() -> None:
+            """Scheduling for the child, before exec; refused (no privilege) means normal scheduling."""
             if nice:
                 try:
                     os.setpriority(os.PRIO_PROCESS, 0, nice)
                 except OSError:
-                    pass  # not permitted: run at normal priority
+                    pass
+            if rt:
+                try:
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt))
+                except OSError:
+                    pass
 
         try:
             mp.popen = subprocess.Popen(
                 mp.argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=preexec if nice else None,
+                stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=preexec if (nice or rt) else None,
             )
         except OSError as exc:
             self.say(f"{mp.spec.name}: cannot start {mp.argv[0]}: {exc.strerror}")
