@@ -1,0 +1,370 @@
+"""Helpers for the fault-injection tests: run the whole simulated system through launch.py, inject
+faults while it runs (tools/faults.py), and read back what happened from its MCAP log.
+
+A SystemRun watches the bus from the test (HANDOVER_STATUS, HEARTBEAT, PROCESS_TABLE) so that a fault
+can be injected at a chosen phase; a LogView turns the recorded channels into arrays for the checks
+(the log is the evidence: every check names the channel it reads).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp import channels as C
+from gentlegrasp.bus import Bus, now_utime
+from gentlegrasp.mcaplog import iter_messages, log_gaps, series_paths
+
+ROOT = Path(__file__).resolve().parent.parent
+S = msgs.handover_status_t
+
+_spec = importlib.util.spec_from_file_location("gg_faults", ROOT / "tools" / "faults.py")
+faults = importlib.util.module_from_spec(_spec)  # type: ignore[arg-type]
+sys.modules.setdefault("gg_faults", faults)
+_spec.loader.exec_module(faults)  # type: ignore[union-attr]
+
+HARD_CURRENT_MA = 500  # hand driver --hard-current-ma (profiles/sim.toml leaves the default)
+END_PHASES = (S.DONE, S.ABORTED)
+
+
+@dataclass
+class Kill:
+    name: str
+    pid: int
+    utime: int  # when SIGKILL was sent
+    phase: int  # executive phase at that moment
+    back_utime: int = 0  # first heartbeat of the restarted process (0 = not seen)
+    new_pid: int = 0
+
+    @property
+    def down_s(self) -> float:
+        return (self.back_utime - self.utime) * 1e-6 if self.back_utime else float("nan")
+
+
+@dataclass
+class Status:
+    recv: int
+    msg: msgs.handover_status_t
+
+
+class SystemRun:
+    """launch.py with a profile, its output in a file, and a bus listener in this process."""
+
+    def __init__(self, tmp: Path, url: str, profile: Path, sets: dict[str, str] | None = None,
+                 args: list[str] | None = None, log_name: str = "run.mcap") -> None:
+        self.tmp, self.url, self.profile = tmp, url, profile
+        self.log = tmp / log_name
+        self.out_path = tmp / (Path(log_name).stem + ".out")
+        self.sets = sets or {}
+        self.args = args or []
+        self.proc: subprocess.Popen | None = None
+        self.bus: Bus | None = None
+        self.statuses: list[Status] = []
+        self.heartbeats: dict[str, msgs.heartbeat_t] = {}
+        self.hb_events: list[tuple[int, str, int, int]] = []  # (recv, name, pid, state)
+        self.kills: list[Kill] = []
+        self.started_utime = 0
+        self._lock = threading.Lock()
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def __enter__(self) -> SystemRun:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        self.bus = Bus(self.url, name="faulttest")
+        self.table = faults.TableWatch(self.bus)
+        self.bus.subscribe(C.HANDOVER_STATUS, msgs.handover_status_t, self._on_status)
+        self.bus.subscribe(C.HEARTBEAT, msgs.heartbeat_t, self._on_hb, queue=200)
+        self.bus.start_thread()
+        cmd = [sys.executable, "launch.py", "--no-colour", "--profile", str(self.profile), "--log", str(self.log)]
+        for k, v in self.sets.items():
+            cmd += ["--set", f"{k}={v}"]
+        cmd += self.args
+        self._out = open(self.out_path, "w")  # noqa: SIM115 (closed in stop)
+        self.started_utime = now_utime()
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, LCM_DEFAULT_URL=self.url),
+                                     stdout=self._out, stderr=subprocess.STDOUT, start_new_session=True)
+
+    def stop(self, timeout_s: float = 40.0) -> int:
+        """SIGINT launch.py (an ordered stop, the hand released) and wait; SIGKILL its group if stuck."""
+        if self.proc is None:
+            return 0
+        if self.proc.poll() is None:
+            try:
+                self.proc.send_signal(signal.SIGINT)
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                _killpg(self.proc.pid)
+                self.proc.wait()
+        _reap_children_groups(self)
+        if self.bus is not None:
+            self.bus.close()
+        self._out.close()
+        return self.proc.returncode
+
+    def wait_exit(self, timeout_s: float) -> int | None:
+        assert self.proc is not None
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+
+    @property
+    def output(self) -> str:
+        self._out.flush()
+        return self.out_path.read_text(errors="replace")
+
+    def tail(self, n: int = 80) -> str:
+        return "\n".join(self.output.splitlines()[-n:])
+
+    # -- bus callbacks (bus thread) ----------------------------------------------------------------
+    def _on_status(self, m: msgs.handover_status_t, _c: str, recv: int) -> None:
+        with self._lock:
+            if not self.statuses or (self.statuses[-1].msg.phase, self.statuses[-1].msg.trial) != (m.phase, m.trial):
+                self.statuses.append(Status(recv, m))
+            else:
+                self.statuses[-1] = Status(self.statuses[-1].recv, m)  # keep first arrival, newest content
+
+    def _on_hb(self, m: msgs.heartbeat_t, _c: str, recv: int) -> None:
+        with self._lock:
+            prev = self.heartbeats.get(m.name)
+            self.heartbeats[m.name] = m
+            if prev is None or prev.pid != m.pid or prev.state != m.state:
+                self.hb_events.append((recv, m.name, m.pid, m.state))
+            for k in self.kills:
+                if k.name == m.name and not k.back_utime and m.pid != k.pid:
+                    k.back_utime, k.new_pid = recv, m.pid
+
+    # -- waiting ------------------------------------------------------------------------------------
+    def wait_for(self, pred: Callable[[], bool], timeout_s: float, what: str = "") -> None:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if pred():
+                return
+            if self.proc is not None and self.proc.poll() is not None:
+                raise AssertionError(f"launch.py exited ({self.proc.returncode}) waiting for {what}\n{self.tail()}")
+            time.sleep(0.01)
+        raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}\n{self.tail()}")
+
+    @property
+    def phase(self) -> int:
+        with self._lock:
+            return self.statuses[-1].msg.phase if self.statuses else -1
+
+    @property
+    def trial(self) -> int:
+        with self._lock:
+            return self.statuses[-1].msg.trial if self.statuses else 0
+
+    def wait_phase(self, phases: int | tuple[int, ...], timeout_s: float, trial: int | None = None) -> Status:
+        want = (phases,) if isinstance(phases, int) else phases
+
+        def hit() -> bool:
+            with self._lock:
+                return any(s.msg.phase in want and (trial is None or s.msg.trial == trial) for s in self.statuses)
+
+        names = ", ".join(PHASES.get(p, str(p)) for p in want)
+        self.wait_for(hit, timeout_s, f"phase {names}" + (f" of trial {trial}" if trial else ""))
+        with self._lock:
+            return next(s for s in self.statuses if s.msg.phase in want and (trial is None or s.msg.trial == trial))
+
+    def ended(self, trial: int) -> Status | None:
+        with self._lock:
+            return next((s for s in self.statuses if s.msg.trial == trial and s.msg.phase in END_PHASES), None)
+
+    def wait_running(self, names: list[str] | None = None, timeout_s: float = 60.0) -> None:
+        """Every (named) process running with a heartbeat, per the supervisor's table."""
+        def ok() -> bool:
+            t = self.table.table
+            want = names or list(t)
+            return bool(t) and all(n in t and t[n].state == "running" for n in want)
+        self.wait_for(ok, timeout_s, f"processes running: {names or 'all'}")
+
+    # -- faults -------------------------------------------------------------------------------------
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> Kill:
+        pid = self.table.pid(name)
+        assert pid, f"{name} is not running: {self.table.table.get(name)}"
+        k = Kill(name, pid, now_utime(), self.phase)
+        with self._lock:
+            self.kills.append(k)
+        faults.kill(pid, sig)
+        return k
+
+    def wait_back(self, k: Kill, timeout_s: float = 30.0) -> Kill:
+        self.wait_for(lambda: bool(k.back_utime), timeout_s, f"{k.name} restarted")
+        return k
+
+    def publish(self, channel: str, msg: Any) -> None:
+        assert self.bus is not None
+        self.bus.publish(channel, msg)
+
+
+PHASES = {getattr(S, n): n.lower() for n in ("IDLE", "APPROACH", "WAIT_OBJECT", "GRASP", "CARRY", "RELEASE",
+                                               "RETURN", "DONE", "ABORTED")}
+
+
+def _killpg(pid: int) -> None:
+    try:
+        os.killpg(pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _reap_children_groups(run: SystemRun) -> None:
+    """Children of launch.py run in their own process groups: SIGKILL any left (a failed test)."""
+    for p in run.table.table.values():
+        if p.pid:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+
+
+# ------------------------------------------------------------------------------------ the log -----
+def _arr(rows: list[tuple], n: int) -> np.ndarray:
+    return np.asarray(rows, dtype=float).reshape(-1, n)
+
+
+@dataclass
+class LogView:
+    """The recorded channels a fault check reads, as arrays (column 0: the message's utime in s)."""
+
+    path: Path
+    hand: np.ndarray = field(default=None)  # utime, position, current, reference, fresh, level, seq
+    command: np.ndarray = field(default=None)  # utime, reference
+    grasp: np.ndarray = field(default=None)  # utime, command, position, safety, mode, mu, estop, epsilon
+    contact: np.ndarray = field(default=None)  # utime, max finger force, total force
+    sim_arm: np.ndarray = field(default=None)  # utime, |tcp linear speed|
+    arm: np.ndarray = field(default=None)  # utime, |tcp linear speed|
+    objects: np.ndarray = field(default=None)  # utime, state
+    statuses: list = field(default_factory=list)  # (utime, handover_status_t)
+    events: list = field(default_factory=list)  # (utime, sim_event_t)
+    estops: list = field(default_factory=list)  # (utime, estop_t)
+    tables: list = field(default_factory=list)  # (utime, process_table_t)
+    heartbeats: list = field(default_factory=list)  # (utime, heartbeat_t)
+    gaps: list = field(default_factory=list)
+    counts: dict = field(default_factory=dict)
+
+    @classmethod
+    def load(cls, path: Path, heartbeats: bool = False) -> LogView:
+        v = cls(path)
+        hand, cmd, grasp, contact, sim_arm, arm, objs = [], [], [], [], [], [], []
+        want = {C.HAND_STATE, C.HAND_COMMAND, C.GRASP_STATE, C.SIM_CONTACT, C.SIM_ARM, C.ARM_STATE, C.SIM_OBJECT,
+                C.HANDOVER_STATUS, C.SIM_EVENT, C.ESTOP, C.PROCESS_TABLE}
+        if heartbeats:
+            want.add(C.HEARTBEAT)
+        paths = series_paths(path) or [path]
+        for p in paths:
+            for m in iter_messages(p, decode=False, on_problem=None):
+                v.counts[m.channel] = v.counts.get(m.channel, 0) + 1
+        for m in iter_messages(paths, channels=want, on_problem=None):
+            x = m.msg
+            if x is None:
+                continue
+            ch = m.channel
+            t = x.utime * 1e-6 if hasattr(x, "utime") else m.log_time_ns * 1e-9
+            if ch == C.HAND_STATE:
+                hand.append((t, x.position[0], abs(x.current_ma[0]), x.reference, x.command_fresh, x.current_level,
+                             x.seq))
+            elif ch == C.HAND_COMMAND:
+                cmd.append((t, x.reference))
+            elif ch == C.GRASP_STATE:
+                grasp.append((t, x.command, x.position, x.safety, x.mode, x.mu, x.estop, x.epsilon))
+            elif ch == C.SIM_CONTACT:
+                f = [fc.force_n for fc in x.fingers]
+                contact.append((t, max(f), sum(f)))
+            elif ch == C.SIM_ARM:
+                sim_arm.append((t, float(np.linalg.norm(x.tcp_speed[:3]))))
+            elif ch == C.ARM_STATE:
+                arm.append((t, float(np.linalg.norm(x.tcp_speed[:3]))))
+            elif ch == C.SIM_OBJECT:
+                objs.append((t, x.state))
+            elif ch == C.HANDOVER_STATUS:
+                v.statuses.append((t, x))
+            elif ch == C.SIM_EVENT:
+                v.events.append((t, x))
+            elif ch == C.ESTOP:
+                v.estops.append((t, x))
+            elif ch == C.PROCESS_TABLE:
+                v.tables.append((t, x))
+            elif ch == C.HEARTBEAT:
+                v.heartbeats.append((t, x))
+        v.hand, v.command, v.grasp = _arr(hand, 7), _arr(cmd, 2), _arr(grasp, 8)
+        v.contact, v.sim_arm, v.arm, v.objects = _arr(contact, 3), _arr(sim_arm, 2), _arr(arm, 2), _arr(objs, 2)
+        for a in (v.hand, v.command, v.grasp, v.contact, v.sim_arm, v.arm, v.objects):
+            a[:] = a[np.argsort(a[:, 0], kind="stable")]
+        v.gaps = log_gaps(paths)
+        return v
+
+    # -- selections ----------------------------------------------------------------------------------
+    @staticmethod
+    def window(a: np.ndarray, t0: float, t1: float) -> np.ndarray:
+        return a[(a[:, 0] >= t0) & (a[:, 0] <= t1)]
+
+    def at(self, a: np.ndarray, t: float) -> np.ndarray | None:
+        """The last row at or before t."""
+        i = int(np.searchsorted(a[:, 0], t, side="right")) - 1
+        return a[i] if i >= 0 else None
+
+    def phase_times(self, trial: int | None = None) -> dict[str, float]:
+        """First utime (s) of each phase name (of a trial)."""
+        out: dict[str, float] = {}
+        for t, s in self.statuses:
+            if trial is None or s.trial == trial:
+                out.setdefault(s.phase_name, t)
+        return out
+
+    def final(self, trial: int) -> Any:
+        for _t, s in self.statuses:
+            if s.trial == trial and s.phase in END_PHASES:
+                return s
+        return None
+
+    def object_states(self, t0: float, t1: float) -> set[int]:
+        return {int(s) for s in self.window(self.objects, t0, t1)[:, 1]}
+
+    # -- checks ---------------------------------------------------------------------------------------
+    def max_closing(self, t0: float, t1: float) -> float:
+        """How far (ticks) the reference written to the hand rose above its value at t0, within [t0, t1]."""
+        w = self.window(self.hand, t0, t1)
+        base = self.at(self.hand, t0)
+        if base is None or not len(w):
+            return 0.0
+        return float(w[:, 3].max() - base[3])
+
+    def peak_current(self, t0: float = -np.inf, t1: float = np.inf) -> float:
+        w = self.window(self.hand, t0, t1)
+        return float(w[:, 2].max()) if len(w) else 0.0
+
+    def peak_force(self, t0: float = -np.inf, t1: float = np.inf) -> float:
+        w = self.window(self.contact, t0, t1)
+        return float(w[:, 2].max()) if len(w) else 0.0
+
+    def first_commands_after(self, t: float, n: int = 20) -> np.ndarray:
+        return self.window(self.command, t, np.inf)[:n]
+
+    def hand_gap(self, t0: float, t1: float) -> float:
+        """Longest interval without HAND_STATE inside [t0, t1] (s)."""
+        w = self.window(self.hand, t0, t1)[:, 0]
+        if len(w) < 2:
+            return t1 - t0
+        return float(np.diff(w).max())
