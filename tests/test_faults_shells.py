@@ -115,3 +115,55 @@ def test_controller_without_any_request_opens_after_the_wait(lcm_url: str, procs
         rig.pump(0.05)
     held = [s for s in rig.states if s.mode == msgs.grasp_request_t.HOLD]
     assert held, "it should have held first"
+
+
+def _start_emulator(procs, tmp_path: Path, host: str, *extra: str):  # noqa: ANN001, ANN202
+    import socket
+    import subprocess
+
+    log = open(tmp_path / f"emu-{host}.log", "w")  # noqa: SIM115 (the child keeps it)
+    p = procs.start("-m", "gentlegrasp.sim.ur_emulator", "--host", host, "--unlock-delay", "0", *extra,
+                    stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        assert p.poll() is None, (tmp_path / f"emu-{host}.log").read_text()
+        try:
+            socket.create_connection((host, 29999), timeout=0.2).close()
+            return p
+        except OSError:
+            time.sleep(0.05)
+    raise AssertionError("emulator did not start")
+
+
+@pytest.mark.timeout(60)
+def test_ur_emulator_ignore_estop_leaves_stopping_to_the_client(tmp_path: Path, lcm_url: str, procs) -> None:
+    """--ignore-estop: like a real UR, the emulator does not hear LCM; an ESTOP stops the arm only through
+    the client's stopL (the path the E-stop latency test measures)."""
+    rtde_control = pytest.importorskip("rtde_control")
+    rtde_receive = pytest.importorskip("rtde_receive")
+    import os
+
+    import numpy as np
+
+    host = f"127.0.{10 + os.getpid() % 200}.250"
+    _start_emulator(procs, tmp_path, host, "--ignore-estop", "--publish-sim")
+    r, c = rtde_receive.RTDEReceiveInterface(host), rtde_control.RTDEControlInterface(host)
+    try:
+        bus = Bus(lcm_url)
+        start = np.array(r.getActualTCPPose())
+        target = start.copy()
+        target[0] += 0.15
+        assert c.moveL(target.tolist(), 0.25, 1.0, True)
+        time.sleep(0.2)
+        e = msgs.estop_t()
+        e.utime, e.engaged, e.source, e.reason = now_utime(), True, "test", "button"
+        bus.publish(C.ESTOP, e)
+        time.sleep(0.15)
+        assert not r.isEmergencyStopped()
+        assert np.linalg.norm(r.getActualTCPSpeed()[:3]) > 0.1  # still moving: nobody told it to stop
+        c.stopL(10.0, False)
+        time.sleep(0.1)
+        assert np.linalg.norm(r.getActualTCPSpeed()[:3]) < 1e-9
+    finally:
+        c.disconnect()
+        r.disconnect()

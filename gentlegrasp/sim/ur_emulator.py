@@ -24,7 +24,8 @@ hard, stops the program and sets safety_status_bits bit 2, so ur_rtde commands r
 dashboard ``unlock protective stop`` clears it (after --unlock-delay s, 5 s like PolyScope) and the
 client calls ``reuploadScript()`` to run again. An unreachable target (no inverse kinematics) is a
 runtime error: the program stops (runtime_state 1) and the move returns False. An engaged
-``ESTOP`` on LCM (estop_t) is an emergency stop (bits 5 and 7) until released.
+``ESTOP`` on LCM (estop_t) is an emergency stop (bits 5 and 7) until released (not with --ignore-estop,
+which leaves stopping to the client, as on a real controller).
 
 It runs in its own process because the ur_rtde Python constructors hold the GIL while they block
 on the socket. It binds only 127.x.x.x addresses unless --allow-non-loopback is given; use one
@@ -1339,6 +1340,9 @@ def build_parser() -> Any:
     ap.add_argument("--script-port", type=int, default=30003)
     ap.add_argument("--publish-sim", action="store_true", help="publish SIM_ARM (sim_arm_t) at 125 Hz")
     ap.add_argument("--sim-rate", type=float, default=125.0, help="SIM_ARM rate, Hz (divides 500)")
+    ap.add_argument("--ignore-estop", action="store_true",
+                    help="do not act on LCM ESTOP, as a real UR controller (which hears no LCM): only the "
+                    "client's stopL over RTDE stops the arm (to test and measure that path)")
     ap.add_argument("--no-lcm", action="store_true",
                     help="no LCM at all (no ESTOP, no heartbeat, no SIM_ARM)")
     ap.add_argument("--home-q", type=_floats(6), default=list(ur5.HOME_Q), help="start joints, rad")
@@ -1396,7 +1400,8 @@ def main(argv: list[str] | None = None) -> int:
         def on_estop(msg: Any, _ch: str, _recv: int) -> None:
             ctl.emergency_stop(bool(msg.engaged), f"ESTOP from {msg.source or '?'}: {msg.reason}")
 
-        bus.subscribe(ESTOP, msgs.estop_t, on_estop)
+        if not args.ignore_estop:
+            bus.subscribe(ESTOP, msgs.estop_t, on_estop)
         hb = Heartbeat(bus, args.name)
     try:
         server = Server(args, ctl, bus)
