@@ -185,7 +185,8 @@ class FrameSource:
                 if self._stop.is_set():
                     break
                 self.connected = False
-                self.error = self.error or "camera delivered no frame"
+                if not self.error or self.error.startswith("bad frame"):
+                    self.error = "camera delivered no frame"
                 log.warning("%s: camera lost (%s)", self.name, self.error)
                 try:
                     self._close()
@@ -203,6 +204,7 @@ class FrameSource:
                 continue
             seq += 1
             self.captured += 1
+            self.error = ""
             self.last_capture_mono = time.monotonic()
             with self._cond:
                 self._latest = Frame(image, utime, seq)

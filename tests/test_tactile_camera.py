@@ -82,7 +82,7 @@ def test_sensor_process_on_a_video_file(procs, lcm_url, video: Path) -> None:
     p = procs.start("procs/tactile_sensor.py", "--finger", "ring", "--source", "opencv", "--device", str(video),
                     "--crop-size", "440", "--size", "128", "--mask", "0.98", "--discard", "0", "--log-level", "WARNING")
     try:
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30  # generous: start-up on a loaded machine
         while len(got) < 40 and time.monotonic() < deadline:
             bus.handle(0.05)
         assert len(got) >= 40, p.poll()

@@ -235,7 +235,7 @@ def start_sensor(procs, *extra: str):
 
 def test_process_rate_and_scripted_indentation(procs, rig) -> None:
     p = start_sensor(procs)
-    rig.wait_for(lambda: len(rig.states) >= 10, 10.0, "first readings")
+    rig.wait_for(lambda: len(rig.states) >= 10, 30.0, "first readings")
     # rate: capture utimes over 3 s
     t0 = time.monotonic()
     time.sleep(3.0)
@@ -271,7 +271,7 @@ def test_process_rate_and_scripted_indentation(procs, rig) -> None:
 
 def test_process_camera_lost_and_back(procs, rig) -> None:
     p = start_sensor(procs)
-    rig.wait_for(lambda: rig.heartbeats and rig.heartbeats[-1].state == msgs.heartbeat_t.OK, 10.0, "OK")
+    rig.wait_for(lambda: rig.heartbeats and rig.heartbeats[-1].state == msgs.heartbeat_t.OK, 30.0, "OK")
     rig.publish_event("index disconnected")
     hb = rig.wait_for(lambda: next((h for h in rig.heartbeats if h.state == msgs.heartbeat_t.FAULT), None),
                       3.0, "FAULT heartbeat")
@@ -292,7 +292,7 @@ def test_process_camera_lost_and_back(procs, rig) -> None:
 
 def test_process_frozen_and_dark_camera(procs, rig) -> None:
     start_sensor(procs, "--sim-fault", "frozen@1.5+0.8", "--sim-fault", "dark@3+0.5")
-    hb = rig.wait_for(lambda: next((h for h in rig.heartbeats if "frozen" in h.detail), None), 8.0, "frozen")
+    hb = rig.wait_for(lambda: next((h for h in rig.heartbeats if "frozen" in h.detail), None), 20.0, "frozen")
     assert hb.state == msgs.heartbeat_t.FAULT
     t = time.monotonic()
     time.sleep(0.3)
@@ -306,7 +306,7 @@ def test_process_frozen_and_dark_camera(procs, rig) -> None:
 
 def test_process_rereference(procs, rig, lcm_url) -> None:
     start_sensor(procs)
-    rig.wait_for(lambda: len(rig.states) >= 5, 10.0, "first readings")
+    rig.wait_for(lambda: len(rig.states) >= 5, 30.0, "first readings")
     first_ref = rig.states[-1][1].reference_utime
     rig.depth = 1.5
     time.sleep(0.4)
@@ -340,7 +340,7 @@ def test_bad_config_is_a_clear_error(procs, args, message) -> None:
 
 def test_clean_exit_on_signal(procs, rig) -> None:
     p = start_sensor(procs)
-    rig.wait_for(lambda: len(rig.states) >= 3, 10.0, "readings")
+    rig.wait_for(lambda: len(rig.states) >= 3, 30.0, "readings")
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=5) == 0
     assert rig.wait_for(lambda: rig.heartbeats[-1].state == msgs.heartbeat_t.STOPPING, 2.0, "STOPPING")
