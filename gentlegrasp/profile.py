@@ -91,6 +91,8 @@ class _Locator:
     def line(self, key: str, block: int | None = None) -> int | None:
         if block is None:
             start, end = 0, (self.blocks[0] if self.blocks else len(self.lines))
+        elif block >= len(self.blocks):  # inline tables (process = [{...}]): search the whole file
+            start, end = 0, len(self.lines)
         else:
             start = self.blocks[block]
             end = self.blocks[block + 1] if block + 1 < len(self.blocks) else len(self.lines)
@@ -98,7 +100,11 @@ class _Locator:
         for i in range(start, end):
             if pat.match(self.lines[i]):
                 return i + 1
-        return start + 1 if block is not None else None
+        inline = re.compile(rf"[{{,]\s*{re.escape(key)}\s*=")  # key inside an inline table
+        for i in range(start, end):
+            if inline.search(self.lines[i]):
+                return i + 1
+        return start + 1 if block is not None and block < len(self.blocks) else None
 
 
 def load_profile(path: str | Path) -> Profile:
@@ -128,6 +134,9 @@ def parse_profile(text: str, path: str = "<profile>") -> Profile:
     for k, v in head.items():
         _check(path, loc, None, f"profile.{k}", k, v, _PROFILE_KEYS)
     defaults = data.get("defaults", {})
+    for section in ("defaults", "vars"):
+        if not isinstance(data.get(section, {}), dict):
+            raise ProfileError(path, loc.line(section), section, "must be a table")
     for k, v in defaults.items():
         _check(path, loc, None, f"defaults.{k}", k, v, _PROC_TYPES)
     prof = Profile(path=path, name=head.get("name", Path(path).stem))
@@ -146,6 +155,8 @@ def parse_profile(text: str, path: str = "<profile>") -> Profile:
         raise ProfileError(path, None, "process", "a profile needs at least one [[process]] table")
     seen: set[str] = set()
     for i, raw in enumerate(procs):
+        if not isinstance(raw, dict):
+            raise ProfileError(path, loc.line("process", i), f"process[{i}]", "must be a table ([[process]])")
         merged = {**defaults, **raw}
         label = raw["name"] if isinstance(raw.get("name"), str) and raw["name"] not in seen else f"process[{i}]"
         for k, v in raw.items():
