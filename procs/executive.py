@@ -30,7 +30,7 @@ log = logging.getLogger("executive")
 HB = msgs.heartbeat_t
 
 
-def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float):
+def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_hz: float):
     """Connect ur_rtde receive + control interfaces, retrying until timeout; clear error otherwise."""
     import rtde_control
     import rtde_receive
@@ -39,7 +39,7 @@ def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float):
     last = ""
     while not stop and time.monotonic() < end:
         try:
-            rcv = rtde_receive.RTDEReceiveInterface(host)
+            rcv = rtde_receive.RTDEReceiveInterface(host, receive_hz)
             ctl = rtde_control.RTDEControlInterface(host)
             return rcv, ctl
         except RuntimeError as exc:
@@ -56,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect-timeout", type=float, default=20.0)
     ap.add_argument("--trials", type=int, default=1, help="handovers to run, then stay idle")
     ap.add_argument("--rate", type=float, default=200.0, help="loop rate, Hz")
+    ap.add_argument("--receive-hz", type=float, default=125.0,
+                    help="RTDE state rate for the executive (-1 = the controller's full rate, 500 Hz on e-Series)")
     ap.add_argument("--stop-decel", type=float, default=2.0, help="stopL deceleration, m/s^2")
     args = ap.parse_args(argv)
     setup_logging(args.log_level, args.name)
@@ -70,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     latest.track(HANDOVER_TARGET, msgs.handover_target_t).track(GRASP_STATE, msgs.grasp_state_t)
     latest.track(HAND_STATE, msgs.hand_state_t)
     estop = {"engaged": False}
-    rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout)
+    rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz)
 
     def on_estop(m: msgs.estop_t, _c: str, _t: int) -> None:
         if m.engaged and not estop["engaged"]:
