@@ -90,12 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     moving = False
     grasp_mode: int | None = None
     while not stop:
-        t_end = time.monotonic() + period
-        while True:  # wait on the bus for the rest of the period: ESTOP is acted on as it arrives
-            left = t_end - time.monotonic()
-            if left <= 0 or not bus.handle(left):
-                if time.monotonic() >= t_end:
-                    break
+        wait_period(bus, time.monotonic() + period)
         now = now_utime()
         x = Inputs(now=now)
         try:
@@ -166,6 +161,18 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError:
         pass
     return 0
+
+
+def wait_period(bus: Bus, t_end: float) -> None:
+    """Serve the bus until t_end (an ESTOP is acted on as it arrives), then take whatever is already
+    waiting, even when the loop is late: after a stall (a loaded machine) the newest GRASP_STATE must be
+    seen before its age is judged, or a live controller is taken for a silent one."""
+    while True:
+        left = t_end - time.monotonic()
+        if left <= 0:
+            break
+        bus.handle(left)
+    bus.drain()
 
 
 def publish_request(bus: Bus, now: int, mode: int, source: str) -> None:

@@ -167,3 +167,31 @@ def test_ur_emulator_ignore_estop_leaves_stopping_to_the_client(tmp_path: Path, 
     finally:
         c.disconnect()
         r.disconnect()
+
+
+def _load_proc(name: str):  # noqa: ANN202
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"proc_{name}", Path(__file__).resolve().parent.parent
+                                                  / "procs" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_executive_late_loop_still_takes_waiting_messages() -> None:
+    """After a stall longer than its period the executive must read what is waiting before it judges ages
+    (it took the period as over, handled nothing, and aborted with 'grasp controller silent' while the
+    controller ran at 1 kHz)."""
+    from gentlegrasp.bus import Latest
+
+    exe = _load_proc("executive")
+    bus = Bus("memq://")  # in-process: no network
+    latest = Latest(bus).track(C.GRASP_STATE, msgs.grasp_state_t)
+    gs = msgs.grasp_state_t()
+    gs.utime = now_utime()
+    bus.publish(C.GRASP_STATE, gs)
+    exe.wait_period(bus, time.monotonic() - 0.5)  # the period ended long ago
+    msg, recv = latest.get(C.GRASP_STATE)
+    assert msg is not None and msg.utime == gs.utime and abs(recv - now_utime()) < 1_000_000
+
