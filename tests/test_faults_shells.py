@@ -195,3 +195,11 @@ def test_executive_late_loop_still_takes_waiting_messages() -> None:
     msg, recv = latest.get(C.GRASP_STATE)
     assert msg is not None and msg.utime == gs.utime and abs(recv - now_utime()) < 1_000_000
 
+
+def test_executive_starts_no_new_trial_while_the_estop_is_engaged() -> None:
+    exe = _load_proc("executive")
+    assert exe.next_trial_due(S.ABORTED, 1, 3, estop_engaged=False)
+    assert exe.next_trial_due(S.DONE, 2, 3, estop_engaged=False)
+    assert not exe.next_trial_due(S.ABORTED, 1, 3, estop_engaged=True)
+    assert not exe.next_trial_due(S.DONE, 3, 3, estop_engaged=False)
+    assert not exe.next_trial_due(S.CARRY, 1, 3, estop_engaged=False)
