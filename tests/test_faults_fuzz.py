@@ -242,12 +242,6 @@ def test_profile_mutated_lines(base: str, data: st.DataObject) -> None:
     _parse_ok_or_profile_error("\n".join(lines))
 
 
-PARSER_BUGS = ("gentlegrasp/profile.py raises IndexError/TypeError/AttributeError for processes given as an inline "
-               "array (process = [{...}]) and for non-table [defaults]/[vars]/process entries; fix requested "
-               "from the lead (docs/reliability.md)")
-
-
-@pytest.mark.xfail(strict=True, reason=PARSER_BUGS)
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.dictionaries(st.sampled_from(["profile", "vars", "defaults", "process", "other"]),
                        st.one_of(toml_values, st.lists(st.dictionaries(st.sampled_from(KEYS), toml_values,
@@ -263,7 +257,6 @@ def test_profile_structured_documents(doc: dict) -> None:
     _parse_ok_or_profile_error(text)
 
 
-@pytest.mark.xfail(strict=True, reason=PARSER_BUGS)
 @pytest.mark.parametrize("text", [
     'process = [{name="a", cmd=["x"], restart="sometimes"}]',
     "process = [1]",
