@@ -171,7 +171,7 @@ def wait_period(bus: Bus, t_end: float) -> None:
         left = t_end - time.monotonic()
         if left <= 0:
             break
-        bus.handle(left)
+        bus.handle(max(left, 0.001))  # LCM waits in whole ms: a shorter wait would spin (a busy core under RT)
     bus.drain()
 
 

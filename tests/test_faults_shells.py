@@ -203,3 +203,16 @@ def test_executive_starts_no_new_trial_while_the_estop_is_engaged() -> None:
     assert not exe.next_trial_due(S.ABORTED, 1, 3, estop_engaged=True)
     assert not exe.next_trial_due(S.DONE, 3, 3, estop_engaged=False)
     assert not exe.next_trial_due(S.CARRY, 1, 3, estop_engaged=False)
+
+
+def test_executive_period_wait_does_not_spin() -> None:
+    """The executive waits out each period on the bus; LCM's timeout is in whole ms, so a wait of less than
+    1 ms returned at once and the loop spun for the rest of every period (50 % of a core at 100 Hz with
+    2 ms of slack, and a starved machine if the executive runs SCHED_FIFO)."""
+    exe = _load_proc("executive")
+    bus = Bus("memq://")
+    t0, c0 = time.monotonic(), time.process_time()
+    for _ in range(100):
+        exe.wait_period(bus, time.monotonic() + 0.0015)
+    wall, cpu = time.monotonic() - t0, time.process_time() - c0
+    assert wall >= 0.15 and cpu < 0.3 * wall, (wall, cpu)
