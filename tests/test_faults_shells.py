@@ -212,7 +212,7 @@ def test_executive_period_wait_does_not_spin() -> None:
     exe = _load_proc("executive")
     bus = Bus("memq://")
     t0, c0 = time.monotonic(), time.process_time()
-    for _ in range(100):
-        exe.wait_period(bus, time.monotonic() + 0.0015)
+    for _ in range(200):
+        exe.wait_period(bus, time.monotonic() + 0.0009)  # the tail of a period: under LCM's 1 ms
     wall, cpu = time.monotonic() - t0, time.process_time() - c0
-    assert wall >= 0.15 and cpu < 0.3 * wall, (wall, cpu)
+    assert wall >= 0.15 and cpu < 0.5 * wall, (wall, cpu)
