@@ -76,6 +76,7 @@ class SystemRun:
         self.hb_events: list[tuple[int, str, int, int]] = []  # (recv, name, pid, state)
         self.kills: list[Kill] = []
         self.started_utime = 0
+        self.arm_speed = 0.0  # newest SIM_ARM linear TCP speed, m/s
         self._lock = threading.Lock()
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -91,6 +92,7 @@ class SystemRun:
         self.table = faults.TableWatch(self.bus)
         self.bus.subscribe(C.HANDOVER_STATUS, msgs.handover_status_t, self._on_status)
         self.bus.subscribe(C.HEARTBEAT, msgs.heartbeat_t, self._on_hb, queue=200)
+        self.bus.subscribe(C.SIM_ARM, msgs.sim_arm_t, self._on_arm)
         self.bus.start_thread()
         cmd = [sys.executable, "launch.py", "--no-colour", "--profile", str(self.profile), "--log", str(self.log)]
         for k, v in self.sets.items():
@@ -143,6 +145,9 @@ class SystemRun:
                 self.statuses.append(Status(recv, m))
             else:
                 self.statuses[-1] = Status(self.statuses[-1].recv, m)  # keep first arrival, newest content
+
+    def _on_arm(self, m: msgs.sim_arm_t, _c: str, _recv: int) -> None:
+        self.arm_speed = float(np.linalg.norm(m.tcp_speed[:3]))
 
     def _on_hb(self, m: msgs.heartbeat_t, _c: str, recv: int) -> None:
         with self._lock:
@@ -249,7 +254,7 @@ class LogView:
     """The recorded channels a fault check reads, as arrays (column 0: the message's utime in s)."""
 
     path: Path
-    hand: np.ndarray = field(default=None)  # utime, position, current, reference, fresh, level, seq
+    hand: np.ndarray = field(default=None)  # utime, position, current, reference, fresh, level, seq, commanded
     command: np.ndarray = field(default=None)  # utime, reference
     grasp: np.ndarray = field(default=None)  # utime, command, position, safety, mode, mu, estop, epsilon
     contact: np.ndarray = field(default=None)  # utime, max finger force, total force
@@ -284,7 +289,7 @@ class LogView:
             t = x.utime * 1e-6 if hasattr(x, "utime") else m.log_time_ns * 1e-9
             if ch == C.HAND_STATE:
                 hand.append((t, x.position[0], abs(x.current_ma[0]), x.reference, x.command_fresh, x.current_level,
-                             x.seq))
+                             x.seq, x.command_utime != 0))
             elif ch == C.HAND_COMMAND:
                 cmd.append((t, x.reference))
             elif ch == C.GRASP_STATE:
@@ -308,7 +313,7 @@ class LogView:
                 v.tables.append((t, x))
             elif ch == C.HEARTBEAT:
                 v.heartbeats.append((t, x))
-        v.hand, v.command, v.grasp = _arr(hand, 7), _arr(cmd, 2), _arr(grasp, 8)
+        v.hand, v.command, v.grasp = _arr(hand, 8), _arr(cmd, 2), _arr(grasp, 8)
         v.contact, v.sim_arm, v.arm, v.objects = _arr(contact, 3), _arr(sim_arm, 2), _arr(arm, 2), _arr(objs, 2)
         for a in (v.hand, v.command, v.grasp, v.contact, v.sim_arm, v.arm, v.objects):
             a[:] = a[np.argsort(a[:, 0], kind="stable")]
@@ -368,3 +373,65 @@ class LogView:
         if len(w) < 2:
             return t1 - t0
         return float(np.diff(w).max())
+
+    # -- E-stop -------------------------------------------------------------------------------------------
+    def estop_onsets(self) -> list[tuple[float, float]]:
+        """(engaged, released) utimes (s) of every ESTOP engagement (released = inf if never)."""
+        out: list[tuple[float, float]] = []
+        engaged = False
+        for t, e in sorted(self.estops, key=lambda te: te[0]):
+            if e.engaged and not engaged:
+                out.append((t, np.inf))
+            elif not e.engaged and engaged:
+                out[-1] = (out[-1][0], t)
+            engaged = bool(e.engaged)
+        return out
+
+    def estop_latencies(self) -> list[dict[str, float]]:
+        """Per ESTOP engagement, seconds from the ESTOP's utime until each actuator path showed it:
+        controller (first GRASP_STATE with estop set), hand driver (first HAND_STATE whose reference no
+        longer follows HAND_COMMAND, i.e. the driver's held/opened reference), arm (first SIM_ARM sample
+        decelerating, and at rest). nan: that path was already stopped (nothing to measure)."""
+        out = []
+        for t_e, t_r in self.estop_onsets():
+            row: dict[str, float] = {"utime": t_e}
+            g = self.window(self.grasp, t_e, min(t_r, t_e + 2.0))
+            hit = g[g[:, 6] > 0]
+            row["controller"] = float(hit[0, 0] - t_e) if len(hit) else np.inf
+            before = self.at(self.hand, t_e)
+            h = self.window(self.hand, t_e, min(t_r, t_e + 2.0))
+            if before is None or before[7] == 0:
+                row["hand_driver"] = np.nan  # it was not following commands (holding already)
+            else:
+                held = h[h[:, 7] == 0]
+                row["hand_driver"] = float(held[0, 0] - t_e) if len(held) else np.inf
+            a = self.window(self.sim_arm, t_e - 0.1, t_e + 3.0)
+            b = self.at(self.sim_arm, t_e)
+            if b is None or b[1] < 0.01:
+                row["arm_decel"] = row["arm_stopped"] = np.nan
+            else:
+                after = a[a[:, 0] >= t_e]
+                dec = after[after[:, 1] < b[1] - 0.002]
+                rest = after[after[:, 1] < 1e-3]
+                row["arm_speed"] = float(b[1])
+                row["arm_decel"] = float(dec[0, 0] - t_e) if len(dec) else np.inf
+                row["arm_stopped"] = float(rest[0, 0] - t_e) if len(rest) else np.inf
+            # the hand never closes further while the ESTOP is engaged
+            row["closing_ticks"] = self.max_closing(t_e + (row["hand_driver"] if np.isfinite(
+                row.get("hand_driver", np.nan)) else 0.0), min(t_r, t_e + 2.0))
+            out.append(row)
+        return out
+
+
+# -------------------------------------------------------------------------------------------- figures -----
+def report(kind: str, **figures: Any) -> None:
+    """Print a result line and, when $GG_FAULT_REPORT names a file, append it there as JSON (the figures
+    in docs/reliability.md come from such runs)."""
+    import json
+
+    line = json.dumps({"kind": kind, **figures}, default=str)
+    print("FAULT-REPORT", line)
+    path = os.environ.get("GG_FAULT_REPORT")
+    if path:
+        with open(path, "a") as f:
+            f.write(line + "\n")

@@ -73,7 +73,7 @@ def dump_profile(data: dict[str, Any]) -> str:
 
 
 def set_option(cmd: list[str], flag: str, value: str | None) -> list[str]:
-    """cmd with `flag value` set (replaced if present, appended if not); value None removes the flag.
+    """cmd with `flag value` set (replaced if present, appended if not); "" sets a switch, None removes it.
 
     Handles both `--flag value` and `--flag=value` forms."""
     out: list[str] = []
@@ -88,7 +88,9 @@ def set_option(cmd: list[str], flag: str, value: str | None) -> list[str]:
             continue
         out.append(a)
         i += 1
-    if value is not None:
+    if value == "":
+        out.append(flag)  # a switch (store_true)
+    elif value is not None:
         out += [f"{flag}={value}"] if value.startswith("-") else [flag, value]
     return out
 

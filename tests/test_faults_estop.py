@@ -1,0 +1,69 @@
+"""E-stop through the whole simulated system: every actuator path stops, and how fast (measured).
+
+One launch. The UR emulator runs with --ignore-estop, as a real UR controller (which hears no LCM): the
+arm stops only through the executive's ur_rtde stopL, the path being measured. SIM_ARM at 500 Hz
+resolves the arm's deceleration to 2 ms. The first ESTOP comes while the arm carries (or returns) at
+speed with the hand closed; then ESTOP pulses while the hand holds give the controller's and the hand
+driver's latency distributions. The 10 ms target is a measurement reported (docs/reliability.md); on a
+loaded 2-core machine the test asserts generous bounds only.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from faultlib import LogView, S, SystemRun, faults, report
+
+from gentlegrasp import channels as C
+
+PULSES = 12
+
+
+@pytest.mark.system
+@pytest.mark.timeout(420)
+def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
+    profile = faults.derive_profile(
+        tmp_path / "estop.toml", name="faults-estop", stop_when="",
+        options={"ur_emulator": {"--ignore-estop": "", "--sim-rate": "500"}, "executive": {"--trials": "2"}},
+    )
+    with SystemRun(tmp_path, lcm_url, profile) as run:
+        # the first handover's carry (or, if the grasp did not settle, its return): the arm at speed
+        run.wait_phase((S.CARRY, S.RETURN), 300, trial=1)
+        run.wait_for(lambda: run.arm_speed > 0.05 or run.phase not in (S.CARRY, S.RETURN), 30, "arm moving")
+        assert run.phase in (S.CARRY, S.RETURN), run.tail()
+        faults.publish_estop(run.bus, True, "fault test: first ESTOP")
+        end = run.wait_phase(S.ABORTED, 10, trial=1)
+        assert "ESTOP" in end.msg.detail, end.msg.detail
+        time.sleep(1.0)
+        for _ in range(PULSES):  # the hand holds the object (or what is left of the grasp): pulse
+            faults.publish_estop(run.bus, False, "fault test: release")
+            time.sleep(0.25)
+            faults.publish_estop(run.bus, True, "fault test: pulse")
+            time.sleep(0.25)
+        assert run.trial <= 2, "the executive ran trials while the ESTOP was engaged"
+        run.stop()
+    v = LogView.load(run.log)
+    lat = v.estop_latencies()
+    assert len(lat) == PULSES + 1, [round(r["utime"], 3) for r in lat]
+    first = lat[0]
+    # the arm was moving and stopped through ur_rtde; the executive aborted
+    assert first["arm_speed"] > 0.05
+    assert first["arm_decel"] < 0.5 and first["arm_stopped"] < 1.5, first
+    after = LogView.window(v.sim_arm, first["utime"] + first["arm_stopped"], first["utime"] + 3.0)
+    assert len(after) and after[:, 1].max() < 1e-3, "the arm moved again during the ESTOP"
+    ctl = np.array([r["controller"] for r in lat])
+    drv = np.array([r["hand_driver"] for r in lat if not np.isnan(r["hand_driver"])])
+    assert np.all(ctl < 0.5) and np.median(ctl) < 0.1, ctl
+    assert len(drv) >= PULSES // 2 and np.all(drv < 0.5) and np.median(drv) < 0.1, drv
+    assert max(r["closing_ticks"] for r in lat) <= 5, "the hand closed further during an ESTOP"
+    # GRASP_STATE shows safety=3 (estop) while engaged
+    g = LogView.window(v.grasp, first["utime"] + first["controller"], first["utime"] + 1.0)
+    assert len(g) and np.all(g[:, 3] == 3)
+    assert v.peak_current() < 500
+    report("estop", controller_ms=(ctl * 1e3).round(2).tolist(), hand_driver_ms=(drv * 1e3).round(2).tolist(),
+           arm_decel_ms=round(first["arm_decel"] * 1e3, 2), arm_stopped_ms=round(first["arm_stopped"] * 1e3, 2),
+           arm_speed=round(first["arm_speed"], 3), samples=len(lat), channels=sorted(k for k in v.counts
+                                                                                       if k == C.ESTOP))
