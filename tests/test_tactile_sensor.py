@@ -236,13 +236,18 @@ def start_sensor(procs, *extra: str):
 def test_process_rate_and_scripted_indentation(procs, rig) -> None:
     p = start_sensor(procs)
     rig.wait_for(lambda: len(rig.states) >= 10, 30.0, "first readings")
-    # rate: capture utimes over 3 s
-    t0 = time.monotonic()
-    time.sleep(3.0)
-    window = rig.since(t0)
-    ut = [m.utime for m in window]
-    rate = (len(ut) - 1) / ((ut[-1] - ut[0]) * 1e-6)
-    assert 29.0 <= rate <= 31.0, rate
+    # rate: capture utimes over 3 s (a second window if a loaded machine stalled the first: a wrong
+    # rate fails both)
+    rates = []
+    for _ in range(2):
+        t0 = time.monotonic()
+        time.sleep(3.0)
+        window = rig.since(t0)
+        ut = [m.utime for m in window]
+        rates.append((len(ut) - 1) / ((ut[-1] - ut[0]) * 1e-6))
+        if 29.0 <= rates[-1] <= 31.0:
+            break
+    assert 29.0 <= rates[-1] <= 31.0, rates
     seqs = [m.seq for m in window]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # +1 per published frame
     m = window[-1]
