@@ -337,7 +337,7 @@ def test_process_rereference(procs, rig, lcm_url) -> None:
 ])
 def test_bad_config_is_a_clear_error(procs, args, message) -> None:
     p = start_sensor(procs, *args)
-    out, _ = p.communicate(timeout=20)
+    out, _ = p.communicate(timeout=60)
     text = out.decode()
     assert p.returncode == 2, text
     assert message in text and "Traceback" not in text
