@@ -35,6 +35,7 @@ A :class:`Deformation` reuses buffers, so one instance must not be called from t
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 from dataclasses import dataclass
@@ -239,11 +240,8 @@ class _NumbaKernel:
 
 
 def _numba_available() -> bool:
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Whether numba is installed, without importing it (the import alone costs ~150 MB and ~0.4 s)."""
+    return importlib.util.find_spec("numba") is not None
 
 
 BACKENDS = ("numba", "opencv")
