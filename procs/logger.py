@@ -26,6 +26,7 @@ from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 import gentlegrasp_msgs as msgs
 from gentlegrasp import mcaplog
 from gentlegrasp.bus import Bus, BusError, resolve_url
+from gentlegrasp.channels import type_for_data
 from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, setup_logging
 
 log = logging.getLogger("logger")
@@ -48,6 +49,7 @@ class Recorder:
     def __init__(
         self, bus: Bus, writer: mcaplog.LogWriter, *, channels: str, exclude: str | None,
         flush_s: float, max_queue_bytes: int, retry_s: float, json_exclude: str | None = None,
+        max_unknown_types: int = 16,
     ) -> None:
         self.bus = bus
         self.writer = writer
@@ -68,6 +70,11 @@ class Recorder:
         self.written = 0
         self.lost_to_errors = 0  # taken off the queue while the file was broken
         self.json_skipped = 0
+        self.unknown_dropped = 0  # messages of unknown types beyond max_unknown_types per channel
+        self.unexpected_errors = 0  # messages the writer failed on with something other than a file error
+        self.max_unknown_types = max_unknown_types
+        self._unknown: dict[str, set[bytes]] = {}
+        self._last_unexpected_log = 0.0
         self.queue_peak = 0
         self.error: str = ""  # last write error; "" when healthy
         self.error_count = 0
@@ -90,6 +97,10 @@ class Recorder:
         self._rx.start()
 
     @property
+    def writing(self) -> bool:
+        return self._wr.is_alive()
+
+    @property
     def queue_bytes(self) -> int:
         return self.bytes_in - self.bytes_out
 
@@ -102,6 +113,17 @@ class Recorder:
             return
         seq = self._seq.get(channel, 0)  # per channel, counts drops too: a gap in sequence = dropped here
         self._seq[channel] = seq + 1
+        if type_for_data(data) is None:
+            # Not one of our types. The writer registers an MCAP schema and channel per fingerprint, so
+            # random bytes would add one per message (MCAP ids are 16-bit: the writer thread died after
+            # 65535). Keep the first few distinct fingerprints per channel as evidence; count the rest.
+            seen = self._unknown.setdefault(channel, set())
+            fp = bytes(data[:8])
+            if fp not in seen:
+                if len(seen) >= self.max_unknown_types:
+                    self.unknown_dropped += 1
+                    return
+                seen.add(fp)
         if self.bytes_in - self.bytes_out + len(data) > self.max_queue_bytes:
             self.dropped += 1
             return
@@ -152,6 +174,15 @@ class Recorder:
                 self.lost_to_errors += 1
                 self._on_error(exc)
                 retry_at = time.monotonic() + self.retry_s
+                continue
+            except Exception as exc:  # one message the writer cannot take must not end the recording
+                self.lost_to_errors += 1
+                self.unexpected_errors += 1
+                now = time.monotonic()
+                if now - self._last_unexpected_log > 1.0:
+                    self._last_unexpected_log = now
+                    log.error("cannot record a message on %s (%d so far): %s: %s", channel,
+                              self.unexpected_errors, type(exc).__name__, exc)
                 continue
             now = time.monotonic()
             if now >= next_flush:
@@ -218,6 +249,8 @@ class Recorder:
             "bytes_written": self.writer.bytes_written,
             "files": len(self.writer.files),
             "write_errors": self.error_count,
+            "unknown_dropped": self.unknown_dropped,
+            "unexpected_errors": self.unexpected_errors,
         }
 
 
@@ -297,6 +330,10 @@ def main(argv: list[str] | None = None) -> int:
     degraded_until = 0.0
     while not stop:
         stop.wait(0.05)
+        if not rec.writing:
+            log.error("the writer thread has stopped; exiting so that the supervisor restarts the logger")
+            hb.set(msgs.heartbeat_t.FAULT, "writer thread stopped")
+            return 1
         hb.counters.update(rec.counters())
         now = time.monotonic()
         if rec.dropped != last_dropped:
@@ -322,7 +359,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"{args.name}: wrote {c['written']} messages ({c['json_written']} JSON copies) to "
         f"{', '.join(str(p) for p in writer.files)}; received {c['received']}, dropped {c['dropped']}, "
-        f"lost to write errors {c['lost_to_errors']}, JSON skipped {c['json_skipped']}",
+        f"lost to write errors {c['lost_to_errors']}, JSON skipped {c['json_skipped']}, "
+        f"unknown-type messages dropped {c['unknown_dropped']}",
         file=sys.stderr,
     )
     hb.counters.update(c)

@@ -216,3 +216,47 @@ def test_executive_period_wait_does_not_spin() -> None:
         exe.wait_period(bus, time.monotonic() + 0.0009)  # the tail of a period: under LCM's 1 ms
     wall, cpu = time.monotonic() - t0, time.process_time() - c0
     assert wall >= 0.15 and cpu < 0.5 * wall, (wall, cpu)
+
+
+@pytest.mark.timeout(90)
+def test_logger_survives_garbage_of_unknown_types(tmp_path: Path, lcm_url: str, procs) -> None:
+    """Random bytes carry random 'fingerprints'; the writer registered an MCAP schema and channel for each,
+    and died at the 16-bit id limit (65535) while the process kept heartbeating. Now the first few
+    unknown types per channel are kept, the rest counted; real messages are all recorded."""
+    import os
+    import signal as sig
+
+    from mcap.reader import make_reader
+
+    from gentlegrasp.mcaplog import iter_messages
+
+    out = tmp_path / "g.mcap"
+    p = procs.start("procs/logger.py", "--out", str(out), "--flush-s", "0.1")
+    bus = Bus(lcm_url)
+    hb_seen = []
+    bus.subscribe(C.HEARTBEAT, msgs.heartbeat_t, lambda m, c, r: hb_seen.append(m))
+    end = time.monotonic() + 30
+    while not any(h.name == "logger" and h.state == msgs.heartbeat_t.OK for h in hb_seen):
+        assert time.monotonic() < end and p.poll() is None
+        bus.handle(0.05)
+    rng = __import__("random").Random(5)
+    for i in range(3000):
+        bus.publish_raw("JUNK", rng.randbytes(40))
+        if i % 500 == 0:
+            time.sleep(0.05)  # paced: this test is about types, not about the receive buffer
+    good = msgs.heartbeat_t()
+    for i in range(20):
+        good.utime, good.name = now_utime(), f"after-{i}"
+        bus.publish("GOOD", good)
+    time.sleep(1.0)
+    os.kill(p.pid, sig.SIGINT)
+    out_text, _ = p.communicate(timeout=20)
+    assert p.returncode == 0, out_text.decode()[-2000:]
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+    junk = [c for c in summary.channels.values() if c.topic == "JUNK"]
+    assert 1 <= len(junk) <= 16, len(junk)
+    assert len(summary.schemas) <= 16 + 4
+    names = [m.msg.name for m in iter_messages(out, channels={"GOOD"})]
+    assert names == [f"after-{i}" for i in range(20)]
+    assert b"unknown-type messages dropped" in out_text
