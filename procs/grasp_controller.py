@@ -64,7 +64,8 @@ SAFETY_COUNTERS = {
 class InputCache:
     """The newest sample of each input, filled by bus callbacks (the main loop drains the bus)."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock_tolerance_s: float = 0.02) -> None:
+        self.future_us = int(clock_tolerance_s * 1e6)  # a utime further ahead of its arrival is implausible
         self.deformation = [0.0] * N_FINGERS
         self.tactile_utimes = [0] * N_FINGERS
         self.position = 0.0
@@ -75,24 +76,37 @@ class InputCache:
         self.setpoint: float | None = None
         self.estop = False
         self.counters = {"tactile_frames": 0, "hand_states": 0, "requests": 0, "rejected": 0}
+        self._last_reject_log = -1e9
 
     def _reject(self, what: str) -> None:
         self.counters["rejected"] += 1
-        log.warning("rejected %s", what)
+        now = time.monotonic()
+        if now - self._last_reject_log >= 1.0:  # bounded: a skewed 30 Hz sender must not flood the log
+            self._last_reject_log = now
+            log.warning("rejected %s (%d so far)", what, self.counters["rejected"])
 
-    def on_tactile(self, msg, channel: str, _recv: int) -> None:
+    def _from_future(self, utime: int, recv: int) -> bool:
+        """A utime ahead of its own arrival (a host clock ahead): never stored, because the newest-wins rule
+        would then ignore every real frame until the clock caught up (one frame 60 s ahead = 60 s blind)."""
+        return recv > 0 and utime > recv + self.future_us
+
+    def on_tactile(self, msg, channel: str, recv: int) -> None:
         i = channels.TACTILE_CHANNELS.index(channel)
         if msg.finger != i:
             return self._reject(f"{channel} frame claiming finger {msg.finger}")
         if not math.isfinite(msg.deformation):
             return self._reject(f"{channel} frame with deformation {msg.deformation}")
+        if self._from_future(msg.utime, recv):
+            return self._reject(f"{channel} frame {(msg.utime - recv) * 1e-3:.0f} ms in the future (clock skew?)")
         if msg.utime < self.tactile_utimes[i]:
             return  # an older frame arriving late: keep the newest
         self.deformation[i] = float(msg.deformation)
         self.tactile_utimes[i] = int(msg.utime)
         self.counters["tactile_frames"] += 1
 
-    def on_hand(self, msg, _channel: str, _recv: int) -> None:
+    def on_hand(self, msg, _channel: str, recv: int) -> None:
+        if self._from_future(msg.utime, recv):
+            return self._reject(f"hand state {(msg.utime - recv) * 1e-3:.0f} ms in the future (clock skew?)")
         if msg.utime < self.hand_utime:
             return
         self.position = float(msg.position[0])
@@ -158,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
     stop = StopFlag().install()
-    cache = InputCache()
+    cache = InputCache(cfg.clock_tolerance_s)
     for ch in channels.TACTILE_CHANNELS:
         bus.subscribe(ch, msgs.tactile_state_t, cache.on_tactile)
     bus.subscribe(channels.HAND_STATE, msgs.hand_state_t, cache.on_hand, queue=100)

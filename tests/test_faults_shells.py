@@ -260,3 +260,27 @@ def test_logger_survives_garbage_of_unknown_types(tmp_path: Path, lcm_url: str, 
     names = [m.msg.name for m in iter_messages(out, channels={"GOOD"})]
     assert names == [f"after-{i}" for i in range(20)]
     assert b"unknown-type messages dropped" in out_text
+
+
+def _tac(finger: int, utime: int, d: float, ref: int = 0) -> msgs.tactile_state_t:
+    m = msgs.tactile_state_t()
+    m.utime, m.finger, m.deformation, m.reference_utime = utime, finger, d, ref
+    return m
+
+
+def test_controller_cache_rejects_frames_from_the_future() -> None:
+    """One frame from a host whose clock is 60 s ahead must not make the real frames 'older' (newest wins)."""
+    c = _load_proc("grasp_controller").InputCache(clock_tolerance_s=0.02)
+    ch = C.TACTILE_CHANNELS[4]
+    now = 1_800_000_000_000_000
+    c.on_tactile(_tac(4, now - 5_000, 0.3), ch, now)
+    c.on_tactile(_tac(4, now + 60_000_000, 0.9), ch, now)  # 60 s ahead
+    assert c.tactile_utimes[4] == now - 5_000 and c.deformation[4] == 0.3 and c.counters["rejected"] == 1
+    c.on_tactile(_tac(4, now + 10_000, 0.4), ch, now)  # 10 ms ahead: within the tolerance
+    assert c.deformation[4] == 0.4
+    c.on_tactile(_tac(4, now + 40_000, 0.5), ch, now + 30_000)  # the next real frame is taken
+    assert c.deformation[4] == 0.5
+    h = msgs.hand_state_t()
+    h.utime, h.position, h.current_ma = now + 5_000_000, [9000, 0, 0], [10, 0]
+    c.on_hand(h, C.HAND_STATE, now)
+    assert c.hand_utime == 0 and c.counters["rejected"] == 2
