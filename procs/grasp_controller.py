@@ -29,10 +29,12 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp import channels
 from gentlegrasp.bus import Bus, BusError, now_utime
 from gentlegrasp.control import (
+    GRASP,
     HOLD,
     MODE_NAMES,
     N_FINGERS,
     OPEN,
+    RELEASE,
     SAFE_ESTOP,
     SAFE_MISSING_SENSOR,
     SAFE_OK,
@@ -77,6 +79,9 @@ class InputCache:
         self.estop = False
         self.counters = {"tactile_frames": 0, "hand_states": 0, "requests": 0, "rejected": 0}
         self._last_reject_log = -1e9
+        self.episode_start = 0  # utime the current GRASP/HOLD episode began (0: none)
+        self.rereferenced: set[int] = set()  # fingers whose reference was retaken during this episode
+        self.counters["rereferenced_in_grasp"] = 0
 
     def _reject(self, what: str) -> None:
         self.counters["rejected"] += 1
@@ -100,6 +105,17 @@ class InputCache:
             return self._reject(f"{channel} frame {(msg.utime - recv) * 1e-3:.0f} ms in the future (clock skew?)")
         if msg.utime < self.tactile_utimes[i]:
             return  # an older frame arriving late: keep the newest
+        if self.episode_start and msg.reference_utime > self.episode_start:
+            # The reference was retaken while the hand held the object (a restarted sensor, a
+            # re-reference request): this finger's Delta now reads against a deformed reference, low, and
+            # the PI would squeeze the object harder to make up for it. The finger counts as missing
+            # (no closing) until the grasp ends.
+            if i not in self.rereferenced:
+                self.rereferenced.add(i)
+                self.counters["rereferenced_in_grasp"] += 1
+                log.warning("%s re-referenced during the grasp: its deformation is not comparable; holding "
+                            "(no closing) until the grasp ends", channel)
+            return
         self.deformation[i] = float(msg.deformation)
         self.tactile_utimes[i] = int(msg.utime)
         self.counters["tactile_frames"] += 1
@@ -120,6 +136,10 @@ class InputCache:
         if msg.has_setpoint and not (math.isfinite(msg.setpoint) and 0.0 < msg.setpoint < 1.0):
             return self._reject(f"grasp request with setpoint {msg.setpoint} from {msg.source!r}")
         mode, setpoint = int(msg.mode), (float(msg.setpoint) if msg.has_setpoint else None)
+        if mode in (GRASP, HOLD) and not self.episode_start:
+            self.episode_start = now_utime()
+        elif mode in (OPEN, RELEASE):
+            self.episode_start, self.rereferenced = 0, set()
         changed = (mode, setpoint) != (self.mode, self.setpoint)
         self.mode, self.setpoint = mode, setpoint
         self.requested = True
@@ -135,8 +155,9 @@ class InputCache:
         self.estop = bool(msg.engaged)
 
     def inputs(self, now: int) -> ControlInputs:
+        utimes = tuple(0 if i in self.rereferenced else u for i, u in enumerate(self.tactile_utimes))
         return ControlInputs(
-            now_utime=now, deformation=tuple(self.deformation), tactile_utimes=tuple(self.tactile_utimes),
+            now_utime=now, deformation=tuple(self.deformation), tactile_utimes=utimes,
             position=self.position, hand_utime=self.hand_utime, current_ma=self.current_ma,
             mode=self.mode, setpoint=self.setpoint, estop=self.estop,
         )

@@ -284,3 +284,31 @@ def test_controller_cache_rejects_frames_from_the_future() -> None:
     h.utime, h.position, h.current_ma = now + 5_000_000, [9000, 0, 0], [10, 0]
     c.on_hand(h, C.HAND_STATE, now)
     assert c.hand_utime == 0 and c.counters["rejected"] == 2
+
+
+def test_controller_cache_holds_a_finger_re_referenced_during_the_grasp() -> None:
+    """A sensor restarted mid-grasp retakes its reference on the deformed skin and then reads ~0; the PI
+    would squeeze harder to make up the mean (the fault run saw the grip force double after the five
+    sensor restarts). Such a finger counts as missing (hold) until the grasp ends."""
+    gc = _load_proc("grasp_controller")
+    c = gc.InputCache()
+    ch = C.TACTILE_CHANNELS[1]
+    ref0 = now_utime() - 60_000_000
+    c.on_tactile(_tac(1, now_utime(), 0.0, ref0), ch, now_utime())
+    r = msgs.grasp_request_t()
+    r.mode, r.source = msgs.grasp_request_t.GRASP, "test"
+    c.on_request(r, C.GRASP_REQUEST, now_utime())
+    c.on_tactile(_tac(1, now_utime(), 0.5, ref0), ch, now_utime())
+    assert c.deformation[1] == 0.5 and c.inputs(now_utime()).tactile_utimes[1] > 0
+    time.sleep(0.002)
+    c.on_tactile(_tac(1, now_utime(), 0.01, now_utime() - 1000), ch, now_utime())  # new reference, in contact
+    x = c.inputs(now_utime())
+    assert x.tactile_utimes[1] == 0 and x.deformation[1] == 0.5  # missing: the controller holds
+    assert c.counters["rereferenced_in_grasp"] == 1
+    from gentlegrasp.control import SAFE_MISSING_SENSOR, GraspController
+
+    assert GraspController().step(x).safety == SAFE_MISSING_SENSOR
+    r.mode = msgs.grasp_request_t.OPEN  # the grasp is over: the new reference is the one to use
+    c.on_request(r, C.GRASP_REQUEST, now_utime())
+    c.on_tactile(_tac(1, now_utime(), 0.02, now_utime() - 1000), ch, now_utime())
+    assert c.inputs(now_utime()).tactile_utimes[1] > 0 and c.deformation[1] == 0.02
