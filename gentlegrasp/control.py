@@ -183,6 +183,7 @@ class _State:
     band_enter_utime: int | None = None
     settle_time_s: float = -1.0
     flags: set[int] = field(default_factory=set)
+    hand_lost: bool = False  # the previous cycle had no fresh hand state
 
 
 def _fresh(utime: int, now: int, stale_s: float, tol_s: float) -> bool:
@@ -277,6 +278,14 @@ class GraspController:
                 s.initialized = True
                 s.command = min(max(u, c.ref_min), c.ref_max)
                 s.integral = s.command - c.kp_mu * e
+        elif hand_ok and s.hand_lost:
+            # The hand state is back after a stale spell (a driver restart, a lost serial link): the hand
+            # may have been reset or moved meanwhile (a power-cycled SoftHand is open), so start again from
+            # where it is, as at start-up. The position loop keeps the motor on its reference, so in a
+            # steady grasp this is bumpless; after a reset it stops a held command slamming the hand shut.
+            s.command = min(max(u, c.ref_min), c.ref_max)
+            s.integral = s.command - c.kp_mu * e
+        s.hand_lost = s.initialized and not hand_ok
         cmd = s.command
 
         # Both paths every cycle: the approach demand and the PI demand (with integration).

@@ -312,3 +312,37 @@ def test_controller_cache_holds_a_finger_re_referenced_during_the_grasp() -> Non
     c.on_request(r, C.GRASP_REQUEST, now_utime())
     c.on_tactile(_tac(1, now_utime(), 0.02, now_utime() - 1000), ch, now_utime())
     assert c.inputs(now_utime()).tactile_utimes[1] > 0 and c.deformation[1] == 0.02
+
+
+def test_controller_restarts_from_the_hand_after_a_lost_hand_state() -> None:
+    """Killing the simulated world (or power-cycling the hand) brings the hand back open while the controller
+    held its grasp command: forwarding the held 11634 ticks to a hand at 0 slammed it shut at full speed."""
+    from gentlegrasp.control import GRASP, SAFE_STALE_HAND, ControlInputs, GraspController
+
+    t0 = 1_800_000_000_000_000
+    ctl = GraspController()
+
+    def x(k: int, pos: float, hand_utime: int | None = None, defs: float = 0.5) -> ControlInputs:
+        now = t0 + k * 1000
+        return ControlInputs(now_utime=now, deformation=(defs,) * 5, tactile_utimes=(now - 5000,) * 5,
+                             position=pos, hand_utime=now - 500 if hand_utime is None else hand_utime,
+                             current_ma=100, mode=GRASP)
+
+    for k in range(200):  # settled: mu at the setpoint, the hand at 9000
+        y = ctl.step(x(k, 9000.0))
+    assert abs(y.command - 9000) < 5
+    lost_at = t0 + 199 * 1000
+    for k in range(200, 500):  # 0.3 s without a hand state
+        y = ctl.step(x(k, 9000.0, hand_utime=lost_at))
+    assert y.safety == SAFE_STALE_HAND and abs(y.command - 9000) < 5
+    y = ctl.step(x(500, 0.0))  # the hand answers again: open
+    assert y.command <= 15, y.command
+    # and a brief stale spell on a steady grasp changes nothing (the position loop keeps u on the command)
+    ctl2 = GraspController()
+    for k in range(200):
+        y = ctl2.step(x(k, 9000.0))
+    before = y.command
+    for k in range(200, 320):
+        ctl2.step(x(k, 9000.0, hand_utime=lost_at))
+    y = ctl2.step(x(320, 9000.0))
+    assert abs(y.command - before) < 15
