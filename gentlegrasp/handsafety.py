@@ -12,6 +12,10 @@ rule, in order:
    lowered with it, so holding never re-closes into the same over-current.
 Between the warning level (the paper's 350 mA gentle-grasp threshold) and the hard limit the
 reference passes unchanged and the state reports level 1, for the controller and the operator.
+After a reconnection (resync()) the hand may have been reset (a power-cycled SoftHand is open): until a
+command arrives that closes at most resync_ticks beyond the measured position, commands that would close
+further are held ("hold-resync"); opening is always allowed. The controller re-anchors on the first fresh
+hand state, so this only stops the few commands computed before it saw the reconnected hand.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ class HandSafetyConfig:
     firmware_limit_ma: float = 750.0  # qbrobotics default; the hard limit must act before the firmware's
     command_timeout_s: float = 0.2
     overcurrent_backoff_ticks: int = 200
+    resync_ticks: int = 2600  # after a reconnect: a command further closed than this above the hand is held
+    # (more than the controller's approach lead, 2500 ticks, so a controller that re-anchored passes)
 
     def validate(self) -> None:
         """Raise ValueError naming the inconsistent setting."""
@@ -50,6 +56,8 @@ class HandSafetyConfig:
             raise ValueError("command timeout must be positive")
         if self.overcurrent_backoff_ticks < 0:
             raise ValueError("over-current back-off must be >= 0")
+        if self.resync_ticks < 0:
+            raise ValueError("resync ticks must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -57,7 +65,7 @@ class Decision:
     reference: int
     level: int  # 0 normal, 1 above warning, 2 above hard limit
     fresh: bool  # a command within the timeout
-    source: str  # command, hold-stale, hold-stop, open-stop
+    source: str  # command, hold-stale, hold-stop, open-stop, hold-resync
     limited: bool  # the over-current rule lowered the reference
 
 
@@ -83,10 +91,21 @@ class HandSafety:
         self.cfg = cfg
         self._mode = ""
         self._hold: int | None = None
+        self._resync = False
 
     def reset(self) -> None:
         """Forget the hold latch (after a reconnect the hand may be somewhere else)."""
         self._mode, self._hold = "", None
+
+    def resync(self) -> None:
+        """After a reconnection: hold against commands that would close far beyond where the hand is now,
+        until the commander shows it has seen the reconnected hand (see the module docstring)."""
+        self.reset()
+        self._resync = True
+
+    @property
+    def resyncing(self) -> bool:
+        return self._resync
 
     def decide(
         self,
@@ -109,6 +128,11 @@ class HandSafety:
             mode, base = "hold-stale", None
         else:
             mode, base = "command", float(command_ref)  # type: ignore[arg-type]
+            if self._resync:
+                if base > position + cfg.resync_ticks:
+                    mode, base = "hold-resync", None
+                else:
+                    self._resync = False
         if base is None:
             if self._hold is None or mode != self._mode:
                 self._hold = clip(position, cfg)

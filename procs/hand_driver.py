@@ -200,7 +200,7 @@ class HandDriver:
         for k in (
             "round_trips", "timeouts", "bad_frames", "reconnects", "commands", "overcurrent_limited",
             "warning_cycles", "stale_hold_cycles", "estop_cycles", "stale_replies", "unexpected_frames",
-            "activations",
+            "activations", "resync_hold_cycles",
         ):
             self.counters[k] = 0
         self.link = Link(args.port, args.baud, args.device_id, bus, self.counters)
@@ -249,7 +249,10 @@ class HandDriver:
             log.info("connected to %s: %s", a.port, info.replace("\r\n", " | ")[:300] or "(no info text)")
             link.parser.reset()
             link.write(qb.set_watchdog(a.device_id, a.watchdog_ms // 10))
-            self.safety.reset()
+            if self.ever_connected:  # the hand may have been reset meanwhile: no closing on old commands
+                self.safety.resync()
+            else:
+                self.safety.reset()
             self.meas = None
             if not self._set_active(self.want_active):
                 raise LinkLost(f"device {a.device_id} on {a.port} did not confirm activation")
@@ -350,6 +353,8 @@ class HandDriver:
             c["warning_cycles"] += 1
         if d.source == "hold-stale":
             c["stale_hold_cycles"] += 1
+        elif d.source == "hold-resync":
+            c["resync_hold_cycles"] += 1
         if self.estop:
             c["estop_cycles"] += 1
         if d.level > 0:

@@ -346,3 +346,20 @@ def test_controller_restarts_from_the_hand_after_a_lost_hand_state() -> None:
         ctl2.step(x(k, 9000.0, hand_utime=lost_at))
     y = ctl2.step(x(320, 9000.0))
     assert abs(y.command - before) < 15
+
+
+def test_hand_safety_after_reconnect_holds_until_the_commander_has_seen_the_hand() -> None:
+    """The world (the hardware) restarted with the hand open at 0 while the controller still held 11652:
+    the driver's first cycles after reconnecting wrote 11652. Now they hold; opening always passes."""
+    from gentlegrasp.handsafety import HandSafety, HandSafetyConfig
+
+    s = HandSafety(HandSafetyConfig())
+    assert s.decide(0, 10, 11652, 0.01).reference == 11652  # first connection: commands pass as always
+    s.resync()
+    d = s.decide(0, 10, 11652, 0.01)
+    assert (d.reference, d.source) == (0, "hold-resync")
+    assert s.decide(5, 10, 11652, 0.01).reference == 0  # latched
+    assert s.decide(5, 10, 1200, 0.01).source == "command"  # the controller re-anchored: within range
+    assert not s.resyncing and s.decide(900, 10, 11652, 0.01).reference == 11652  # normal again
+    s.resync()
+    assert s.decide(11000, 10, 0, 0.01).reference == 0  # opening always passes
