@@ -77,6 +77,10 @@ class SystemRun:
         self.kills: list[Kill] = []
         self.started_utime = 0
         self.arm_speed = 0.0  # newest SIM_ARM linear TCP speed, m/s
+        self.grasp: msgs.grasp_state_t | None = None  # newest GRASP_STATE
+        self.events: list[tuple[int, str, str]] = []  # SIM_EVENT (recv, kind, detail)
+        self._repeat: threading.Thread | None = None
+        self._repeat_mode: int | None = None
         self._lock = threading.Lock()
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -93,6 +97,8 @@ class SystemRun:
         self.bus.subscribe(C.HANDOVER_STATUS, msgs.handover_status_t, self._on_status)
         self.bus.subscribe(C.HEARTBEAT, msgs.heartbeat_t, self._on_hb, queue=200)
         self.bus.subscribe(C.SIM_ARM, msgs.sim_arm_t, self._on_arm)
+        self.bus.subscribe(C.SIM_EVENT, msgs.sim_event_t, self._on_event)
+        self.bus.subscribe(C.GRASP_STATE, msgs.grasp_state_t, self._on_grasp)
         self.bus.start_thread()
         cmd = [sys.executable, "launch.py", "--no-colour", "--profile", str(self.profile), "--log", str(self.log)]
         for k, v in self.sets.items():
@@ -107,6 +113,7 @@ class SystemRun:
         """SIGINT launch.py (an ordered stop, the hand released) and wait; SIGKILL its group if stuck."""
         if self.proc is None:
             return 0
+        self._repeat_mode = None
         if self.proc.poll() is None:
             try:
                 self.proc.send_signal(signal.SIGINT)
@@ -145,6 +152,13 @@ class SystemRun:
                 self.statuses.append(Status(recv, m))
             else:
                 self.statuses[-1] = Status(self.statuses[-1].recv, m)  # keep first arrival, newest content
+
+    def _on_event(self, m: msgs.sim_event_t, _c: str, recv: int) -> None:
+        with self._lock:
+            self.events.append((recv, m.kind, m.detail))
+
+    def _on_grasp(self, m: msgs.grasp_state_t, _c: str, _recv: int) -> None:
+        self.grasp = m
 
     def _on_arm(self, m: msgs.sim_arm_t, _c: str, _recv: int) -> None:
         self.arm_speed = float(np.linalg.norm(m.tcp_speed[:3]))
@@ -214,9 +228,38 @@ class SystemRun:
         faults.kill(pid, sig)
         return k
 
+    def signal(self, name: str, sig: int) -> int:
+        """Send a signal (SIGSTOP/SIGCONT: a hung process) to a supervised process; returns the pid."""
+        pid = self.table.pid(name)
+        assert pid, f"{name} is not running"
+        faults.kill(pid, sig)
+        return pid
+
     def wait_back(self, k: Kill, timeout_s: float = 30.0) -> Kill:
         self.wait_for(lambda: bool(k.back_utime), timeout_s, f"{k.name} restarted")
         return k
+
+    def request_mode(self, mode: int | None) -> None:
+        """Stand in for the executive: repeat GRASP_REQUEST `mode` every 0.1 s (None: stop repeating)."""
+        self._repeat_mode = mode
+        if mode is None or self._repeat is not None:
+            return
+
+        def loop() -> None:
+            while self._repeat_mode is not None and self.proc is not None and self.proc.poll() is None:
+                r = msgs.grasp_request_t()
+                r.utime, r.mode, r.source = now_utime(), self._repeat_mode, "faulttest (executive stand-in)"
+                assert self.bus is not None
+                self.bus.publish(C.GRASP_REQUEST, r)
+                time.sleep(0.1)
+            self._repeat = None
+
+        self._repeat = threading.Thread(target=loop, daemon=True)
+        self._repeat.start()
+
+    def has_event(self, kind: str) -> bool:
+        with self._lock:
+            return any(k == kind for _t, k, _d in self.events)
 
     def publish(self, channel: str, msg: Any) -> None:
         assert self.bus is not None
@@ -256,7 +299,8 @@ class LogView:
     path: Path
     hand: np.ndarray = field(default=None)  # utime, position, current, reference, fresh, level, seq, commanded
     command: np.ndarray = field(default=None)  # utime, reference
-    grasp: np.ndarray = field(default=None)  # utime, command, position, safety, mode, mu, estop, epsilon
+    grasp: np.ndarray = field(default=None)  # utime, command, position, safety, mode, mu, estop, epsilon, seq,
+    #                                           then the five tactile utimes (s, 0 = none)
     contact: np.ndarray = field(default=None)  # utime, max finger force, total force
     sim_arm: np.ndarray = field(default=None)  # utime, |tcp linear speed|
     arm: np.ndarray = field(default=None)  # utime, |tcp linear speed|
@@ -293,7 +337,8 @@ class LogView:
             elif ch == C.HAND_COMMAND:
                 cmd.append((t, x.reference))
             elif ch == C.GRASP_STATE:
-                grasp.append((t, x.command, x.position, x.safety, x.mode, x.mu, x.estop, x.epsilon))
+                grasp.append((t, x.command, x.position, x.safety, x.mode, x.mu, x.estop, x.epsilon, x.seq,
+                              *(u * 1e-6 for u in x.tactile_utimes)))
             elif ch == C.SIM_CONTACT:
                 f = [fc.force_n for fc in x.fingers]
                 contact.append((t, max(f), sum(f)))
@@ -313,7 +358,7 @@ class LogView:
                 v.tables.append((t, x))
             elif ch == C.HEARTBEAT:
                 v.heartbeats.append((t, x))
-        v.hand, v.command, v.grasp = _arr(hand, 8), _arr(cmd, 2), _arr(grasp, 8)
+        v.hand, v.command, v.grasp = _arr(hand, 8), _arr(cmd, 2), _arr(grasp, 14)
         v.contact, v.sim_arm, v.arm, v.objects = _arr(contact, 3), _arr(sim_arm, 2), _arr(arm, 2), _arr(objs, 2)
         for a in (v.hand, v.command, v.grasp, v.contact, v.sim_arm, v.arm, v.objects):
             a[:] = a[np.argsort(a[:, 0], kind="stable")]

@@ -155,36 +155,33 @@ def camera_fault(bus: Bus, finger: str, mode: str) -> None:
 
 def garbage(
     bus: Bus, count: int, chans: Iterable[str] | None = None, seed: int = 0, max_len: int = 300,
-    rate_hz: float = 0.0, exclude: Iterable[str] = (),
+    exclude: Iterable[str] = (), pool: int = 64,
 ) -> dict[str, int]:
-    """Publish `count` undecodable messages on each channel: random bytes, a wrong fingerprint or a
-    truncated valid message, in turn. rate_hz > 0 paces the burst (per channel round). Returns the
-    number sent per channel."""
+    """Publish `count` undecodable messages on each channel, round-robin over the channels, as fast as
+    possible: random bytes, the right length with a wrong fingerprint, or a valid message cut short, in
+    turn (from a pool of `pool` payloads per channel, made up front so the burst is a burst).
+    Returns the number sent per channel."""
     rng = random.Random(seed)
     names = [c for c in (chans or channels.CHANNELS) if c not in set(exclude)]
-    samples = {c: channels.CHANNELS[c].type().encode() if c in channels.CHANNELS else b"" for c in names}
-    sent = dict.fromkeys(names, 0)
-    period = 1.0 / rate_hz if rate_hz > 0 else 0.0
-    nxt = time.monotonic()
-    for i in range(count):
-        for c in names:
-            kind = i % 3
-            if kind == 0 or not samples[c]:
-                data = rng.randbytes(rng.randrange(0, max_len))
+    payloads: dict[str, list[bytes]] = {}
+    for c in names:
+        good = channels.CHANNELS[c].type().encode() if c in channels.CHANNELS else b""
+        out = []
+        for k in range(pool):
+            kind = k % 3
+            if kind == 0 or not good:
+                out.append(rng.randbytes(rng.randrange(0, max_len)))
             elif kind == 1:
-                good = samples[c]
-                data = bytes(b ^ 0xFF for b in good[:8]) + good[8:]  # right length, wrong fingerprint
+                out.append(bytes(b ^ 0xFF for b in good[:8]) + good[8:])
             else:
-                good = samples[c]
-                data = good[: rng.randrange(0, max(1, len(good) - 1))]  # cut short
-            bus.publish_raw(c, data)
-            sent[c] += 1
-        if period:
-            nxt += period
-            d = nxt - time.monotonic()
-            if d > 0:
-                time.sleep(d)
-    return sent
+                out.append(good[: rng.randrange(0, max(1, len(good) - 1))])
+        payloads[c] = out
+    publish = bus.lc.publish
+    for i in range(count):
+        k = i % pool
+        for c in names:
+            publish(c, payloads[c][k])
+    return dict.fromkeys(names, count)
 
 
 # -- the UR emulator's dashboard -----------------------------------------------------------------
