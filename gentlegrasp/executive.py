@@ -80,6 +80,7 @@ class Inputs:
     hand_position: float = 0.0
     current_ma: int = 0
     estop: bool = False
+    grasp_mode: int = -1  # GRASP_STATE.mode: the mode the controller is in (-1 = unknown)
 
 
 @dataclass
@@ -192,6 +193,14 @@ class Executive:
         if self.phase == S.IDLE:
             if (now - self.started) * 1e-6 < cfg.start_delay_s:
                 return []
+            fresh_grasp = (now - x.grasp_utime) * 1e-6 <= cfg.grasp_stale_s
+            if not self._homing and fresh_grasp and x.contact and x.grasp_mode in (
+                    msgs.grasp_request_t.GRASP, msgs.grasp_request_t.HOLD):
+                # The hand already holds an object (this executive was restarted mid-handover): take it to
+                # the bin first, rather than carrying it home and back to the operator.
+                self._enter(S.CARRY, now, "object already in the hand: carrying it to the bin")
+                self._no_contact_since = 0
+                return [Grasp(x.grasp_mode), *self._move(now, cfg.bin, cfg.fast_speed)]
             if self._homing:
                 if not x.motion_done:
                     return []

@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         gs, grecv = latest.get(GRASP_STATE)
         if gs is not None:
             x.contact, x.stable, x.settle_time_s = bool(gs.epsilon), gs.stable, gs.settle_time_s
-            x.grasp_utime = grecv
+            x.grasp_utime, x.grasp_mode = grecv, int(gs.mode)
         hs, _ = latest.get(HAND_STATE)
         if hs is not None:
             x.hand_position, x.current_ma = float(hs.position[0]), int(hs.current_ma[0])

@@ -363,3 +363,38 @@ def test_hand_safety_after_reconnect_holds_until_the_commander_has_seen_the_hand
     assert not s.resyncing and s.decide(900, 10, 11652, 0.01).reference == 11652  # normal again
     s.resync()
     assert s.decide(11000, 10, 0, 0.01).reference == 0  # opening always passes
+
+
+def test_restarted_executive_with_an_object_in_the_hand_carries_it_to_the_bin() -> None:
+    """A restarted executive began a fresh handover: it took the held object home, back to the operator and
+    'grasped' it again. With the controller grasping and a fingertip in contact it now deposits it first."""
+    import numpy as np
+
+    from gentlegrasp.executive import Executive, Grasp, Inputs, Move
+
+    S_ = msgs.handover_status_t
+    R = msgs.grasp_request_t
+    exe = Executive()
+    t = 1_800_000_000_000_000
+    pose = np.array([0.5, 0.05, 0.25, 0, 0, 0])
+
+    def x(t: int, **kw) -> Inputs:
+        base = dict(now=t, tcp_pose=pose, arm_utime=t, grasp_utime=t, contact=True, grasp_mode=R.GRASP)
+        base.update(kw)
+        return Inputs(**base)
+
+    acts = []
+    for _ in range(80):
+        t += 10_000
+        acts += exe.step(x(t, motion_done=False))
+    assert exe.phase == S_.CARRY, exe.detail
+    moves = [a for a in acts if isinstance(a, Move)]
+    assert len(moves) == 1 and np.allclose(moves[0].pose[:3], exe.cfg.bin[:3])
+    assert any(isinstance(a, Grasp) and a.mode == R.GRASP for a in acts)
+    # an open hand at start (no grasp mode, or no contact) starts a normal handover
+    for kw in ({"contact": False}, {"grasp_mode": R.OPEN}, {"grasp_utime": t - 5_000_000}):
+        e2 = Executive()
+        for _ in range(80):
+            t += 10_000
+            e2.step(x(t, motion_done=False, **kw))
+        assert e2.phase == S_.IDLE and e2.detail == "moving home first", (kw, e2.detail)
