@@ -76,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def on_estop(m: msgs.estop_t, _c: str, _t: int) -> None:
         if m.engaged and not estop["engaged"]:
-            ctl.stopL(10.0, False)  # stop at once, in this thread: no wait for the next tick
+            estop["engaged"] = True
+            arm_stop(ctl, 10.0)  # stop at once, in this thread: no wait for the next tick
             log.warning("ESTOP from %s: %s; arm stopped", m.source, m.reason)
         estop["engaged"] = m.engaged
 
@@ -121,19 +122,23 @@ def main(argv: list[str] | None = None) -> int:
         if hs is not None:
             x.hand_position, x.current_ma = float(hs.position[0]), int(hs.current_ma[0])
         x.estop = estop["engaged"]
-        for act in exe.step(x):
+        actions = exe.step(x)
+        while actions:
+            act = actions.pop(0)
             if isinstance(act, (Move, MoveJ)):
-                if isinstance(act, Move):
-                    ok = ctl.moveL(list(act.pose), act.speed, act.accel, True)
-                else:
-                    ok = ctl.moveJ(list(act.q), act.speed, act.accel, True)
+                try:
+                    if isinstance(act, Move):
+                        ok = ctl.moveL(list(act.pose), act.speed, act.accel, True)
+                    else:
+                        ok = ctl.moveJ(list(act.q), act.speed, act.accel, True)
+                    why = "move refused by the controller"
+                except RuntimeError as exc:  # the controller is gone (RTDE lost): no move was made
+                    ok, why = False, f"move failed: {exc}"
                 moving = bool(ok)
-                if not ok:
-                    exe.step(Inputs(now=now, arm_fault="move refused by the controller", tcp_pose=x.tcp_pose,
-                                    arm_utime=now))
-                    ctl.stopL(args.stop_decel, False)
+                if not ok:  # abort: carry out what the abort asks for (stop the arm, hold the hand)
+                    actions = exe.step(Inputs(now=now, arm_fault=why, tcp_pose=x.tcp_pose, arm_utime=now))
             elif isinstance(act, Stop):
-                ctl.stopL(args.stop_decel, False)
+                arm_stop(ctl, args.stop_decel)
                 moving = False
                 log.warning("arm stopped: %s", act.reason)
             elif isinstance(act, Grasp):
@@ -152,15 +157,41 @@ def main(argv: list[str] | None = None) -> int:
             trial += 1
             exe = Executive(ExecutiveConfig(), trial=trial)
             grasp_mode = None
+            restart_program(ctl, rcv)
         hb.counters["trial"] = trial
         hb.counters["phase"] = exe.phase
         hb.poll(now)
+    arm_stop(ctl, args.stop_decel)
     try:
-        ctl.stopL(args.stop_decel, False)
         ctl.stopScript()
     except RuntimeError:
         pass
     return 0
+
+
+def arm_stop(ctl, decel: float) -> None:  # noqa: ANN001
+    """stopL, never raising: with the controller unreachable there is nothing more this process can do
+    (a real UR stops on its own when its RTDE client goes; the executive must not die trying)."""
+    try:
+        ctl.stopL(decel, False)
+    except RuntimeError as exc:
+        log.error("cannot stop the arm: %s", exc)
+
+
+def restart_program(ctl, rcv) -> None:  # noqa: ANN001
+    """Before a new handover: if the control script stopped (a refused move, a program fault, an RTDE
+    reconnect), upload it again; a protective or emergency stop is left for the operator to clear (the
+    next handover then aborts with that reason)."""
+    try:
+        if not ctl.isConnected():
+            ctl.reconnect()
+        if ctl.isProgramRunning() or rcv.isProtectiveStopped() or rcv.isEmergencyStopped():
+            return
+        if ctl.reuploadScript():
+            time.sleep(0.1)  # the controller starts the program at its next cycles
+            log.info("control script uploaded again for the next handover")
+    except RuntimeError as exc:
+        log.error("cannot restart the control script: %s", exc)
 
 
 def wait_period(bus: Bus, t_end: float) -> None:

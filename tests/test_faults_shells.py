@@ -398,3 +398,46 @@ def test_restarted_executive_with_an_object_in_the_hand_carries_it_to_the_bin() 
             t += 10_000
             e2.step(x(t, motion_done=False, **kw))
         assert e2.phase == S_.IDLE and e2.detail == "moving home first", (kw, e2.detail)
+
+
+@pytest.mark.timeout(90)
+def test_executive_restarts_the_control_script_and_survives_a_lost_controller(tmp_path: Path, lcm_url: str,
+                                                                              procs) -> None:
+    """After a refused move (program fault) every later handover was refused too: the executive now uploads
+    the control script again before the next one. With the controller gone, stopping must not raise (the
+    executive died in its Stop action and the supervisor restarted it)."""
+    import os
+
+    import numpy as np
+
+    rtde_control = pytest.importorskip("rtde_control")
+    rtde_receive = pytest.importorskip("rtde_receive")
+    from faultlib import faults
+
+    exe = _load_proc("executive")
+    host = f"127.0.{10 + os.getpid() % 200}.251"
+    emu = _start_emulator(procs, tmp_path, host, "--no-lcm")
+    r, c = rtde_receive.RTDEReceiveInterface(host), rtde_control.RTDEControlInterface(host)
+    try:
+        target = np.array(r.getActualTCPPose())
+        target[0] += 0.03
+        assert faults.dashboard("sim refuse next move", host) == "Next move will be refused"
+        assert not c.moveL(target.tolist(), 0.25, 1.0, False)
+        assert not c.isProgramRunning()
+        exe.restart_program(c, r)
+        assert c.isProgramRunning() and c.moveL(target.tolist(), 0.25, 1.0, False)
+        faults.dashboard("sim protective stop", host)
+        time.sleep(0.1)
+        exe.restart_program(c, r)  # left for the operator: no upload while protective-stopped
+        assert r.isProtectiveStopped() and not c.isProgramRunning()
+        emu.kill()
+        emu.wait()
+        time.sleep(0.2)
+        exe.arm_stop(c, 2.0)  # must not raise
+        exe.restart_program(c, r)  # nor this
+    finally:
+        for i in (c, r):
+            try:
+                i.disconnect()
+            except RuntimeError:
+                pass
