@@ -129,6 +129,7 @@ class Link:
         """The next frame with command `expect` from our device, serving the bus meanwhile; None on timeout."""
         deadline = time.perf_counter() + timeout_s
         fds = [self.fd, self._bus_fd]
+        bad0 = self.parser.bad_frames
         while True:
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
@@ -144,6 +145,11 @@ class Link:
                 for f in self.parser.feed(self._read_some()):
                     if self._matches(f, expect):
                         return f
+                if self.parser.bad_frames > bad0 and not self.parser.pending:
+                    # the reply arrived corrupted (bad checksum/length) and nothing else is on its way:
+                    # give up now instead of waiting out the timeout (a noisy cable cost 30 ms a byte)
+                    self.counters["corrupt_replies"] += 1
+                    return None
             elif r:
                 self.bus.handle(0.0)
 
@@ -200,7 +206,7 @@ class HandDriver:
         for k in (
             "round_trips", "timeouts", "bad_frames", "reconnects", "commands", "overcurrent_limited",
             "warning_cycles", "stale_hold_cycles", "estop_cycles", "stale_replies", "unexpected_frames",
-            "activations", "resync_hold_cycles",
+            "activations", "resync_hold_cycles", "corrupt_replies",
         ):
             self.counters[k] = 0
         self.link = Link(args.port, args.baud, args.device_id, bus, self.counters)

@@ -5,6 +5,7 @@ Small: one or two real processes on a private bus, no full system.
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -175,6 +176,7 @@ def _load_proc(name: str):  # noqa: ANN202
     spec = importlib.util.spec_from_file_location(f"proc_{name}", Path(__file__).resolve().parent.parent
                                                   / "procs" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
     spec.loader.exec_module(mod)
     return mod
 
@@ -441,3 +443,33 @@ def test_executive_restarts_the_control_script_and_survives_a_lost_controller(tm
                 i.disconnect()
             except RuntimeError:
                 pass
+
+
+def test_hand_driver_gives_up_at_once_on_a_corrupted_reply() -> None:
+    """A reply with a bad checksum will not be followed by a good one: waiting out the 30 ms timeout for
+    each corrupted byte cut the driver's rate fivefold on a noisy cable."""
+    import os
+    import tty
+
+    from gentlegrasp import qbproto as qb
+
+    hd = _load_proc("hand_driver")
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    counters = {k: 0 for k in ("stale_replies", "unexpected_frames", "corrupt_replies", "timeouts")}
+    link = hd.Link("pty", 2_000_000, 1, Bus("memq://"), counters)
+    link.fd = slave
+    try:
+        good = qb.curr_and_meas_reply(1, (100, 0), (9000, 9000, 0))
+        bad = bytearray(good)
+        bad[6] ^= 0x5A  # a payload byte: the checksum no longer matches
+        os.write(master, bytes(bad))
+        t0 = time.perf_counter()
+        assert link.wait_reply(qb.Cmd.GET_CURR_AND_MEAS, 1.0) is None
+        assert time.perf_counter() - t0 < 0.3 and counters["corrupt_replies"] == 1
+        os.write(master, good)  # and a good reply is still taken
+        f = link.wait_reply(qb.Cmd.GET_CURR_AND_MEAS, 1.0)
+        assert f is not None and qb.decode_curr_and_meas(f).positions[0] == 9000
+    finally:
+        os.close(master)
+        os.close(slave)
