@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             last_phase = exe.phase
             next_status = now + 100_000
             bus.publish(HANDOVER_STATUS, exe.status(now))
-        if next_trial_due(exe.phase, trial, args.trials, estop["engaged"]):
+        if next_trial_due(exe.phase, trial, args.trials, estop["engaged"], x.arm_fault):
             trial += 1
             exe = Executive(ExecutiveConfig(), trial=trial)
             grasp_mode = None
@@ -206,11 +206,11 @@ def wait_period(bus: Bus, t_end: float) -> None:
     bus.drain()
 
 
-def next_trial_due(phase: int, trial: int, trials: int, estop_engaged: bool) -> bool:
-    """Start the next handover after one ended, but never while the ESTOP is engaged (every step would
-    abort at once and use up the remaining trials)."""
+def next_trial_due(phase: int, trial: int, trials: int, estop_engaged: bool, arm_fault: str = "") -> bool:
+    """Start the next handover after one ended, but never while the ESTOP is engaged or the arm is faulted
+    (protective stop, RTDE lost): every step would abort at once and use up the remaining trials."""
     ended = phase in (msgs.handover_status_t.DONE, msgs.handover_status_t.ABORTED)
-    return ended and trial < trials and not estop_engaged
+    return ended and trial < trials and not estop_engaged and not arm_fault
 
 
 def publish_request(bus: Bus, now: int, mode: int, source: str) -> None:

@@ -205,6 +205,7 @@ def test_executive_starts_no_new_trial_while_the_estop_is_engaged() -> None:
     assert not exe.next_trial_due(S.ABORTED, 1, 3, estop_engaged=True)
     assert not exe.next_trial_due(S.DONE, 3, 3, estop_engaged=False)
     assert not exe.next_trial_due(S.CARRY, 1, 3, estop_engaged=False)
+    assert not exe.next_trial_due(S.ABORTED, 1, 3, False, "protective stop")  # left to the operator first
 
 
 def test_executive_period_wait_does_not_spin() -> None:
