@@ -45,7 +45,8 @@ class ExecutiveConfig:
     target_stale_s: float = 0.30  # HANDOVER_TARGET older than this is not moved on
     target_min_quality: float = 0.3
     arm_stale_s: float = 0.10  # arm state older than this: stop
-    grasp_stale_s: float = 0.20  # GRASP_STATE older than this during grasp or carry: abort
+    grasp_stale_s: float = 0.50  # GRASP_STATE older than this during grasp or carry: abort (the controller
+    # itself holds on stale tactile data within 100 ms; this only catches a controller that is gone)
     fast_speed: float = 0.25  # m/s away from the operator
     near_speed: float = 0.06  # m/s for the last stretch near the operator
     near_distance_m: float = 0.15  # the last stretch starts this far from the goal
