@@ -59,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--receive-hz", type=float, default=125.0,
                     help="RTDE state rate for the executive (-1 = the controller's full rate, 500 Hz on e-Series)")
     ap.add_argument("--stop-decel", type=float, default=2.0, help="stopL deceleration, m/s^2")
+    ap.add_argument("--rtde-watchdog-hz", type=float, default=0.0,
+                    help="ur_rtde watchdog: the control script stops the arm when this process has not kicked it "
+                    "for 1/HZ s (it died or hung); 0 = off. Needs the executive scheduled reliably (rt_priority)")
     args = ap.parse_args(argv)
     setup_logging(args.log_level, args.name)
     stop = StopFlag().install()
@@ -82,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         estop["engaged"] = m.engaged
 
     bus.subscribe(ESTOP, msgs.estop_t, on_estop)
+    watchdog(ctl, args.rtde_watchdog_hz)
     hb.set(HB.OK, f"connected to {args.robot_host}")
     trial = 1
     exe = Executive(ExecutiveConfig(), trial=trial)
@@ -92,11 +96,17 @@ def main(argv: list[str] | None = None) -> int:
     grasp_mode: int | None = None
     while not stop:
         wait_period(bus, time.monotonic() + period)
+        if args.rtde_watchdog_hz > 0 and ctl.isConnected():
+            try:
+                ctl.kickWatchdog()
+            except RuntimeError:
+                pass
         now = now_utime()
         x = Inputs(now=now)
         try:
-            if not rcv.isConnected():
-                rcv.reconnect()
+            lost = rtde_lost(rcv, ctl)
+            if lost:
+                raise RuntimeError(lost)
             x.tcp_pose = np.asarray(rcv.getActualTCPPose())
             x.q = np.asarray(rcv.getActualQ())
             x.arm_utime = now
@@ -127,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
             act = actions.pop(0)
             if isinstance(act, (Move, MoveJ)):
                 try:
+                    if not ctl.isConnected():  # a command on a lost link blocks in ur_rtde for good
+                        raise RuntimeError("RTDE lost")
                     if isinstance(act, Move):
                         ok = ctl.moveL(list(act.pose), act.speed, act.accel, True)
                     else:
@@ -158,12 +170,14 @@ def main(argv: list[str] | None = None) -> int:
             exe = Executive(ExecutiveConfig(), trial=trial)
             grasp_mode = None
             restart_program(ctl, rcv)
+            watchdog(ctl, args.rtde_watchdog_hz)  # a new program forgets it
         hb.counters["trial"] = trial
         hb.counters["phase"] = exe.phase
         hb.poll(now)
     arm_stop(ctl, args.stop_decel)
     try:
-        ctl.stopScript()
+        if ctl.isConnected():
+            ctl.stopScript()
     except RuntimeError:
         pass
     return 0
@@ -173,9 +187,38 @@ def arm_stop(ctl, decel: float) -> None:  # noqa: ANN001
     """stopL, never raising: with the controller unreachable there is nothing more this process can do
     (a real UR stops on its own when its RTDE client goes; the executive must not die trying)."""
     try:
+        if not ctl.isConnected():  # ur_rtde would block (holding the GIL) trying to reconnect
+            log.error("cannot stop the arm: RTDE connection lost")
+            return
         ctl.stopL(decel, False)
     except RuntimeError as exc:
         log.error("cannot stop the arm: %s", exc)
+
+
+def rtde_lost(rcv, ctl) -> str:  # noqa: ANN001
+    """'' when both RTDE interfaces are connected, reconnecting them if not (that fails fast while the
+    controller is away), else why not. Commands are only sent on a connected link: ur_rtde blocks for good,
+    holding the GIL (no heartbeat, no ESTOP), when a command finds its connection gone."""
+    try:
+        if not rcv.isConnected():
+            rcv.reconnect()
+        if not ctl.isConnected():
+            ctl.reconnect()
+            log.info("RTDE control interface reconnected")
+    except RuntimeError as exc:
+        return f"RTDE lost: {exc}"
+    return "" if rcv.isConnected() and ctl.isConnected() else "RTDE lost"
+
+
+def watchdog(ctl, hz: float) -> None:  # noqa: ANN001
+    """Arm the control script's watchdog (so a dead or hung executive stops the arm); 0 = off."""
+    if hz <= 0 or not ctl.isConnected():
+        return
+    try:
+        ctl.setWatchdog(hz)
+        ctl.kickWatchdog()
+    except RuntimeError as exc:
+        log.error("cannot set the RTDE watchdog: %s", exc)
 
 
 def restart_program(ctl, rcv) -> None:  # noqa: ANN001

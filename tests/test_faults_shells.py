@@ -435,9 +435,15 @@ def test_executive_restarts_the_control_script_and_survives_a_lost_controller(tm
         assert r.isProtectiveStopped() and not c.isProgramRunning()
         emu.kill()
         emu.wait()
-        time.sleep(0.2)
-        exe.arm_stop(c, 2.0)  # must not raise
-        exe.restart_program(c, r)  # nor this
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        exe.arm_stop(c, 2.0)  # must neither raise nor block (a stopL on a lost link blocked for good)
+        exe.restart_program(c, r)
+        assert exe.rtde_lost(r, c)
+        assert time.monotonic() - t0 < 5.0
+        _start_emulator(procs, tmp_path, host, "--no-lcm")  # the controller is back
+        assert exe.rtde_lost(r, c) == ""
+        assert c.isProgramRunning() and c.moveL(target.tolist(), 0.25, 1.0, False)
     finally:
         for i in (c, r):
             try:
