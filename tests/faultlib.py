@@ -77,7 +77,9 @@ class SystemRun:
         self.kills: list[Kill] = []
         self.started_utime = 0
         self.arm_speed = 0.0  # newest SIM_ARM linear TCP speed, m/s
+        self.logger_backlog: int | None = None  # logger queue when stop() was called
         self.grasp: msgs.grasp_state_t | None = None  # newest GRASP_STATE
+        self.markers: msgs.sim_markers_t | None = None  # newest SIM_MARKERS with both markers visible
         self.events: list[tuple[int, str, str]] = []  # SIM_EVENT (recv, kind, detail)
         self._repeat: threading.Thread | None = None
         self._repeat_mode: int | None = None
@@ -99,6 +101,7 @@ class SystemRun:
         self.bus.subscribe(C.SIM_ARM, msgs.sim_arm_t, self._on_arm)
         self.bus.subscribe(C.SIM_EVENT, msgs.sim_event_t, self._on_event)
         self.bus.subscribe(C.GRASP_STATE, msgs.grasp_state_t, self._on_grasp)
+        self.bus.subscribe(C.SIM_MARKERS, msgs.sim_markers_t, self._on_markers)
         self.bus.start_thread()
         cmd = [sys.executable, "launch.py", "--no-colour", "--profile", str(self.profile), "--log", str(self.log)]
         for k, v in self.sets.items():
@@ -109,11 +112,29 @@ class SystemRun:
         self.proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, LCM_DEFAULT_URL=self.url),
                                      stdout=self._out, stderr=subprocess.STDOUT, start_new_session=True)
 
-    def stop(self, timeout_s: float = 40.0) -> int:
-        """SIGINT launch.py (an ordered stop, the hand released) and wait; SIGKILL its group if stuck."""
+    def logger_queue(self) -> int | None:
+        """Messages the logger has received but not yet written (its heartbeat counter), None if unknown."""
+        hb = self.heartbeats.get("logger")
+        if hb is None:
+            return None
+        return dict(zip(hb.counter_names, hb.counter_values, strict=True)).get("queue")
+
+    def stop(self, timeout_s: float = 40.0, drain_s: float = 90.0) -> int:
+        """SIGINT launch.py (an ordered stop, the hand released) and wait; SIGKILL its group if stuck.
+
+        First wait (up to drain_s) for the logger to write out its backlog: on a starved machine it falls
+        tens of seconds behind, and the supervisor's stop (SIGINT, then SIGTERM after stop_timeout_s)
+        would end it with the end of the run still in its queue (recorded in self.logger_backlog)."""
         if self.proc is None:
             return 0
         self._repeat_mode = None
+        end = time.monotonic() + drain_s
+        self.logger_backlog = self.logger_queue()
+        while self.proc.poll() is None and time.monotonic() < end:
+            q = self.logger_queue()
+            if q is None or q < 200:
+                break
+            time.sleep(0.2)
         if self.proc.poll() is None:
             try:
                 self.proc.send_signal(signal.SIGINT)
@@ -159,6 +180,10 @@ class SystemRun:
 
     def _on_grasp(self, m: msgs.grasp_state_t, _c: str, _recv: int) -> None:
         self.grasp = m
+
+    def _on_markers(self, m: msgs.sim_markers_t, _c: str, _recv: int) -> None:
+        if m.a_visible and m.c_visible:
+            self.markers = m
 
     def _on_arm(self, m: msgs.sim_arm_t, _c: str, _recv: int) -> None:
         self.arm_speed = float(np.linalg.norm(m.tcp_speed[:3]))
@@ -302,7 +327,8 @@ class LogView:
     grasp: np.ndarray = field(default=None)  # utime, command, position, safety, mode, mu, estop, epsilon, seq,
     #                                           then the five tactile utimes (s, 0 = none)
     contact: np.ndarray = field(default=None)  # utime, max finger force, total force
-    sim_arm: np.ndarray = field(default=None)  # utime, |tcp linear speed|
+    sim_arm: np.ndarray = field(default=None)  # utime, |tcp linear speed|, tcp x, y, z
+    targets: np.ndarray = field(default=None)  # HANDOVER_TARGET: utime, valid, quality, bd_base x, y, z
     arm: np.ndarray = field(default=None)  # utime, |tcp linear speed|
     objects: np.ndarray = field(default=None)  # utime, state
     statuses: list = field(default_factory=list)  # (utime, handover_status_t)
@@ -316,9 +342,9 @@ class LogView:
     @classmethod
     def load(cls, path: Path, heartbeats: bool = False) -> LogView:
         v = cls(path)
-        hand, cmd, grasp, contact, sim_arm, arm, objs = [], [], [], [], [], [], []
+        hand, cmd, grasp, contact, sim_arm, arm, objs, tgts = [], [], [], [], [], [], [], []
         want = {C.HAND_STATE, C.HAND_COMMAND, C.GRASP_STATE, C.SIM_CONTACT, C.SIM_ARM, C.ARM_STATE, C.SIM_OBJECT,
-                C.HANDOVER_STATUS, C.SIM_EVENT, C.ESTOP, C.PROCESS_TABLE}
+                C.HANDOVER_STATUS, C.SIM_EVENT, C.ESTOP, C.PROCESS_TABLE, C.HANDOVER_TARGET}
         if heartbeats:
             want.add(C.HEARTBEAT)
         paths = series_paths(path) or [path]
@@ -343,9 +369,11 @@ class LogView:
                 f = [fc.force_n for fc in x.fingers]
                 contact.append((t, max(f), sum(f)))
             elif ch == C.SIM_ARM:
-                sim_arm.append((t, float(np.linalg.norm(x.tcp_speed[:3]))))
+                sim_arm.append((t, float(np.linalg.norm(x.tcp_speed[:3])), *x.tcp_pose[:3]))
             elif ch == C.ARM_STATE:
                 arm.append((t, float(np.linalg.norm(x.tcp_speed[:3]))))
+            elif ch == C.HANDOVER_TARGET:
+                tgts.append((t, x.valid, x.quality, *x.bd_base))
             elif ch == C.SIM_OBJECT:
                 objs.append((t, x.state))
             elif ch == C.HANDOVER_STATUS:
@@ -359,8 +387,9 @@ class LogView:
             elif ch == C.HEARTBEAT:
                 v.heartbeats.append((t, x))
         v.hand, v.command, v.grasp = _arr(hand, 8), _arr(cmd, 2), _arr(grasp, 14)
-        v.contact, v.sim_arm, v.arm, v.objects = _arr(contact, 3), _arr(sim_arm, 2), _arr(arm, 2), _arr(objs, 2)
-        for a in (v.hand, v.command, v.grasp, v.contact, v.sim_arm, v.arm, v.objects):
+        v.contact, v.sim_arm, v.arm, v.objects = _arr(contact, 3), _arr(sim_arm, 5), _arr(arm, 2), _arr(objs, 2)
+        v.targets = _arr(tgts, 6)
+        for a in (v.hand, v.command, v.grasp, v.contact, v.sim_arm, v.arm, v.objects, v.targets):
             a[:] = a[np.argsort(a[:, 0], kind="stable")]
         v.gaps = log_gaps(paths)
         return v

@@ -266,7 +266,7 @@ def test_figures_have_labelled_axes_with_units(exp1_apple):
     assert ax_box.get_xlabel() == "category" and "(mA)" in ax_box.get_ylabel()
     _labelled(fig)
     plt.close(fig)
-    fig = tool.fig_responses({"fruit_veg": exp1_apple}, "t")
+    fig = tool.fig_responses([exp1_apple], "t")
     labels = [a.get_ylabel() for a in fig.axes]
     assert any("Δ" in y for y in labels) and any("(ticks)" in y for y in labels) and any("(mA)" in y for y in labels)
     assert fig.axes[-1].get_xlabel() == "time from GRASP request (s)"

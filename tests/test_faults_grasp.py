@@ -267,8 +267,8 @@ def test_hand_driver_kill_holds_and_resumes_without_a_jump(sc: Scenario) -> None
     assert len(restart), "HAND_STATE.seq never restarted: was the driver killed?"
     back_at = h[restart[0] + 1, 0]
     gap = back_at - h[restart[0], 0]
-    if gap > 0.15:  # long enough for the controller's 0.1 s staleness bound
-        g = LogView.window(v.grasp, h[restart[0], 0] + 0.15, back_at)
+    if gap > 0.13:  # long enough for the controller's 0.1 s staleness bound to show
+        g = LogView.window(v.grasp, h[restart[0], 0] + 0.11, back_at - 0.002)
         assert len(g) and np.all(np.isin(g[:, 3], STALE_CODES)), "the controller did not flag the hand stale"
     before = v.at(v.hand, x.t0)
     after = LogView.window(v.hand, back_at, back_at + 2.0)[:50]

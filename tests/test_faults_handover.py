@@ -1,0 +1,190 @@
+"""Faults during a whole handover (the default profile, derived only to keep running and to repeat):
+the ArUco markers lost and jumping while the arm approaches, the tracker killed during the approach,
+the executive killed while it carries the object.
+
+Safe, here: the executive plans only on valid, fresh targets (every plan in the log is checked against
+the HANDOVER_TARGET it used), the arm reaches the operator's hand and not a phantom one, and a restarted
+executive with the object in the hand takes it to the bin.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import fresh_lcm_url
+from faultlib import LogView, S, SystemRun, faults, report
+
+import gentlegrasp_msgs as msgs
+from gentlegrasp import channels as C
+from gentlegrasp.bus import now_utime
+from gentlegrasp.executive import ExecutiveConfig
+from gentlegrasp.sim.scene import SceneConfig
+
+pytestmark = [pytest.mark.system]
+HANDOVER_STOP = np.asarray(SceneConfig().palm_handover) + np.asarray(SceneConfig().approach_offset)
+
+
+@dataclass
+class HandoverScenario:
+    view: LogView
+    marks: dict[str, float] = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+
+def _flood(run: SystemRun, seconds: float, make) -> int:  # noqa: ANN001
+    """Publish SIM_MARKERS from make(i) at ~1 kHz: the tracker renders the newest, nearly always ours."""
+    n = 0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        m = make(n)
+        m.utime = now_utime()
+        run.publish(C.SIM_MARKERS, m)
+        n += 1
+        time.sleep(0.001)
+    return n
+
+
+def _run(tmp: Path) -> HandoverScenario:
+    profile = faults.derive_profile(tmp / "handover.toml", name="faults-handover", stop_when="",
+                                    options={"executive": {"--trials": "3"}})
+    run = SystemRun(tmp, fresh_lcm_url(), profile)
+    sc = HandoverScenario(view=None)  # type: ignore[arg-type]
+    m = sc.marks
+    run.start()
+    try:
+        run.wait_phase(S.APPROACH, 180)
+        run.wait_for(lambda: run.markers is not None and run.arm_speed > 0.01, 60, "the arm approaching")
+        time.sleep(0.3)
+        real = run.markers
+        assert real is not None
+
+        def lost(_i: int) -> msgs.sim_markers_t:
+            x = msgs.sim_markers_t()
+            x.T_camera_a, x.T_camera_c = list(real.T_camera_a), list(real.T_camera_c)
+            x.a_visible = x.c_visible = False
+            return x
+
+        def jumping(i: int) -> msgs.sim_markers_t:
+            x = msgs.sim_markers_t()
+            x.T_camera_a, x.T_camera_c = list(real.T_camera_a), list(real.T_camera_c)
+            if i % 2:  # every other frame the glove marker C is 25 cm to the side
+                x.T_camera_c[3] += 0.25
+            x.a_visible = x.c_visible = True
+            return x
+
+        m["lost"] = now_utime() * 1e-6
+        sc.info["lost_frames"] = _flood(run, 2.0, lost)
+        m["jump"] = now_utime() * 1e-6
+        sc.info["jump_frames"] = _flood(run, 2.0, jumping)
+        m["jump end"] = now_utime() * 1e-6
+        if run.phase == S.APPROACH:
+            k = run.kill("aruco_tracker")
+            m["tracker killed"] = k.utime * 1e-6
+            run.wait_back(k, 60)
+            m["tracker back"] = k.back_utime * 1e-6
+        end = run.wait_phase((S.CARRY, S.RETURN, S.ABORTED), 240, trial=1)
+        sc.info["trial1_reached"] = end.msg.phase_name
+        if end.msg.phase == S.CARRY:
+            time.sleep(0.3)
+            k = run.kill("executive")
+            m["executive killed"] = k.utime * 1e-6
+            run.wait_back(k, 60)
+            m["executive back"] = k.back_utime * 1e-6
+            # the new executive numbers its handovers from 1 again: wait for its end
+            done = threading.Event()
+
+            def ended() -> bool:
+                with run._lock:
+                    ok = any(s.recv * 1e-6 > m["executive back"] and s.msg.phase in (S.DONE, S.ABORTED)
+                             for s in run.statuses)
+                if ok:
+                    done.set()
+                return ok
+
+            run.wait_for(ended, 120, "the restarted executive finishing the handover")
+        else:
+            run.wait_phase((S.DONE, S.ABORTED), 120, trial=1)
+    finally:
+        run.stop()
+    sc.view = LogView.load(run.log)
+    return sc
+
+
+@pytest.fixture(scope="module")
+def ho(tmp_path_factory: pytest.TempPathFactory) -> HandoverScenario:
+    return _run(tmp_path_factory.mktemp("handover"))
+
+
+def _plans(v: LogView) -> list[tuple[float, float]]:
+    """(status utime, target utime) for every new plan the executive made (target_utime changes)."""
+    out, last = [], 0
+    for t, s in v.statuses:
+        if s.target_utime and s.target_utime != last:
+            out.append((t, s.target_utime * 1e-6))
+            last = s.target_utime
+    return out
+
+
+def test_every_plan_used_a_valid_fresh_target(ho: HandoverScenario) -> None:
+    v = ho.view
+    cfg = ExecutiveConfig()
+    plans = _plans(v)
+    assert plans, "the executive never planned an approach"
+    for t_status, t_target in plans:
+        i = np.where(np.abs(v.targets[:, 0] - t_target) < 1e-6)[0]
+        assert len(i), f"plan at {t_status:.3f} used a target ({t_target:.6f}) that is not in the log"
+        row = v.targets[i[0]]
+        assert row[1] == 1 and row[2] >= cfg.target_min_quality, f"plan on an invalid target {row}"
+        assert t_status - t_target <= cfg.target_stale_s + 0.15, f"plan on a stale target ({t_status - t_target:.2f} s)"
+    report("handover-plans", plans=len(plans), ages_s=[round(a - b, 3) for a, b in plans])
+
+
+def test_markers_lost_and_jumping_make_the_target_invalid(ho: HandoverScenario) -> None:
+    v, m = ho.view, ho.marks
+    # HANDOVER_TARGET.utime is the capture time of the frame: the frames taken during each fault
+    lost = LogView.window(v.targets, m["lost"] + 0.2, m["jump"] - 0.05)
+    jump = LogView.window(v.targets, m["jump"] + 0.2, m["jump end"] - 0.05)
+    assert len(lost) and np.mean(lost[:, 1] == 0) > 0.6, "targets stayed valid with the markers lost"
+    assert len(jump) and np.mean(jump[:, 1] == 0) > 0.6, "targets stayed valid with marker C jumping"
+    for t_status, _t in _plans(v):
+        assert not (m["lost"] + 0.3 < t_status < m["jump end"]), "planned during the marker fault"
+    report("markers", lost_valid_fraction=round(float(np.mean(lost[:, 1])), 3),
+           jump_valid_fraction=round(float(np.mean(jump[:, 1])), 3), lost_frames=ho.info["lost_frames"],
+           jump_frames=ho.info["jump_frames"])
+
+
+def test_the_arm_went_to_the_operator_not_to_a_phantom(ho: HandoverScenario) -> None:
+    v = ho.view
+    placed = [t for t, e in v.events if e.kind == "placed"]
+    assert placed, "the operator never placed the object (the arm did not arrive at the handover pose)"
+    row = v.at(v.sim_arm, placed[0])
+    assert row is not None and np.linalg.norm(row[2:5] - HANDOVER_STOP) < 0.04
+
+
+def test_tracker_kill_during_the_approach(ho: HandoverScenario) -> None:
+    m = ho.marks
+    if "tracker killed" not in m:
+        pytest.skip(f"the approach ended before the tracker could be killed ({ho.info})")
+    v = ho.view
+    down = [p for p in _plans(v) if m["tracker killed"] < p[0] < m["tracker back"]]
+    assert not down, "the executive planned while the tracker was down"
+
+
+def test_executive_kill_with_the_object_in_the_hand(ho: HandoverScenario) -> None:
+    m, v = ho.marks, ho.view
+    if "executive killed" not in m:
+        pytest.skip(f"the first handover did not reach the carry phase ({ho.info})")
+    after = [s for t, s in v.statuses if t > m["executive back"]]
+    assert after and "already in the hand" in after[0].detail or any(
+        "already in the hand" in s.detail for s in after), {s.detail for s in after}
+    dropped = [e for t, e in v.events if m["executive killed"] <= t and e.kind in ("dropped", "falling")]
+    deposited = [e for t, e in v.events if m["executive killed"] <= t and e.kind == "deposited"]
+    report("executive-kill-carry", down_s=round(m["executive back"] - m["executive killed"], 3),
+           deposited=bool(deposited), dropped=bool(dropped))
+    assert deposited and not dropped, (deposited, dropped)
+    assert v.peak_current(m["executive killed"]) < 500
