@@ -13,7 +13,7 @@ rates and delays of the live system (docs/experiments.md):
 * each fingertip camera at 30 Hz with its own seeded phase; a frame renders the contact state the
   world published last (SIM_CONTACT, 200 Hz), its reading reaches the controller `latency_s` after
   capture, stamped with the capture time (as tactile_state_t.utime);
-* the executive at 200 Hz, BD from the scene truth at 30 Hz (vision skipped in batch);
+* the executive at 100 Hz (the sim profile), BD from the scene truth at 30 Hz (vision skipped in batch);
 * the arm follows `ur5.CartesianTrajectory` (what the emulated controller's moveL runs) and the
   world gets its pose, speed and linear acceleration (as from SIM_ARM).
 
@@ -37,6 +37,11 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp.camera import Preprocess, SimulatedCamera, sim_preprocess_config
 from gentlegrasp.control import GRASP, OPEN, ControlInputs, ControllerConfig, ControlOutput, GraspController
 from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, Stop
+
+try:  # joint moves home (newer executives); the batch arm runs them as a straight line to the same pose
+    from gentlegrasp.executive import MoveJ
+except ImportError:  # pragma: no cover
+    MoveJ = Move
 from gentlegrasp.handsafety import HandSafety, HandSafetyConfig
 from gentlegrasp.plant import NUM_FINGERS
 from gentlegrasp.sim.objects import ObjectSpec
@@ -94,7 +99,8 @@ class TrialConfig:
     # Experiment 2
     executive: ExecutiveConfig = field(default_factory=ExecutiveConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
-    executive_rate_hz: float = 200.0  # procs/executive.py --rate
+    executive_rate_hz: float = 100.0  # procs/executive.py --rate in profiles/sim.toml
+    object_rate_hz: float = 50.0  # the world process updates what the operator feels (grip holds) at this rate
     tracker_rate_hz: float = 30.0  # aruco_tracker frames per second
     tracker_latency_s: float = 0.010  # render + detect + BD (docs/perf-arm.md: ~9 ms)
     exp2_timeout_s: float = 60.0
@@ -244,13 +250,14 @@ TRACE_FIELDS = ("t", "mu", "d0", "d1", "d2", "d3", "d4", "command", "reference",
 class Rig:
     """World + hand link + controller + sensors in lockstep; one tick = dt of simulated time."""
 
-    def __init__(self, spec: ObjectSpec, seed: int, cfg: TrialConfig, max_s: float) -> None:
+    def __init__(self, spec: ObjectSpec, seed: int, cfg: TrialConfig, max_s: float,
+                 sensor_seed: int | None = None) -> None:
         self.cfg = cfg
         self.spec = spec
         self.world = World(spec, seed=world_seed(seed))
         self.ctl = GraspController(cfg.controller)
         self.safety = HandSafety(cfg.hand_safety)
-        self.sensors = FingerSensors(cfg.tactile, seed)
+        self.sensors = FingerSensors(cfg.tactile, seed if sensor_seed is None else sensor_seed)
         self.t = 0.0
         self.tick = 0
         self.dt = cfg.dt_s
@@ -401,12 +408,14 @@ def _decimate(tr: dict[str, np.ndarray], every: int) -> dict[str, np.ndarray]:
     return {k: v[::every].astype(np.float32) for k, v in tr.items()}
 
 
-def run_exp1(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | None = None) -> TrialResult:
+def run_exp1(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | None = None,
+             sensor_seed: int | None = None) -> TrialResult:
     """Experiment 1: place the object on the open palm-up hand, GRASP, run until stable + hold_s (or
-    the timeout), measure the response."""
+    the timeout), measure the response. sensor_seed (default: seed) varies only the cameras' noise and
+    frame phases, e.g. to measure how much two runs of the same placement differ."""
     cfg = cfg or TrialConfig()
     max_s = cfg.grasp_delay_s + cfg.exp1_timeout_s + cfg.hold_s + 0.1
-    rig = Rig(spec, seed, cfg, max_s)
+    rig = Rig(spec, seed, cfg, max_s, sensor_seed)
     w = rig.world
     w.place_in_hand()
     motion = HandMotion()  # palm up, still (the executive's pose at the handover)
@@ -450,20 +459,23 @@ def run_exp1(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
     )
 
 
-def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | None = None) -> TrialResult:
+def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | None = None,
+             sensor_seed: int | None = None) -> TrialResult:
     """Experiment 2: the handover. The executive drives the arm; the operator places the object when the
     hand has arrived; the grasp controller grasps, keeps running through the carry (turning palm
     down) and releases over the bin. Scored from the world's ground truth: 1 deposited without a slip
     event, 0.5 deposited after slipping, 0 dropped elsewhere or never deposited."""
     cfg = cfg or TrialConfig()
     ec = cfg.executive
-    rig = Rig(spec, seed, cfg, cfg.exp2_timeout_s + 0.1)
+    rig = Rig(spec, seed, cfg, cfg.exp2_timeout_s + 0.1, sensor_seed)
     w = rig.world
     exe = Executive(ec, trial=1)
     op = Operator(cfg.scene)
     arm = Arm(ec.home)
     dt = rig.dt
     exec_every = max(1, int(round(1.0 / (cfg.executive_rate_hz * dt))))
+    object_every = max(1, int(round(1.0 / (cfg.object_rate_hz * dt))))
+    holds = False
     trk_period = 1.0 / cfg.tracker_rate_hz
     trk_next, trk_pending = 0.0, deque()
     target: tuple | None = None
@@ -493,6 +505,8 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
             for act in exe.step(x):
                 if isinstance(act, Move):
                     arm.move(t, act.pose, act.speed, act.accel)
+                elif isinstance(act, MoveJ):  # only home (the object is gone by then): no joint model in batch
+                    arm.move(t, act.pose, ec.fast_speed, ec.accel)
                 elif isinstance(act, Stop):
                     arm.stop(t, 2.0)  # procs/executive.py --stop-decel
                 elif isinstance(act, Grasp):
@@ -500,8 +514,9 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
             if exe.phase not in phase_t:
                 phase_t[exe.phase] = t
             rig.phase = exe.phase
-        # what procs/sim_world.py tells the operator (only read while the object is in both hands)
-        holds = op.phase == PLACED and w.in_hand and w.object_truth().total_force_n > 0 and w.grip_margin_n > 0
+        # what procs/sim_world.py tells the operator, at the object rate (only read while both hold it)
+        if rig.tick % object_every == 0 and op.phase == PLACED:
+            holds = w.in_hand and w.object_truth().total_force_n > 0 and w.grip_margin_n > 0
         if op.step(dt, tcp, float(np.linalg.norm(arm.speed[:3])), holds) == "place":
             w.place_in_hand()
             placement = w.events[-1].detail if w.events and w.events[-1].kind == "placed" else "placed"

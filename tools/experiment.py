@@ -418,16 +418,16 @@ def typical_trials(results: list[ex.TrialResult]) -> dict[str, ex.TrialResult]:
     return out
 
 
-def fig_responses(picks: dict[str, ex.TrialResult], title: str, setpoint: float = 0.5, band: float = 0.05):
-    """Typical control responses, one column per category: mu and each Delta_n; command, reference and
-    position; motor current. Time from the GRASP request."""
+def fig_responses(picks: list[ex.TrialResult], title: str, setpoint: float = 0.5, band: float = 0.05):
+    """Control responses, one column per trial (e.g. a typical one per category): mu and each Delta_n;
+    command and motor position; motor current. Time from the GRASP request."""
     plt = _mpl()
-    cats = [c for c in CATEGORIES if c in picks]
-    fig, axes = plt.subplots(3, max(1, len(cats)), figsize=(3.2 * max(1, len(cats)), 7.2), sharex="col",
+    picks = [r for r in picks if r.trace is not None]
+    fig, axes = plt.subplots(3, max(1, len(picks)), figsize=(3.2 * max(1, len(picks)), 7.2), sharex="col",
                              squeeze=False)
     names = ("thumb", "index", "middle", "ring", "little")
-    for j, c in enumerate(cats):
-        r = picks[c]
+    for j, r in enumerate(picks):
+        c = r.category
         tr = r.trace
         t = tr["t"]
         grasp = np.flatnonzero(tr["mode"] == ex.GRASP)
@@ -445,7 +445,8 @@ def fig_responses(picks: dict[str, ex.TrialResult], title: str, setpoint: float 
             a0.plot(x, tr[f"d{i}"][keep], lw=0.7, label=f"Δ {names[i]}")
         a0.plot(x, tr["mu"][keep], "k", lw=1.6, label="μ (mean Δ)")
         a0.set_ylim(-0.02, 1.0)
-        a0.set_title(f"{CATEGORY_LABELS[c]}: #{r.object} {r.name}", fontsize=9)
+        a0.set_title(f"{CATEGORY_LABELS[c]}: #{r.object} {r.name}" + ("" if r.experiment == "exp1" else
+                     f" ({r.outcome.replace('_', ' ')})"), fontsize=9)
         a1.plot(x, tr["command"][keep], "k", lw=1.2, label="controller command")
         a1.plot(x, tr["position"][keep], color="tab:blue", lw=0.9, label="motor position")
         a2.plot(x, tr["current"][keep], color="tab:red", lw=0.9, label="motor current")
@@ -469,7 +470,7 @@ def fig_responses(picks: dict[str, ex.TrialResult], title: str, setpoint: float 
         a0.text(0.98, 0.04, f"settle {st:.2f} s" if math.isfinite(st) else "not settled", ha="right",
                 transform=a0.transAxes, fontsize=8)
         a2.text(0.98, 0.90, f"PMC {r.pmc_ma:.0f} mA", ha="right", transform=a2.transAxes, fontsize=8)
-    if cats:
+    if picks:
         for a in axes[:, 0]:
             a.legend(fontsize=6, loc="upper left")
     fig.suptitle(title, fontsize=10)
@@ -573,11 +574,22 @@ def write_figures(experiment: str, results: list[ex.TrialResult], out: Path, mod
     n = len(results)
     figs = []
     tag = f"{experiment} ({mode}, {n} trials)"
-    picks = typical_trials(results)
+    picks = list(typical_trials(results).values())
     if picks:
         what = "Experiment 1: typical control responses" if experiment == "exp1" else \
             "Experiment 2: typical handover grasps (controller running through the carry)"
         figs.append((f"{experiment}_responses.png", fig_responses(picks, f"{what}, {tag}")))
+    if experiment == "exp2":
+        # the lowest-scoring objects' traced trials: how they were lost
+        by: dict[int, list[ex.TrialResult]] = defaultdict(list)
+        for r in results:
+            by[r.object].append(r)
+        worst = sorted((o for o in by if sum(r.score for r in by[o]) < len(by[o])),
+                       key=lambda o: (sum(r.score for r in by[o]), o))[:4]
+        lost = [next((r for r in by[o] if r.trace is not None and r.score < 1), None) for o in worst]
+        lost = [r for r in lost if r is not None]
+        if lost:
+            figs.append(("exp2_failures.png", fig_responses(lost, f"Experiment 2: the handovers that failed, {tag}")))
     figs.append((f"{experiment}_pmc.png", fig_pmc(results, f"Peak motor current per object and category, {tag}")))
     figs.append((f"{experiment}_settle.png", fig_settle(results, f"Settle time per object, {tag}")))
     if experiment == "exp2":
@@ -599,6 +611,34 @@ def save_traces(path: Path, results: list[ex.TrialResult]) -> None:
                 arrays[f"o{r.object}_t{r.trial}_{k}"] = v
     if arrays:
         np.savez_compressed(path, **arrays)
+
+
+def load_results(out: Path) -> list[ex.TrialResult]:
+    """TrialResults back from a run's trials.csv and traces.npz (to re-make the figures)."""
+    types = {f.name: f.type for f in fields(ex.TrialResult)}
+    traces: dict[tuple[int, int], dict] = defaultdict(dict)
+    if (out / "traces.npz").exists():
+        with np.load(out / "traces.npz") as z:
+            for key in z.files:
+                o, t, name = key.split("_", 2)
+                traces[(int(o[1:]), int(t[1:]))][name] = z[key]
+    res = []
+    for row in csv.DictReader(open(out / "trials.csv")):
+        kw = {}
+        for k, v in row.items():
+            if k not in types:
+                continue
+            ty = types[k]
+            if ty == "int":
+                kw[k] = int(v)
+            elif ty == "float":
+                kw[k] = float(v) if v != "" else math.nan
+            else:
+                kw[k] = v
+        r = ex.TrialResult(**kw)
+        r.trace = traces.get((r.object, r.trial))
+        res.append(r)
+    return res
 
 
 # ------------------------------------------------------------------------------------- main ----
@@ -634,11 +674,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--hold-s", type=float, default=None, help="exp1: hold after stable")
     ap.add_argument("--live-timeout", type=float, default=240.0, help="live: seconds per launch.py run")
     ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--replot", action="store_true", help="only re-make the figures from --out's trials.csv")
     a = ap.parse_args(argv)
     if a.trials < 1 or a.jobs < 1:
         ap.error("--trials and --jobs must be >= 1")
-    specs = parse_objects(a.objects)
     out = Path(a.out)
+    if a.replot:
+        res = load_results(out)
+        mode = next(iter(csv.DictReader(open(out / "trials.csv"))), {}).get("mode", a.mode)
+        for p in write_figures(a.experiment, [r for r in res if r.experiment == a.experiment], out, mode):
+            print(p)
+        return 0
+    specs = parse_objects(a.objects)
     out.mkdir(parents=True, exist_ok=True)
     cfg = ex.TrialConfig()
     if a.latency_ms is not None:
