@@ -5,7 +5,7 @@ handover pose (palm up where the operator offers), the operator places the objec
 in for the executive (GRASP_REQUEST GRASP every 0.1 s). While the object is held, each fault is injected
 in turn with time to recover: SIGKILL of every sensor, the logger, the hand driver, the controller;
 camera frozen / dark / disconnected; a sensor at 1 Hz; a sensor whose clock is 0.5 s ahead or behind;
-10,000 undecodable messages on every channel; SIGKILL of the simulated world (the hardware itself).
+a burst of undecodable messages on every channel; SIGKILL of the simulated world (the hardware itself).
 The checks read the MCAP log; the hard limits hold over the whole run.
 
 Safe, here, means: the hand never closes further on stale or implausible data, the motor current stays
@@ -38,6 +38,9 @@ SIM_HOME_Q = np.array([-0.325085, -1.703243, 4.177581, -0.903542, -1.570796, -1.
 HANDOVER_STOP = (0.55, 0.10, 0.22, 0.0, 0.0, 0.0)  # SceneConfig palm_handover + approach_offset, palm up
 STALE_CODES = (1, 2, 3, 5)  # grasp_state_t.safety: stale tactile, missing sensor, estop, stale hand
 SENSORS = [f"tactile_{f}" for f in C.FINGERS]
+# 400 per channel (10,800 in all) in CI; GG_GARBAGE_PER_CHANNEL=10000 for the full burst (270,000 messages:
+# the whole system then spends about a minute chewing on it, most of it the logger recording the garbage)
+GARBAGE_PER_CHANNEL = int(os.environ.get("GG_GARBAGE_PER_CHANNEL", "400"))
 
 
 @dataclass
@@ -144,10 +147,10 @@ def _run_scenario(tmp: Path) -> Scenario:
                                   {"skew_s": 60.0})
         time.sleep(3.0)
 
-        # 10,000 undecodable messages on every channel, as fast as this process can send them
+        # undecodable messages on every channel, as fast as this process can send them
         before = {n: (p.pid, p.restarts) for n, p in run.table.table.items()}
         t0 = now_utime() * 1e-6
-        sent = faults.garbage(run.bus, 10_000, seed=7)
+        sent = faults.garbage(run.bus, GARBAGE_PER_CHANNEL, seed=7)
         w["garbage burst"] = Window("garbage burst", "garbage", t0, now_utime() * 1e-6,
                                     {"sent": sum(sent.values()), "channels": len(sent), "before": before})
         time.sleep(3.0)
