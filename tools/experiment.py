@@ -597,7 +597,7 @@ def write_figures(experiment: str, results: list[ex.TrialResult], out: Path, mod
     paths = []
     for name, fig in figs:
         p = out / name
-        fig.savefig(p, dpi=90)
+        fig.savefig(p, dpi=80)
         plt.close(fig)
         paths.append(p)
     return paths
