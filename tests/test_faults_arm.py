@@ -23,7 +23,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp import channels as C
 from gentlegrasp.bus import now_utime
 
-pytestmark = [pytest.mark.system]
+pytestmark = [pytest.mark.system, pytest.mark.timeout(900)]  # the shared scenario runs in the first test
 
 HOME_Q = np.array([-0.325085, -1.703243, 4.177581, -0.903542, -1.570796, -1.245711])
 AWAY_Q = HOME_Q + np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0])  # a base rotation: about 1 s back home

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from faultlib import LogView, S, SystemRun, faults, report
+from faultlib import LOGGER_RAW, LogView, S, SystemRun, faults, report
 
 from gentlegrasp import channels as C
 
@@ -27,7 +27,8 @@ PULSES = 12
 def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
     profile = faults.derive_profile(
         tmp_path / "estop.toml", name="faults-estop", stop_when="",
-        options={"ur_emulator": {"--ignore-estop": "", "--sim-rate": "500"}, "executive": {"--trials": "2"}},
+        options={"ur_emulator": {"--ignore-estop": "", "--sim-rate": "500"}, "executive": {"--trials": "2"},
+                 "logger": LOGGER_RAW},
     )
     with SystemRun(tmp_path, lcm_url, profile) as run:
         # the first handover's carry (or, if the grasp did not settle, its return): the arm at speed

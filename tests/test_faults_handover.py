@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import fresh_lcm_url
-from faultlib import LogView, S, SystemRun, faults, report
+from faultlib import LOGGER_RAW, LogView, S, SystemRun, faults, report
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp import channels as C
@@ -25,7 +25,7 @@ from gentlegrasp.bus import now_utime
 from gentlegrasp.executive import ExecutiveConfig
 from gentlegrasp.sim.scene import SceneConfig
 
-pytestmark = [pytest.mark.system]
+pytestmark = [pytest.mark.system, pytest.mark.timeout(900)]  # the shared scenario runs in the first test
 HANDOVER_STOP = np.asarray(SceneConfig().palm_handover) + np.asarray(SceneConfig().approach_offset)
 
 
@@ -51,7 +51,7 @@ def _flood(run: SystemRun, seconds: float, make) -> int:  # noqa: ANN001
 
 def _run(tmp: Path) -> HandoverScenario:
     profile = faults.derive_profile(tmp / "handover.toml", name="faults-handover", stop_when="",
-                                    options={"executive": {"--trials": "3"}})
+                                    options={"executive": {"--trials": "3"}, "logger": LOGGER_RAW})
     run = SystemRun(tmp, fresh_lcm_url(), profile)
     sc = HandoverScenario(view=None)  # type: ignore[arg-type]
     m = sc.marks

@@ -80,8 +80,8 @@ def set_option(cmd: list[str], flag: str, value: str | None) -> list[str]:
     i = 0
     while i < len(cmd):
         a = cmd[i]
-        if a == flag:
-            i += 2
+        if a == flag:  # with its value, unless it is a switch (the next word is another option)
+            i += 1 if i + 1 >= len(cmd) or cmd[i + 1].startswith("--") else 2
             continue
         if a.startswith(flag + "="):
             i += 1
