@@ -395,6 +395,7 @@ class TrialResult:
     exec_phase: str = ""
     exec_detail: str = ""
     rendered_frames: int = 0
+    live_health: str = ""  # live runs: did the system keep real time (world speed, HAND_STATE rate, tactile age)
     wall_s: float = 0.0
     trace: dict | None = None
 

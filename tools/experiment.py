@@ -174,6 +174,7 @@ def read_live_log(path: Path) -> dict:
     status = None
     state = None
     proc_us: list[int] = []
+    obj_t: list[float] = []
     t0 = None
     for m in iter_messages(path, channels=chans, on_problem=lambda p: None):
         if m.msg is None:
@@ -198,10 +199,26 @@ def read_live_log(path: Path) -> dict:
             status = st
         elif ch == "SIM_OBJECT":
             state = int(m.msg.state)
+            obj_t.append(t)
         elif ch.startswith("TACTILE_"):
             proc_us.append(int(m.msg.processing_us))
     return dict(gs=np.array(gs, dtype=float).reshape(-1, 13), hs=np.array(hs, dtype=float).reshape(-1, 3),
-                events=events, phases=phases, status=status, state=state, processing_us=proc_us)
+                events=events, phases=phases, status=status, state=state, processing_us=proc_us,
+                object_t=np.asarray(obj_t))
+
+
+def live_health(d: dict, t0: float, t1: float, object_rate_hz: float = 50.0) -> str:
+    """Whether the live system kept real time in [t0, t1]: the world's speed (SIM_OBJECT is due every
+    1/object_rate of world time), the HAND_STATE rate (1 kHz when healthy) and the tactile readings'
+    age at publication (~3-5 ms when healthy)."""
+    if not (math.isfinite(t0) and math.isfinite(t1)) or t1 <= t0:
+        return ""
+    ot, hs = d["object_t"], d["hs"]
+    speed = float(np.sum((ot >= t0) & (ot < t1))) / object_rate_hz / (t1 - t0)
+    hz = float(np.sum((hs[:, 0] >= t0) & (hs[:, 0] < t1))) / (t1 - t0) if len(hs) else 0.0
+    pu = np.asarray(d["processing_us"], dtype=float)
+    lat = f", tactile age (whole run) p50 {np.median(pu) / 1e3:.0f} ms p90 {np.percentile(pu, 90) / 1e3:.0f} ms" if pu.size else ""
+    return f"world {speed:.2f}x real time, HAND_STATE {hz:.0f} Hz{lat}"
 
 
 def score_live_log(path: Path, spec: ObjectSpec, k: int, seed: int, experiment: str) -> ex.TrialResult:
@@ -263,6 +280,7 @@ def score_live_log(path: Path, spec: ObjectSpec, k: int, seed: int, experiment: 
         slip_mm=_slip_mm(events), duration_s=t_end, placement=placed[0] if placed else "",
         pmc_carry_ma=pmc_carry, carry_mu_min=mu_min, carry_mu_max=mu_max, exec_phase=last_phase,
         exec_detail=detail, rendered_frames=len(d["processing_us"]),
+        live_health=live_health(d, t_grasp, t_gend),
     )
 
 
