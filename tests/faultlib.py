@@ -131,27 +131,31 @@ class SystemRun:
         if self.proc is None:
             return 0
         self._repeat_mode = None
-        end = time.monotonic() + drain_s
-        self.logger_backlog = self.logger_queue()
-        while self.proc.poll() is None and time.monotonic() < end:
-            q = self.logger_queue()
-            if q is None or q < 200:
-                break
-            time.sleep(0.2)
-        if self.proc.poll() is None:
-            try:
-                self.proc.send_signal(signal.SIGINT)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
+        try:
+            end = time.monotonic() + drain_s
+            self.logger_backlog = self.logger_queue()
+            while self.proc.poll() is None and time.monotonic() < end:
+                q = self.logger_queue()
+                if q is None or q < 200:
+                    break
+                time.sleep(0.2)
+            if self.proc.poll() is None:
+                try:
+                    self.proc.send_signal(signal.SIGINT)
+                except ProcessLookupError:
+                    pass
+                try:
+                    self.proc.wait(timeout=timeout_s)
+                except subprocess.TimeoutExpired:
+                    pass
+        finally:  # even when interrupted (a test timeout): no process of this run may outlive it
+            if self.proc.poll() is None:
                 _killpg(self.proc.pid)
                 self.proc.wait()
-        _reap_children_groups(self)
-        if self.bus is not None:
-            self.bus.close()
-        self._out.close()
+            _reap_children_groups(self)
+            if self.bus is not None:
+                self.bus.close()
+            self._out.close()
         return self.proc.returncode
 
     def wait_exit(self, timeout_s: float) -> int | None:
@@ -249,7 +253,7 @@ class SystemRun:
     # -- faults -------------------------------------------------------------------------------------
     def kill(self, name: str, sig: int = signal.SIGKILL) -> Kill:
         pid = self.table.pid(name)
-        assert pid, f"{name} is not running: {self.table.table.get(name)}"
+        assert pid and _ours(pid, self.url), f"{name} is not running: {self.table.table.get(name)}"
         k = Kill(name, pid, now_utime(), self.phase)
         with self._lock:
             self.kills.append(k)
@@ -259,7 +263,7 @@ class SystemRun:
     def signal(self, name: str, sig: int) -> int:
         """Send a signal (SIGSTOP/SIGCONT: a hung process) to a supervised process; returns the pid."""
         pid = self.table.pid(name)
-        assert pid, f"{name} is not running"
+        assert pid and _ours(pid, self.url), f"{name} is not running"
         faults.kill(pid, sig)
         return pid
 
@@ -305,10 +309,14 @@ def _killpg(pid: int) -> None:
         pass
 
 
+def _ours(pid: int, url: str) -> bool:
+    return faults.on_bus(pid, url)
+
+
 def _reap_children_groups(run: SystemRun) -> None:
-    """Children of launch.py run in their own process groups: SIGKILL any left (a failed test)."""
+    """Children of launch.py run in their own process groups: SIGKILL any of this run's left over."""
     for p in run.table.table.values():
-        if p.pid:
+        if p.pid and _ours(p.pid, run.url):
             try:
                 os.killpg(p.pid, signal.SIGKILL)
             except (ProcessLookupError, PermissionError):

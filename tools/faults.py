@@ -213,6 +213,16 @@ class TableWatch:
         return p.pid if p is not None else 0
 
 
+def on_bus(pid: int, url: str) -> bool:
+    """True if pid runs with LCM_DEFAULT_URL = url (the supervisor gives every child its bus URL): a pid
+    read from a process table may have been reused by an unrelated process since; never signal that."""
+    try:
+        with open(f"/proc/{pid}/environ", "rb") as f:
+            return f"LCM_DEFAULT_URL={url}".encode() in f.read().split(b"\0")
+    except OSError:
+        return False
+
+
 def kill(pid: int, sig: int = signal.SIGKILL) -> bool:
     try:
         os.kill(pid, sig)
@@ -262,8 +272,8 @@ def main(argv: list[str] | None = None) -> int:
         while not tw.table and time.monotonic() < end:
             bus.handle(0.1)
         pid = tw.pid(a.name)
-        if not pid:
-            print(f"faults: no running process {a.name!r} in PROCESS_TABLE", file=sys.stderr)
+        if not pid or not on_bus(pid, bus.url):
+            print(f"faults: no running process {a.name!r} on {bus.url} in PROCESS_TABLE", file=sys.stderr)
             return 1
         kill(pid, getattr(signal, "SIG" + a.signal.upper().removeprefix("SIG")))
         print(f"killed {a.name} (pid {pid})")

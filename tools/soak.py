@@ -214,8 +214,10 @@ def main(argv: list[str] | None = None) -> int:
                     names = [n for n, i in soak.table.items() if i.pid and n != "sim_world"]
                     if names:
                         name = rng.choice(names)
-                        faults.kill(soak.table[name].pid)
-                        soak.kills.append((round(soak.elapsed(), 1), name))
+                        pid = soak.table[name].pid
+                        if faults.on_bus(pid, url):  # still that process (not a reused pid)
+                            faults.kill(pid)
+                            soak.kills.append((round(soak.elapsed(), 1), name))
                 if now >= next_print:
                     next_print = now + 60
                     r = soak.summary(soak.elapsed() / 60)
