@@ -99,7 +99,7 @@ def test_disk_full_under_the_logger(tmp_path: Path, lcm_url: str) -> None:
         if p.poll() is None:
             p.kill()
     text = out.decode(errors="replace")
-    assert "disk full" in fault.detail and "run.mcap" in fault.detail, fault.detail
+    assert "disk full" in fault.detail and str(disk) in fault.detail, fault.detail  # the reason and the file
     assert "disk full" in text and "Traceback" not in text, text[-2000:]
     assert (ctrl / "rc").read_text().strip() == "1"  # it ran through write errors: exit 1, a clear summary
     files = ml.series_paths(ctrl / "run.mcap")

@@ -23,20 +23,20 @@ PULSES = 12
 
 
 @pytest.mark.system
-@pytest.mark.timeout(420)
+@pytest.mark.timeout(900)
 def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
     profile = faults.derive_profile(
         tmp_path / "estop.toml", name="faults-estop", stop_when="",
-        options={"ur_emulator": {"--ignore-estop": "", "--sim-rate": "500"}, "executive": {"--trials": "2"},
+        options={"ur_emulator": {"--ignore-estop": "", "--sim-rate": "500"}, "executive": {"--trials": "4"},
                  "logger": LOGGER_RAW},
     )
     with SystemRun(tmp_path, lcm_url, profile) as run:
-        # the first handover's carry (or, if the grasp did not settle, its return): the arm at speed
-        run.wait_phase((S.CARRY, S.RETURN), 300, trial=1)
-        run.wait_for(lambda: run.arm_speed > 0.05 or run.phase not in (S.CARRY, S.RETURN), 30, "arm moving")
-        assert run.phase in (S.CARRY, S.RETURN), run.tail()
+        # a carry (or, if the grasp did not settle, a return): the arm at speed with the hand closed. On a
+        # loaded machine a handover may abort first (no valid target in time): the next one is taken then
+        run.wait_for(lambda: run.phase in (S.CARRY, S.RETURN) and run.arm_speed > 0.05, 600, "the arm carrying")
+        trial = run.trial
         faults.publish_estop(run.bus, True, "fault test: first ESTOP")
-        end = run.wait_phase(S.ABORTED, 10, trial=1)
+        end = run.wait_phase(S.ABORTED, 10, trial=trial)
         assert "ESTOP" in end.msg.detail, end.msg.detail
         time.sleep(1.0)
         for _ in range(PULSES):  # the hand holds the object (or what is left of the grasp): pulse
@@ -44,7 +44,7 @@ def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
             time.sleep(0.25)
             faults.publish_estop(run.bus, True, "fault test: pulse")
             time.sleep(0.25)
-        assert run.trial <= 2, "the executive ran trials while the ESTOP was engaged"
+        assert run.trial <= trial + 1, "the executive ran trials while the ESTOP was engaged"
         run.stop()
     v = LogView.load(run.log)
     lat = v.estop_latencies()

@@ -22,7 +22,7 @@ from faultlib import LOGGER_RAW, LogView, S, SystemRun, faults, report
 import gentlegrasp_msgs as msgs
 from gentlegrasp import channels as C
 from gentlegrasp.bus import now_utime
-from gentlegrasp.executive import ExecutiveConfig
+from gentlegrasp.executive import PHASE_NAMES, ExecutiveConfig
 from gentlegrasp.sim.scene import SceneConfig
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(900)]  # the shared scenario runs in the first test
@@ -51,7 +51,7 @@ def _flood(run: SystemRun, seconds: float, make) -> int:  # noqa: ANN001
 
 def _run(tmp: Path) -> HandoverScenario:
     profile = faults.derive_profile(tmp / "handover.toml", name="faults-handover", stop_when="",
-                                    options={"executive": {"--trials": "3"}, "logger": LOGGER_RAW})
+                                    options={"executive": {"--trials": "4"}, "logger": LOGGER_RAW})
     run = SystemRun(tmp, fresh_lcm_url(), profile)
     sc = HandoverScenario(view=None)  # type: ignore[arg-type]
     m = sc.marks
@@ -87,9 +87,14 @@ def _run(tmp: Path) -> HandoverScenario:
             m["tracker killed"] = k.utime * 1e-6
             run.wait_back(k, 60)
             m["tracker back"] = k.back_utime * 1e-6
-        end = run.wait_phase((S.CARRY, S.RETURN, S.ABORTED), 240, trial=1)
-        sc.info["trial1_reached"] = end.msg.phase_name
-        if end.msg.phase == S.CARRY:
+        # a carry, in this or (if this one aborts on a loaded machine) a later handover
+        try:
+            run.wait_for(lambda: run.phase == S.CARRY, 400, "a carry")
+            carrying = True
+        except AssertionError:
+            carrying = False
+        sc.info["reached"] = PHASE_NAMES.get(run.phase, run.phase)
+        if carrying:
             time.sleep(0.3)
             k = run.kill("executive")
             m["executive killed"] = k.utime * 1e-6
@@ -107,8 +112,6 @@ def _run(tmp: Path) -> HandoverScenario:
                 return ok
 
             run.wait_for(ended, 120, "the restarted executive finishing the handover")
-        else:
-            run.wait_phase((S.DONE, S.ABORTED), 120, trial=1)
     finally:
         run.stop()
     sc.view = LogView.load(run.log)
@@ -144,18 +147,30 @@ def test_every_plan_used_a_valid_fresh_target(ho: HandoverScenario) -> None:
     report("handover-plans", plans=len(plans), ages_s=[round(a - b, 3) for a, b in plans])
 
 
-def test_markers_lost_and_jumping_make_the_target_invalid(ho: HandoverScenario) -> None:
+def _points_at(v: LogView, row: np.ndarray) -> float:
+    """How far (m) the approach goal a target gives (TCP at its capture time + BD + the approach offset)
+    is from the operator's real handover pose."""
+    arm = v.at(v.sim_arm, row[0])
+    goal = arm[2:5] + row[3:6] + np.asarray(ExecutiveConfig().approach_offset)
+    return float(np.linalg.norm(goal - HANDOVER_STOP))
+
+
+def test_markers_lost_and_jumping_never_give_a_phantom_target(ho: HandoverScenario) -> None:
+    """While the markers are missing (nearly every frame) or marker C flickers 25 cm sideways, the tracker
+    flags frames invalid; whatever it still calls valid comes from real frames and points at the operator."""
     v, m = ho.view, ho.marks
     # HANDOVER_TARGET.utime is the capture time of the frame: the frames taken during each fault
     lost = LogView.window(v.targets, m["lost"] + 0.2, m["jump"] - 0.05)
     jump = LogView.window(v.targets, m["jump"] + 0.2, m["jump end"] - 0.05)
-    assert len(lost) and np.mean(lost[:, 1] == 0) > 0.6, "targets stayed valid with the markers lost"
-    assert len(jump) and np.mean(jump[:, 1] == 0) > 0.6, "targets stayed valid with marker C jumping"
+    assert len(lost) and np.mean(lost[:, 1] == 0) > 0.3, "targets stayed valid with the markers lost"
+    assert len(jump) and np.mean(jump[:, 1] == 0) > 0.3, "targets stayed valid with marker C jumping"
+    off = [_points_at(v, r) for r in np.vstack([lost, jump]) if r[1] == 1]
+    assert all(d < 0.06 for d in off), f"a valid target pointed {max(off):.2f} m away from the operator"
     for t_status, _t in _plans(v):
         assert not (m["lost"] + 0.3 < t_status < m["jump end"]), "planned during the marker fault"
     report("markers", lost_valid_fraction=round(float(np.mean(lost[:, 1])), 3),
            jump_valid_fraction=round(float(np.mean(jump[:, 1])), 3), lost_frames=ho.info["lost_frames"],
-           jump_frames=ho.info["jump_frames"])
+           jump_frames=ho.info["jump_frames"], valid_goal_error_m=round(max(off, default=0.0), 3))
 
 
 def test_the_arm_went_to_the_operator_not_to_a_phantom(ho: HandoverScenario) -> None:
@@ -178,7 +193,7 @@ def test_tracker_kill_during_the_approach(ho: HandoverScenario) -> None:
 def test_executive_kill_with_the_object_in_the_hand(ho: HandoverScenario) -> None:
     m, v = ho.marks, ho.view
     if "executive killed" not in m:
-        pytest.skip(f"the first handover did not reach the carry phase ({ho.info})")
+        pytest.skip(f"no handover reached the carry phase ({ho.info})")
     after = [s for t, s in v.statuses if t > m["executive back"]]
     assert after and "already in the hand" in after[0].detail or any(
         "already in the hand" in s.detail for s in after), {s.detail for s in after}
