@@ -156,19 +156,24 @@ class Executive:
         self.goal = pose
         return [Move(pose, speed, self.cfg.accel)]
 
-    def _home(self, now: int, x: Inputs) -> list:
-        """Home by a joint move (inverse kinematics from the current joints); linear if none is found."""
+    def _move_joints(self, now: int, x: Inputs, pose: tuple[float, ...]) -> list:
+        """A joint move to pose (inverse kinematics from the current joints); linear if none is found.
+        Home and the bin are reached this way: the carry turns the palm over (up to down), and a straight
+        line with that turn passes close to the wrist singularity from many handover poses (a protective
+        stop on a real UR), where a joint move does not."""
         from gentlegrasp.ur5 import ik, pose_to_matrix
 
-        home = self.cfg.home
-        why = self.check_target(home)
+        why = self.check_target(pose)
         if why:
             return self._abort(now, why)
-        q = ik(pose_to_matrix(home), x.q) if x.q is not None else None
+        q = ik(pose_to_matrix(pose), x.q) if x.q is not None else None
         if q is None:
-            return self._move(now, home, self.cfg.fast_speed)
-        self.goal = home
-        return [MoveJ(tuple(float(v) for v in q), home, self.cfg.joint_speed, self.cfg.joint_accel)]
+            return self._move(now, pose, self.cfg.fast_speed)
+        self.goal = pose
+        return [MoveJ(tuple(float(v) for v in q), pose, self.cfg.joint_speed, self.cfg.joint_accel)]
+
+    def _home(self, now: int, x: Inputs) -> list:
+        return self._move_joints(now, x, self.cfg.home)
 
     def step(self, x: Inputs) -> list:
         """Advance the task by one tick; returns the actions to carry out now."""
@@ -201,7 +206,7 @@ class Executive:
                 # the bin first, rather than carrying it home and back to the operator.
                 self._enter(S.CARRY, now, "object already in the hand: carrying it to the bin")
                 self._no_contact_since = 0
-                return [Grasp(x.grasp_mode), *self._move(now, cfg.bin, cfg.fast_speed)]
+                return [Grasp(x.grasp_mode), *self._move_joints(now, x, cfg.bin)]
             if self._homing:
                 if not x.motion_done:
                     return []
@@ -239,7 +244,7 @@ class Executive:
                 self.settle_time_s = x.settle_time_s
                 self._enter(S.CARRY, now, "carrying to the bin")
                 self._no_contact_since = 0
-                return self._move(now, cfg.bin, cfg.fast_speed)
+                return self._move_joints(now, x, cfg.bin)
             if self._elapsed(now) > cfg.grasp_timeout_s:
                 self.outcome = S.OUTCOME_FAILURE
                 self._enter(S.RELEASE, now, "grasp did not stabilise")

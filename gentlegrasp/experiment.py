@@ -14,8 +14,8 @@ rates and delays of the live system (docs/experiments.md):
   world published last (SIM_CONTACT, 200 Hz), its reading reaches the controller `latency_s` after
   capture, stamped with the capture time (as tactile_state_t.utime);
 * the executive at 100 Hz (the sim profile), BD from the scene truth at 30 Hz (vision skipped in batch);
-* the arm follows `ur5.CartesianTrajectory` (what the emulated controller's moveL runs) and the
-  world gets its pose, speed and linear acceleration (as from SIM_ARM).
+* the arm follows `ur5.CartesianTrajectory` or `ur5.JointTrajectory` (what the emulated controller's
+  moveL and moveJ run) and the world gets its pose, speed and linear acceleration (as from SIM_ARM).
 
 Seeds: a trial seed S gives the world seed S * 1000 + 1, which is what the live world process
 (procs/sim_world.py) uses for its first trial with `--seed S`, so the same (object, S) places the
@@ -36,12 +36,7 @@ import numpy as np
 import gentlegrasp_msgs as msgs
 from gentlegrasp.camera import Preprocess, SimulatedCamera, sim_preprocess_config
 from gentlegrasp.control import GRASP, OPEN, ControlInputs, ControllerConfig, ControlOutput, GraspController
-from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, Stop
-
-try:  # joint moves home (newer executives); the batch arm runs them as a straight line to the same pose
-    from gentlegrasp.executive import MoveJ
-except ImportError:  # pragma: no cover
-    MoveJ = Move
+from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 from gentlegrasp.handsafety import HandSafety, HandSafetyConfig
 from gentlegrasp.plant import NUM_FINGERS
 from gentlegrasp.sim.objects import ObjectSpec
@@ -49,7 +44,10 @@ from gentlegrasp.sim.scene import PLACED, Operator, SceneConfig
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, FALLING, STATE_NAMES, HandMotion, World
 from gentlegrasp.tactile import TactileSensor
 from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
-from gentlegrasp.ur5 import CartesianTrajectory, matrix_to_pose, pose_to_matrix
+from gentlegrasp.ur5 import HOME_Q, CartesianTrajectory, JointTrajectory, matrix_to_pose, pose_to_matrix
+from gentlegrasp.ur5 import fk as ur5_fk
+from gentlegrasp.ur5 import ik as ur5_ik
+from gentlegrasp.ur5 import jacobian as ur5_jacobian
 
 EPOCH_US = 1_000_000_000  # simulated utime of t = 0 (utime 0 means "never" to the controller)
 PH = msgs.handover_status_t
@@ -184,23 +182,43 @@ def _contact(fc) -> Contact:
 
 # ---------------------------------------------------------------------------------------- arm ----
 class Arm:
-    """The emulated UR5's moveL / stopL: a Cartesian trajectory, sampled with its speed and acceleration."""
+    """The emulated UR5's moveL / moveJ / stopL: a Cartesian or a joint trajectory, sampled with the TCP's
+    speed and acceleration (a joint move: speed from the Jacobian, acceleration by difference)."""
 
     def __init__(self, pose) -> None:
         self.T = pose_to_matrix(pose)
         self._pose: np.ndarray | None = None
-        self.traj: CartesianTrajectory | None = None
+        self.traj: CartesianTrajectory | JointTrajectory | None = None
         self.t0 = 0.0
         self.speed = np.zeros(6)
         self.accel = np.zeros(3)
         self._motion = HandMotion.from_tcp(pose)
+        self._q: np.ndarray | None = ur5_ik(self.T, HOME_Q)  # the joints; None while a moveL runs
+        self._q_seed = self._q if self._q is not None else HOME_Q
+        self._t_prev = 0.0
 
     def move(self, t: float, pose, v: float, a: float) -> None:
         self.traj = CartesianTrajectory(self.T, pose_to_matrix(pose), v, a)
         self.t0 = t
 
+    def move_joints(self, t: float, q, v: float, a: float) -> None:
+        q0 = self.q
+        if q0 is None:  # no joint solution for the present pose (never in the scene's workspace)
+            raise ValueError("moveJ from a pose without inverse kinematics")
+        self.traj = JointTrajectory(q0, q, v, a)
+        self.t0, self._t_prev = t, t
+
+    @property
+    def q(self) -> np.ndarray | None:
+        """The joint angles (solved once after a moveL, the previous joints as the seed)."""
+        if self._q is None and self.traj is None:
+            self._q = ur5_ik(self.T, self._q_seed)
+        return self._q
+
     def stop(self, t: float, decel: float) -> None:
-        if self.traj is not None:
+        if isinstance(self.traj, JointTrajectory):
+            self.traj.stop(t - self.t0, decel)
+        elif self.traj is not None:
             self.traj.stop(t - self.t0, decel, decel_rot=decel)
 
     @property
@@ -213,10 +231,21 @@ class Arm:
         if tr is None:
             return
         tau = t - self.t0
-        s, sd, sdd = tr.profile.sample(tau)
-        self.T = tr.at_s(s)
-        self.speed = np.concatenate([sd * tr.dp, sd * (tr.T0[:3, :3] @ tr.rv)])
-        self.accel = sdd * tr.dp
+        if isinstance(tr, JointTrajectory):
+            q, qd = tr.at(tau)
+            self._q = q
+            self.T = ur5_fk(q)
+            v = ur5_jacobian(q) @ qd
+            h = t - self._t_prev
+            self.accel = (v[:3] - self.speed[:3]) / h if h > 0 else np.zeros(3)
+            self.speed, self._t_prev = v, t
+        else:
+            if self._q is not None:
+                self._q_seed, self._q = self._q, None
+            s, sd, sdd = tr.profile.sample(tau)
+            self.T = tr.at_s(s)
+            self.speed = np.concatenate([sd * tr.dp, sd * (tr.T0[:3, :3] @ tr.rv)])
+            self.accel = sdd * tr.dp
         if tau >= tr.duration:
             self.traj = None
             self.speed = np.zeros(6)
@@ -497,7 +526,7 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
         if rig.tick % exec_every == 0:
             now = EPOCH_US + int(round(t * 1e6))
             o = rig.out
-            x = Inputs(now=now, tcp_pose=arm.pose, arm_utime=now, motion_done=arm.done,
+            x = Inputs(now=now, tcp_pose=arm.pose, q=arm.q, arm_utime=now, motion_done=arm.done,
                        hand_position=float(w.plant.encoders()[0]), current_ma=int(w.plant.currents_ma()[0]))
             if target is not None:
                 x.target_bd, x.target_valid, x.target_quality, x.target_utime = target[0], True, 1.0, target[1]
@@ -506,8 +535,8 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
             for act in exe.step(x):
                 if isinstance(act, Move):
                     arm.move(t, act.pose, act.speed, act.accel)
-                elif isinstance(act, MoveJ):  # only home (the object is gone by then): no joint model in batch
-                    arm.move(t, act.pose, ec.fast_speed, ec.accel)
+                elif isinstance(act, MoveJ):  # home and the bin, in joint space as on the UR
+                    arm.move_joints(t, act.q, act.speed, act.accel)
                 elif isinstance(act, Stop):
                     arm.stop(t, 2.0)  # procs/executive.py --stop-decel
                 elif isinstance(act, Grasp):

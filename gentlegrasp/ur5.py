@@ -198,12 +198,14 @@ def jacobian(q: Sequence[float], tcp: Sequence[float] | Array | None = None) -> 
     frames = fk_frames(q)
     Tt = _tcp_matrix(tcp)
     p_tcp = (frames[6] if Tt is None else frames[6] @ Tt)[:3, 3]
-    J = np.zeros((6, 6))
-    for i in range(6):
-        z = frames[i][:3, 2]
-        p = frames[i][:3, 3]
-        J[:3, i] = np.cross(z, p_tcp - p)
-        J[3:, i] = z
+    F = np.stack(frames[:6])  # joint i turns about z of frame i (the base frame for i = 0)
+    z, r = F[:, :3, 2], p_tcp - F[:, :3, 3]
+    J = np.empty((6, 6))
+    # z x r, written out: np.cross costs ~50 us a call on 3-vectors
+    J[0] = z[:, 1] * r[:, 2] - z[:, 2] * r[:, 1]
+    J[1] = z[:, 2] * r[:, 0] - z[:, 0] * r[:, 2]
+    J[2] = z[:, 0] * r[:, 1] - z[:, 1] * r[:, 0]
+    J[3:] = z.T
     return J
 
 

@@ -62,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rtde-watchdog-hz", type=float, default=0.0,
                     help="ur_rtde watchdog: the control script stops the arm when this process has not kicked it "
                     "for 1/HZ s (it died or hung); 0 = off. Needs the executive scheduled reliably (rt_priority)")
+    ap.add_argument("--estop-rearm-s", type=float, default=3.0,
+                    help="after an ESTOP is released, the next handover starts only once it has stayed released "
+                    "this long: releasing an E-stop must not by itself restart the machine (ISO 13850)")
     args = ap.parse_args(argv)
     setup_logging(args.log_level, args.name)
     stop = StopFlag().install()
@@ -74,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     latest = Latest(bus)
     latest.track(HANDOVER_TARGET, msgs.handover_target_t).track(GRASP_STATE, msgs.grasp_state_t)
     latest.track(HAND_STATE, msgs.hand_state_t)
-    estop = {"engaged": False}
+    estop = {"engaged": False, "released": time.monotonic()}  # released: when it was last released
     rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz)
 
     def on_estop(m: msgs.estop_t, _c: str, _t: int) -> None:
@@ -82,6 +85,9 @@ def main(argv: list[str] | None = None) -> int:
             estop["engaged"] = True
             arm_stop(ctl, 10.0)  # stop at once, in this thread: no wait for the next tick
             log.warning("ESTOP from %s: %s; arm stopped", m.source, m.reason)
+        if estop["engaged"] and not m.engaged:
+            estop["released"] = time.monotonic()
+            log.warning("ESTOP released by %s; the next handover waits %.1f s", m.source, args.estop_rearm_s)
         estop["engaged"] = m.engaged
 
     bus.subscribe(ESTOP, msgs.estop_t, on_estop)
@@ -165,7 +171,9 @@ def main(argv: list[str] | None = None) -> int:
             last_phase = exe.phase
             next_status = now + 100_000
             bus.publish(HANDOVER_STATUS, exe.status(now))
-        if next_trial_due(exe.phase, trial, args.trials, estop["engaged"], x.arm_fault):
+        clear_s = time.monotonic() - estop["released"]
+        if next_trial_due(exe.phase, trial, args.trials, estop["engaged"], x.arm_fault,
+                          clear_s=clear_s, rearm_s=args.estop_rearm_s):
             trial += 1
             exe = Executive(ExecutiveConfig(), trial=trial)
             grasp_mode = None
@@ -249,11 +257,13 @@ def wait_period(bus: Bus, t_end: float) -> None:
     bus.drain()
 
 
-def next_trial_due(phase: int, trial: int, trials: int, estop_engaged: bool, arm_fault: str = "") -> bool:
+def next_trial_due(phase: int, trial: int, trials: int, estop_engaged: bool, arm_fault: str = "",
+                   clear_s: float = float("inf"), rearm_s: float = 0.0) -> bool:
     """Start the next handover after one ended, but never while the ESTOP is engaged or the arm is faulted
-    (protective stop, RTDE lost): every step would abort at once and use up the remaining trials."""
+    (protective stop, RTDE lost): every step would abort at once and use up the remaining trials. After an
+    ESTOP release (clear_s ago) the next handover waits rearm_s: a pulsed or bouncing ESTOP starts nothing."""
     ended = phase in (msgs.handover_status_t.DONE, msgs.handover_status_t.ABORTED)
-    return ended and trial < trials and not estop_engaged and not arm_fault
+    return ended and trial < trials and not estop_engaged and not arm_fault and clear_s >= rearm_s
 
 
 def publish_request(bus: Bus, now: int, mode: int, source: str) -> None:

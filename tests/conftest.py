@@ -14,7 +14,23 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-_ports = itertools.count(20000 + (os.getpid() * 37) % 20000)
+
+
+def _port_block() -> tuple[int, int]:
+    """Ports below the kernel's ephemeral range: LCM binds the multicast port with SO_REUSEADDR, and
+    any socket that the kernel gave the same port as an ephemeral source port (an LCM sender, a
+    ur_rtde client) would make that bind fail with "Address already in use"."""
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768
+    return 10000, max(10001, min(low, 65536))
+
+
+_lo, _hi = _port_block()
+_ports = itertools.cycle(range(_lo, _hi))
+for _ in range((os.getpid() * 37) % (_hi - _lo)):  # a different start per pytest process
+    next(_ports)
 
 
 def fresh_lcm_url() -> str:

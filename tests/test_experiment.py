@@ -102,6 +102,26 @@ def test_arm_follows_the_moveL_profile_to_rest():
     assert np.all(arm.speed == 0)
 
 
+def test_arm_moveJ_reaches_the_pose_with_the_jacobian_speed():
+    """The carry and home are joint moves (as on the UR): the batch arm runs them in joint space."""
+    from gentlegrasp import ur5
+
+    arm = ex.Arm((0.40, -0.25, 0.35, 0.0, 0.0, 0.0))
+    goal = (0.25, -0.50, 0.30, math.pi, 0.0, 0.0)
+    q1 = ur5.ik(ur5.pose_to_matrix(goal), arm.q)
+    arm.move_joints(0.0, q1, 0.8, 1.2)
+    dur, prev, peak = arm.traj.duration, arm.position.copy(), 0.0
+    for t in np.arange(0.001, dur + 0.01, 0.001):
+        arm.sample(float(t))
+        fd = np.linalg.norm(arm.position - prev) / 0.001  # the speed reported is the pose's rate of change
+        assert abs(float(np.linalg.norm(arm.speed[:3])) - fd) < 0.01 + 0.02 * fd
+        prev, peak = arm.position.copy(), max(peak, fd)
+    assert arm.done and peak > 0.1
+    assert np.allclose(arm.pose[:3], goal[:3], atol=1e-6)
+    assert np.allclose(arm.motion().rotation @ [0, 0, 1], [0, 0, -1], atol=1e-6)  # palm down
+    assert np.allclose(arm.q, q1)
+
+
 # ---------------------------------------------------------------------------------- sensors ----
 class _FC:
     def __init__(self, ind: float = 0.0) -> None:

@@ -217,7 +217,9 @@ def live_health(d: dict, t0: float, t1: float, object_rate_hz: float = 50.0) -> 
     speed = float(np.sum((ot >= t0) & (ot < t1))) / object_rate_hz / (t1 - t0)
     hz = float(np.sum((hs[:, 0] >= t0) & (hs[:, 0] < t1))) / (t1 - t0) if len(hs) else 0.0
     pu = np.asarray(d["processing_us"], dtype=float)
-    lat = f", tactile age (whole run) p50 {np.median(pu) / 1e3:.0f} ms p90 {np.percentile(pu, 90) / 1e3:.0f} ms" if pu.size else ""
+    lat = ""
+    if pu.size:
+        lat = f", tactile age (whole run) p50 {np.median(pu) / 1e3:.0f} ms p90 {np.percentile(pu, 90) / 1e3:.0f} ms"
     return f"world {speed:.2f}x real time, HAND_STATE {hz:.0f} Hz{lat}"
 
 
