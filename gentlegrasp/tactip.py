@@ -227,6 +227,7 @@ class TacTipRenderer:
                            np.empty((rh, rw), np.float32))
         ksize = 2 * int(math.ceil(2.5 * c.blur_px)) + 1  # +-2.5 sigma is plenty for an 8-bit image
         self._blur_ksize = (ksize, ksize)
+        self._canvas_contact: Contact | None = None  # the contact whose pins the canvas holds
 
     # -- geometry ------------------------------------------------------------------------------
     def pin_positions(self, contact: Contact = NO_CONTACT) -> tuple[np.ndarray, np.ndarray]:
@@ -261,10 +262,9 @@ class TacTipRenderer:
         return np.column_stack((self.cx + skin_mm[:, 0] * scale, self.cy + skin_mm[:, 1] * scale))
 
     # -- rendering -----------------------------------------------------------------------------
-    def render_clean(self, contact: Contact = NO_CONTACT, light_gain: float = 1.0) -> np.ndarray:
-        """The noise-free tip region (float32, DN, the roi of the raw frame): pins, blur, lighting, background."""
+    def _draw_pins(self, contact: Contact, canvas: np.ndarray) -> None:
+        """The pins of this contact, antialiased and blurred, into canvas (uint8, the roi)."""
         c = self.config
-        b = self._buf
         skin, w = self.pin_positions(contact)
         px = self.project(skin)
         s = np.hypot(skin[:, 0], skin[:, 1])
@@ -272,7 +272,6 @@ class TacTipRenderer:
         fore = np.sqrt(np.cos(np.minimum(s / c.tip_radius_mm, 1.5)))
         near = 1.0 / np.maximum(1.0 - w / c.camera_distance_mm, 0.2)
         radius = c.pin_radius_mm * self.px_per_mm * fore * near
-        canvas = b.canvas
         canvas.fill(0)
         shift = 4  # sub-pixel positions and radii in 1/16 px: motion stays smooth, not pixel steps
         xy = np.rint((px - (self.roi[0], self.roi[1])) * (1 << shift)).astype(np.int64).tolist()
@@ -281,6 +280,15 @@ class TacTipRenderer:
             cv2.circle(canvas, (x, y), r16, lev, -1, cv2.LINE_AA, shift)
         if c.blur_px > 0:
             cv2.GaussianBlur(canvas, self._blur_ksize, c.blur_px, dst=canvas)
+
+    def render_clean(self, contact: Contact = NO_CONTACT, light_gain: float = 1.0) -> np.ndarray:
+        """The noise-free tip region (float32, DN, the roi of the raw frame): pins, blur, lighting, background."""
+        c = self.config
+        b = self._buf
+        canvas = b.canvas
+        if contact != self._canvas_contact:  # the pins moved: draw them (an untouched tip, most frames, did not)
+            self._draw_pins(contact, canvas)
+            self._canvas_contact = contact
         cv2.multiply(canvas, self.light, dst=b.f, scale=light_gain, dtype=cv2.CV_32F)
         cv2.add(b.f, self.background, dst=b.f)
         return b.f

@@ -456,16 +456,16 @@ class HandDriver:
         self.hb.set(HB.FAULT, f"link lost: {why}")
 
     def _serve_bus(self, duration_s: float) -> None:
-        """Handle bus messages for duration_s (sub-millisecond waits included: select takes seconds)."""
+        """Wait out duration_s, then handle what the bus brought. Not woken by each datagram: the
+        group carries ~3,000 messages/s, and the newest command (all this needs) is as fresh after a
+        wait of one rate-capped period (~1 ms) as it would be after a wake-up per message."""
         end = time.perf_counter() + duration_s
-        fd = self.bus.fileno()
         while not self.stop:
             remaining = end - time.perf_counter()
             if remaining <= 0:
                 break
-            r, _, _ = select.select([fd], [], [], min(remaining, 0.05))
-            if r:
-                self.bus.handle(0.0)
+            time.sleep(min(remaining, 0.02))  # 20 ms slices while the link is down: ESTOP stays prompt
+            self.bus.drain()
             self.hb.poll()
 
     def shutdown(self) -> int:

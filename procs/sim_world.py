@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     dt = 1.0 / args.rate
     contact_tick, marker_tick, object_tick = Every(args.contact_rate), Every(args.markers_rate), Every(
         args.object_rate)
-    lcm_fd, pty_fd = bus.fileno(), server.fileno()
+    pty_fd = server.fileno()
     steps = late = 0
     truth, holds = world.object_truth(), False
     nxt = time.monotonic()
@@ -107,18 +107,19 @@ def main(argv: list[str] | None = None) -> int:
     hb.set(HB.OK, f"object {spec.id} {spec.name}")
     while not stop:
         now = time.monotonic()
-        # Serial requests are answered before anything else, even when physics runs behind.
+        # Serial requests are answered before anything else, even when physics runs behind. The bus is
+        # drained once a step, not woken by each datagram: every process hears all of the group's
+        # ~3,000 messages/s, and a wake-up per message cost more than the physics.
         try:
-            ready, _, _ = select.select([pty_fd, lcm_fd], [], [], max(0.0, nxt - now))
+            ready, _, _ = select.select([pty_fd], [], [], max(0.0, nxt - now))
         except InterruptedError:
             continue
-        if pty_fd in ready:
+        if ready:
             server.handle_readable()
-        if lcm_fd in ready:
-            bus.drain(100)
         now = time.monotonic()
         if now < nxt:
             continue
+        bus.drain(200)
         # -- one physics step ------------------------------------------------------------------
         m = arm["msg"]
         motion = HandMotion.from_tcp(m.tcp_pose, m.tcp_speed, m.tcp_accel) if m is not None else None

@@ -259,3 +259,15 @@ def test_simulated_camera_thread_keeps_newest_frame() -> None:
         assert h is not None and h.seq > g.seq and cam.connected and cam.reconnects == 1
     finally:
         cam.stop()
+
+
+def test_the_pin_canvas_cache_never_shows_an_old_contact() -> None:
+    """An untouched tip reuses its drawn pins; any other contact redraws them, never a stale picture."""
+    from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipRenderer
+
+    cached, fresh = TacTipRenderer(), TacTipRenderer()
+    press = Contact(1.5, 0.2, -0.1, 0.3, 0.0)
+    for c in (NO_CONTACT, press, NO_CONTACT, NO_CONTACT, press, Contact(1.5, 0.2, -0.1, 0.3, 0.01)):
+        want = TacTipRenderer().render(c)  # a renderer that never drew anything else
+        assert np.array_equal(cached.render(c), want)
+    assert not np.array_equal(fresh.render(press), fresh.render(NO_CONTACT))
