@@ -21,7 +21,10 @@ PHASE_NAMES = {
     S.CARRY: "carry", S.RELEASE: "release", S.RETURN: "return", S.DONE: "done", S.ABORTED: "aborted",
 }
 PALM_UP = (0.0, 0.0, 0.0)  # tool z (the palm normal) along base +z
-PALM_DOWN = (np.pi, 0.0, 0.0)  # turned 180 degrees about base x
+# Palm down: turned 180 degrees about a horizontal axis 45 degrees between base x and y. About base x
+# itself, the carry's straight line from most handover poses passes the wrist singularity (on a UR a
+# protective stop; tests/test_executive.py scans the handover region): from 30 degrees on, none does.
+PALM_DOWN = (np.pi * np.sqrt(0.5), np.pi * np.sqrt(0.5), 0.0)
 
 
 def at_pose(pose: np.ndarray, target: tuple[float, ...], tol_m: float = 0.01, tol_rad: float = 0.05) -> bool:
@@ -158,9 +161,7 @@ class Executive:
 
     def _move_joints(self, now: int, x: Inputs, pose: tuple[float, ...]) -> list:
         """A joint move to pose (inverse kinematics from the current joints); linear if none is found.
-        Home and the bin are reached this way: the carry turns the palm over (up to down), and a straight
-        line with that turn passes close to the wrist singularity from many handover poses (a protective
-        stop on a real UR), where a joint move does not."""
+        Used for home, where a straight line could pass near a singularity."""
         from gentlegrasp.ur5 import ik, pose_to_matrix
 
         why = self.check_target(pose)
@@ -206,7 +207,7 @@ class Executive:
                 # the bin first, rather than carrying it home and back to the operator.
                 self._enter(S.CARRY, now, "object already in the hand: carrying it to the bin")
                 self._no_contact_since = 0
-                return [Grasp(x.grasp_mode), *self._move_joints(now, x, cfg.bin)]
+                return [Grasp(x.grasp_mode), *self._move(now, cfg.bin, cfg.fast_speed)]
             if self._homing:
                 if not x.motion_done:
                     return []
@@ -244,7 +245,7 @@ class Executive:
                 self.settle_time_s = x.settle_time_s
                 self._enter(S.CARRY, now, "carrying to the bin")
                 self._no_contact_since = 0
-                return self._move_joints(now, x, cfg.bin)
+                return self._move(now, cfg.bin, cfg.fast_speed)
             if self._elapsed(now) > cfg.grasp_timeout_s:
                 self.outcome = S.OUTCOME_FAILURE
                 self._enter(S.RELEASE, now, "grasp did not stabilise")

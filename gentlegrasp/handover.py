@@ -190,6 +190,62 @@ def marker_pose(
     return T, err
 
 
+# --------------------------------------------------------------- the arm as a witness -----
+class ArmWitness:
+    """The wrist point B must be where the arm says its TCP was when the frame was captured.
+
+    B comes from marker A in the same camera frame as the operator's marker C, so a frozen or replayed
+    frame with a fresh timestamp, or a marker knocked on the wrist, gives a BD that looks valid but
+    points at where the hand used to be. The arm's own state (ARM_STATE, from the controller's encoders)
+    is the independent check: B in the base frame (through the camera extrinsic) against the TCP
+    position interpolated at the capture time. Pure: feed it arm states, ask it about frames.
+    """
+
+    def __init__(self, tolerance_m: float = 0.05, max_gap_s: float = 0.1, history_s: float = 2.0) -> None:
+        if not tolerance_m > 0:
+            raise ValueError("the arm check's tolerance must be > 0 m")
+        self.tolerance_m, self.max_gap_us, self.history_us = tolerance_m, int(max_gap_s * 1e6), int(history_s * 1e6)
+        self._t: list[int] = []
+        self._p: list[Array] = []
+
+    def add(self, utime: int, tcp_xyz: Sequence[float]) -> None:
+        """One arm state (utime, TCP position in the base frame); out-of-order ones are dropped."""
+        p = np.asarray(tcp_xyz, dtype=float)[:3]
+        if not np.all(np.isfinite(p)) or (self._t and utime <= self._t[-1]):
+            return
+        self._t.append(int(utime))
+        self._p.append(p)
+        cut = 0
+        while cut < len(self._t) - 2 and self._t[-1] - self._t[cut] > self.history_us:
+            cut += 1
+        if cut:
+            del self._t[:cut], self._p[:cut]
+
+    def tcp_at(self, utime: int) -> Array | None:
+        """The TCP position at utime: interpolated between the states around it (each within max_gap),
+        or the nearest state within max_gap; None when the arm was not heard near that time."""
+        t = self._t
+        if not t:
+            return None
+        i = int(np.searchsorted(t, utime))
+        if 0 < i < len(t) and t[i] - t[i - 1] <= 2 * self.max_gap_us:
+            w = (utime - t[i - 1]) / (t[i] - t[i - 1])
+            return self._p[i - 1] + w * (self._p[i] - self._p[i - 1])
+        j = min(range(max(0, i - 1), min(len(t), i + 1)), key=lambda k: abs(t[k] - utime))
+        return self._p[j] if abs(t[j] - utime) <= self.max_gap_us else None
+
+    def check(self, capture_utime: int, b_base: Sequence[float]) -> str:
+        """'' if B agrees with the arm at the frame's capture time, else why not."""
+        tcp = self.tcp_at(capture_utime)
+        if tcp is None:
+            return "no arm state at the frame's capture time to check the wrist marker against"
+        err = float(np.linalg.norm(np.asarray(b_base, dtype=float)[:3] - tcp))
+        if err > self.tolerance_m:
+            return (f"wrist marker {100 * err:.0f} cm from where the arm is (max {100 * self.tolerance_m:.0f} cm): "
+                    "a frozen or stale frame, or a moved marker or camera")
+        return ""
+
+
 # ------------------------------------------------------------------ plausibility filter -----
 @dataclass
 class PlausibilityConfig:

@@ -283,7 +283,6 @@ class TacTipRenderer:
 
     def render_clean(self, contact: Contact = NO_CONTACT, light_gain: float = 1.0) -> np.ndarray:
         """The noise-free tip region (float32, DN, the roi of the raw frame): pins, blur, lighting, background."""
-        c = self.config
         b = self._buf
         canvas = b.canvas
         if contact != self._canvas_contact:  # the pins moved: draw them (an untouched tip, most frames, did not)

@@ -7,7 +7,8 @@
 Every frame: detect markers (cv2.aruco.ArucoDetector, sub-pixel corners), estimate each pose
 (solvePnP IPPE_SQUARE), publish ARUCO_MARKERS (utime = capture time), then the paper's
 BD = CD - AB (gentlegrasp.handover) through a plausibility filter (both markers seen, range,
-reprojection error, no jumps faster than --max-speed, frame not stale) and publish
+reprojection error, no jumps faster than --max-speed, frame not stale, the wrist point B where
+ARM_STATE says the TCP was at the capture time: --arm-check) and publish
 HANDOVER_TARGET (valid, bd in the camera frame, bd_base in the robot base frame, quality, reason,
 utime = capture time of the frame). Frames and conventions: docs/handover.md.
 
@@ -35,7 +36,7 @@ import gentlegrasp_msgs as msgs  # noqa: E402
 from gentlegrasp import handover as ho  # noqa: E402
 from gentlegrasp.aruco_render import CameraModel, MarkerRenderer, make_detector  # noqa: E402
 from gentlegrasp.bus import Bus, BusError, now_utime  # noqa: E402
-from gentlegrasp.channels import ARUCO_MARKERS, HANDOVER_TARGET, SIM_MARKERS  # noqa: E402
+from gentlegrasp.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET, SIM_MARKERS  # noqa: E402
 from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, setup_logging  # noqa: E402
 
 log = logging.getLogger("aruco_tracker")
@@ -144,6 +145,7 @@ class Tracker:
         T_base_camera: np.ndarray | None = None,
         dictionary: str = ho.DICTIONARY,
         filter_config: ho.PlausibilityConfig | None = None,
+        arm: ho.ArmWitness | None = None,
     ) -> None:
         if marker_a == marker_c:
             raise ConfigError("--marker-a and --marker-c must differ")
@@ -158,6 +160,7 @@ class Tracker:
         )
         self.detector = make_detector(dictionary)
         self.filter = ho.PlausibilityFilter(filter_config)
+        self.arm = arm  # None: no check against the arm (a camera test bench without a robot)
         self.seq = 0
         self.counters = {"frames": 0, "seen_a": 0, "seen_c": 0, "valid": 0, "invalid": 0}
 
@@ -213,9 +216,16 @@ class Tracker:
             bd = ho.bd_vector(dets["A"][0], dets["C"][0], self.dy_ab, self.dz_ab, self.dz_cd)
             ht.bd = bd.tolist()
             ht.bd_base = ho.bd_to_base(bd, self.T_base_camera).tolist()
-        ht.valid = bool(verdict.valid and not dup)
-        ht.quality = float(verdict.quality) if ht.valid else 0.0
         reason = verdict.reason
+        arm_says = ""
+        if verdict.valid and not dup and self.arm is not None and dets["A"] is not None:
+            b_base = self.T_base_camera @ np.append(ho.wrist_point(dets["A"][0], self.dy_ab, self.dz_ab), 1.0)
+            arm_says = self.arm.check(capture_utime, b_base[:3])
+            if arm_says:
+                self.counters["arm_disagrees"] = self.counters.get("arm_disagrees", 0) + 1
+                reason = arm_says
+        ht.valid = bool(verdict.valid and not dup and not arm_says)
+        ht.quality = float(verdict.quality) if ht.valid else 0.0
         if dup:
             reason = "; ".join([f"marker {r} seen more than once" for r in dup] + ([reason] if reason else []))
         ht.reason = reason
@@ -376,6 +386,10 @@ def build_parser() -> Any:
     ap.add_argument("--min-range", type=float, default=0.15)
     ap.add_argument("--max-range", type=float, default=2.0)
     ap.add_argument("--max-reproj", type=float, default=2.0, help="reprojection error limit, px")
+    ap.add_argument("--arm-check", type=float, default=0.05, metavar="M",
+                    help="a target is valid only if the wrist point B (marker A through the camera extrinsic) is "
+                    "within M metres of the TCP that ARM_STATE reported at the frame's capture time; 0 = no check "
+                    "(a camera bench without the arm)")
     return ap
 
 
@@ -413,10 +427,13 @@ def main(argv: list[str] | None = None) -> int:
         fcfg = ho.PlausibilityConfig(max_speed_mps=args.max_speed, max_age_s=args.max_age,
                                      min_range_m=args.min_range, max_range_m=args.max_range,
                                      max_reproj_px=args.max_reproj)
+        arm = ho.ArmWitness(args.arm_check) if args.arm_check > 0 else None
         tracker = Tracker(K, dist, args.marker_a, args.marker_c, args.marker_length, args.dy_ab, args.dz_ab,
-                          args.dz_cd, T_bc, args.dictionary, fcfg)
+                          args.dz_cd, T_bc, args.dictionary, fcfg, arm)
     except (ConfigError, ValueError) as exc:
         return fail(f"bad configuration: {exc}")
+    if arm is not None:
+        bus.subscribe(ARM_STATE, msgs.arm_state_t, lambda m, _c, _t: arm.add(m.utime, m.tcp_pose[:3]))
 
     sim: SimSource | None = None
     cam: Any = None

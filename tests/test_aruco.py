@@ -18,7 +18,7 @@ from gentlegrasp import handover as ho
 from gentlegrasp import ur5
 from gentlegrasp.aruco_render import CameraModel, MarkerRenderer, make_detector
 from gentlegrasp.bus import Bus, now_utime
-from gentlegrasp.channels import ARUCO_MARKERS, HANDOVER_TARGET, HEARTBEAT, SIM_MARKERS
+from gentlegrasp.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET, HEARTBEAT, SIM_MARKERS
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = "procs/aruco_tracker.py"
@@ -138,6 +138,43 @@ def test_tracker_rejects_a_jump_and_a_missing_marker():
     assert not ht.valid and ht.reason == "marker C not visible"
 
 
+def test_arm_witness_interpolates_and_refuses_without_the_arm():
+    w = ho.ArmWitness(tolerance_m=0.05, max_gap_s=0.1)
+    assert "no arm state" in w.check(1_000_000, (0, 0, 0))
+    w.add(1_000_000, (0.0, 0.0, 0.0))
+    w.add(1_020_000, (0.2, 0.0, 0.0))  # 10 m/s between the two, only to make the interpolation visible
+    np.testing.assert_allclose(w.tcp_at(1_010_000), (0.1, 0.0, 0.0))
+    assert w.check(1_010_000, (0.12, 0.0, 0.0)) == ""
+    assert "8 cm from where the arm is" in w.check(1_010_000, (0.18, 0.0, 0.0))
+    assert w.check(1_090_000, (0.2, 0.0, 0.01)) == ""  # just after the last state: the nearest one
+    assert "no arm state" in w.check(1_300_000, (0.2, 0.0, 0.0))  # the arm not heard for 0.28 s
+    w.add(1_010_000, (5.0, 5.0, 5.0))  # out of order: dropped
+    np.testing.assert_allclose(w.tcp_at(1_020_000), (0.2, 0.0, 0.0))
+
+
+def test_tracker_rejects_a_frame_whose_wrist_marker_disagrees_with_the_arm():
+    """A frozen or replayed frame with a fresh timestamp gives a BD that looks fine but points where the
+    hand used to be: the arm's own state says the wrist is elsewhere, and the target is not valid."""
+    r = MarkerRenderer(CameraModel(), supersample=3, noise_sigma=2.0, seed=5)
+    arm = ho.ArmWitness(0.05)
+    tr = at.Tracker(r.cam.K, r.cam.dist, arm=arm)
+    rng = np.random.default_rng(9)
+    p_B, p_D = np.array([-0.1, 0.05, 0.55]), np.array([0.12, -0.03, 0.65])
+    T_a, T_c = _scene(rng, p_B, p_D)
+    img = r.render([(ho.MARKER_A_ID, T_a, ho.MARKER_LENGTH_M), (ho.MARKER_C_ID, T_c, ho.MARKER_LENGTH_M)])
+    b_base = (ho.DEFAULT_T_BASE_CAMERA @ np.append(p_B, 1.0))[:3]
+    u = now_utime()
+    for k in range(3):  # the arm is where marker A says: valid
+        arm.add(u + k * 33_333 - 5_000, b_base + [0.001 * k, 0, 0])
+        ht = tr.process(img, u + k * 33_333, now=u + k * 33_333 + 10_000)[1]
+        assert ht.valid, ht.reason
+    for k in range(3, 6):  # the arm has moved 20 cm on, the camera still shows the old frame
+        arm.add(u + k * 33_333 - 5_000, b_base + [0.0, 0.2, 0.0])
+        ht = tr.process(img, u + k * 33_333, now=u + k * 33_333 + 10_000)[1]
+        assert not ht.valid and ht.quality == 0.0 and "from where the arm is" in ht.reason, ht.reason
+    assert tr.counters["arm_disagrees"] == 3
+
+
 def test_calibration_files(tmp_path: Path):
     K = [[610.0, 0, 320.0], [0, 612.0, 241.0], [0, 0, 1]]
     j = tmp_path / "cam.json"
@@ -190,7 +227,11 @@ def test_tracker_process_sim_source(procs, lcm_url):
     T_a, T_c = _scene(rng, p_B, p_D)
     sent: list[int] = []
     deadline = time.monotonic() + 8
+    arm = msgs.arm_state_t()  # the arm where marker A says the wrist is (the tracker checks)
+    arm.tcp_pose = [*(ho.DEFAULT_T_BASE_CAMERA @ np.append(p_B, 1.0))[:3], 0.0, 0.0, 0.0]
     while time.monotonic() < deadline and len(targets) < 5:
+        arm.utime = now_utime()
+        bus.publish(ARM_STATE, arm)
         m = msgs.sim_markers_t()
         m.utime = now_utime()
         m.T_camera_a, m.T_camera_c = T_a.ravel().tolist(), T_c.ravel().tolist()

@@ -154,3 +154,41 @@ def test_grasps_on_contact_or_after_the_grace_time() -> None:
     w, exe = World(), Executive(ExecutiveConfig(grasp_after_s=0))
     w.run(exe, 60 + 500)
     assert exe.phase == S.WAIT_OBJECT
+
+
+def _carry_faults(palm_down: tuple[float, ...], starts: list[tuple[float, float, float]], first: bool = False) -> list[str]:
+    """Run home -> handover pose -> bin through the emulated UR's motion checks; the faults met."""
+    from gentlegrasp import ur5
+    from gentlegrasp.sim.ur_emulator import DT, Arm
+
+    cfg = ExecutiveConfig()
+    home_q = ur5.ik(ur5.pose_to_matrix(cfg.home), ur5.HOME_Q)  # the executive's joint move home
+    bin_T = ur5.pose_to_matrix((*cfg.bin[:3], *palm_down))
+    out = []
+    for p in starts:
+        arm = Arm(home_q, ur5.Workspace())
+        for T, v in ((ur5.pose_to_matrix((*p, 0.0, 0.0, 0.0)), cfg.fast_speed), (bin_T, cfg.fast_speed)):
+            kind, why = arm.move_l(T, v, cfg.accel)
+            while not kind and arm.motion is not None:
+                why = arm.step(DT)
+                if why:
+                    break
+            if kind or why:
+                out.append(f"{p}: {why}")
+                break
+        if out and first:
+            break
+    return out
+
+
+def test_the_carry_line_stays_clear_of_the_wrist_singularity():
+    """The carry is a straight line that turns the palm over. About base x, from most handover poses
+    it passed the wrist singularity: the emulated UR (as a real one) made a protective stop mid-carry."""
+    from gentlegrasp.sim.scene import SceneConfig
+
+    sc = SceneConfig()
+    stop = np.asarray(sc.palm_handover) + np.asarray(sc.approach_offset)  # where the hand meets the operator
+    starts = [tuple(stop + d) for d in ((0, 0, 0), (-0.08, -0.08, -0.04), (0.08, 0.08, 0.04), (-0.08, 0.08, 0.0),
+                                         (0.08, -0.08, 0.0))]
+    assert _carry_faults(PALM_DOWN, starts) == []
+    assert _carry_faults((np.pi, 0.0, 0.0), starts, first=True), "the scan no longer finds the singular turn"

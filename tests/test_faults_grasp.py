@@ -302,9 +302,12 @@ def test_controller_kill_driver_holds_and_controller_resumes_from_the_hand(sc: S
     assert len(h) and h[:, 3].max() <= max(last[:, 1].max(), h[:, 1].max()) + 2, "the driver closed further"
     cmds = v.first_commands_after(x.t0 + 0.05, 200)
     assert len(cmds), "no HAND_COMMAND after the restart"
-    held = LogView.window(v.hand, x.t0 + 0.25, cmds[0, 0])  # past the driver's 0.2 s command timeout
-    assert len(held) and np.all(held[:, 4] == 0), "the driver took a stale command as fresh"
-    _no_closing(v, x.t0 + 0.25, cmds[0, 0])
+    if cmds[0, 0] > x.t0 + 0.3:  # the controller was away longer than the driver's 0.2 s command timeout
+        held = LogView.window(v.hand, x.t0 + 0.25, cmds[0, 0])
+        assert len(held) and np.all(held[:, 4] == 0), "the driver took a stale command as fresh"
+        _no_closing(v, x.t0 + 0.25, cmds[0, 0])
+    # else back within the timeout (a quick restart): the driver followed the last command, and the check
+    # above (never past the last command or the hand's position) is the one that applies
     assert len(cmds), "no HAND_COMMAND after the restart"
     hs = v.at(v.hand, cmds[0, 0])
     assert hs is not None
