@@ -156,7 +156,8 @@ def test_grasps_on_contact_or_after_the_grace_time() -> None:
     assert exe.phase == S.WAIT_OBJECT
 
 
-def _carry_faults(palm_down: tuple[float, ...], starts: list[tuple[float, float, float]], first: bool = False) -> list[str]:
+def _carry_faults(palm_down: tuple[float, ...], starts: list[tuple[float, float, float]],
+                  first: bool = False) -> list[str]:
     """Run home -> handover pose -> bin through the emulated UR's motion checks; the faults met."""
     from gentlegrasp import ur5
     from gentlegrasp.sim.ur_emulator import DT, Arm
