@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 import lcm
 
@@ -48,6 +49,21 @@ def age_s(utime: int, now: int | None = None) -> float:
     return ((now_utime() if now is None else now) - utime) * 1e-6
 
 
+RECV_BUF_BYTES = 2 * 1024 * 1024  # per process: ~4 s of the simulated system's traffic
+
+
+def with_recv_buffer(url: str, size: int) -> str:
+    """A udpm URL with recv_buf_size set (unless the URL already sets it). LCM's default socket buffer
+    (the kernel's 208 KiB) holds ~0.4 s of this system's traffic: a process starved for longer than
+    that loses datagrams, and the lost one can be the single ESTOP message."""
+    parts = urlsplit(url)
+    if parts.scheme != "udpm" or size <= 0:
+        return url
+    q = dict(parse_qsl(parts.query))
+    q.setdefault("recv_buf_size", str(size))
+    return urlunsplit(parts._replace(query=urlencode(q)))
+
+
 def resolve_url(url: str | None = None) -> str:
     """An explicit URL, else LCM_DEFAULT_URL (LCM's own convention), else LCM's default."""
     return url or os.environ.get("LCM_DEFAULT_URL") or DEFAULT_URL
@@ -78,7 +94,7 @@ class Bus:
         self.url = resolve_url(url)
         self.name = name
         try:
-            self.lc = lcm.LCM(self.url)
+            self.lc = lcm.LCM(with_recv_buffer(self.url, RECV_BUF_BYTES))
         except RuntimeError as exc:
             raise BusError(MULTICAST_HELP.format(url=self.url)) from exc
         self.stats: dict[str, ChannelStats] = {}

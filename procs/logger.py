@@ -21,26 +21,14 @@ import sys
 import threading
 import time
 from pathlib import Path
-from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp import mcaplog
-from gentlegrasp.bus import Bus, BusError, resolve_url
+from gentlegrasp.bus import Bus, BusError, resolve_url, with_recv_buffer
 from gentlegrasp.channels import type_for_data
 from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, setup_logging
 
 log = logging.getLogger("logger")
-
-
-def with_recv_buffer(url: str, size: int) -> str:
-    """A udpm URL with recv_buf_size set (unless the URL already sets it): LCM's default socket buffer
-    overflows under bursts of large messages."""
-    parts = urlsplit(url)
-    if parts.scheme != "udpm" or size <= 0:
-        return url
-    q = dict(parse_qsl(parts.query))
-    q.setdefault("recv_buf_size", str(size))
-    return urlunsplit(parts._replace(query=urlencode(q)))
 
 
 class Recorder:

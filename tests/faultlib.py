@@ -83,6 +83,7 @@ class SystemRun:
         self.logger_backlog: int | None = None  # logger queue when stop() was called
         self.grasp: msgs.grasp_state_t | None = None  # newest GRASP_STATE
         self.markers: msgs.sim_markers_t | None = None  # newest SIM_MARKERS with both markers visible
+        self._own_markers: set[int] = set()  # utimes of the SIM_MARKERS a test published itself
         self.events: list[tuple[int, str, str]] = []  # SIM_EVENT (recv, kind, detail)
         self._repeat: threading.Thread | None = None
         self._repeat_mode: int | None = None
@@ -189,8 +190,13 @@ class SystemRun:
         self.grasp = m
 
     def _on_markers(self, m: msgs.sim_markers_t, _c: str, _recv: int) -> None:
-        if m.a_visible and m.c_visible:
+        if m.a_visible and m.c_visible and m.utime not in self._own_markers:  # the world's, not a test's
             self.markers = m
+
+    def publish_markers(self, m: msgs.sim_markers_t) -> None:
+        """Publish a SIM_MARKERS of the test's own (a fault), never taken for the world's truth."""
+        self._own_markers.add(m.utime)
+        self.publish(C.SIM_MARKERS, m)
 
     def _on_arm(self, m: msgs.sim_arm_t, _c: str, _recv: int) -> None:
         self.arm_speed = float(np.linalg.norm(m.tcp_speed[:3]))

@@ -20,7 +20,6 @@ from conftest import fresh_lcm_url
 from faultlib import LOGGER_RAW, LogView, S, SystemRun, faults, report
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp import channels as C
 from gentlegrasp.bus import now_utime
 from gentlegrasp.executive import PHASE_NAMES, ExecutiveConfig
 from gentlegrasp.sim.scene import SceneConfig
@@ -43,7 +42,7 @@ def _flood(run: SystemRun, seconds: float, make) -> int:  # noqa: ANN001
     while time.monotonic() < end:
         m = make(n)
         m.utime = now_utime()
-        run.publish(C.SIM_MARKERS, m)
+        run.publish_markers(m)
         n += 1
         time.sleep(0.001)
     return n
@@ -70,8 +69,9 @@ def _run(tmp: Path) -> HandoverScenario:
             return x
 
         def jumping(i: int) -> msgs.sim_markers_t:
+            now = run.markers or real  # the world's newest: the arm and the operator move meanwhile
             x = msgs.sim_markers_t()
-            x.T_camera_a, x.T_camera_c = list(real.T_camera_a), list(real.T_camera_c)
+            x.T_camera_a, x.T_camera_c = list(now.T_camera_a), list(now.T_camera_c)
             if i % 2:  # every other frame the glove marker C is 25 cm to the side
                 x.T_camera_c[3] += 0.25
             x.a_visible = x.c_visible = True
@@ -186,8 +186,12 @@ def test_tracker_kill_during_the_approach(ho: HandoverScenario) -> None:
     if "tracker killed" not in m:
         pytest.skip(f"the approach ended before the tracker could be killed ({ho.info})")
     v = ho.view
+    # a plan while the tracker is down can only use the last target from before the kill, while it is still
+    # fresh (the executive's 0.3 s; the status that shows the plan comes up to ~0.15 s later)
     down = [p for p in _plans(v) if m["tracker killed"] < p[0] < m["tracker back"]]
-    assert not down, "the executive planned while the tracker was down"
+    late = [(round(t, 3), round(u, 3)) for t, u in down
+            if u > m["tracker killed"] or t - u > ExecutiveConfig().target_stale_s + 0.15]
+    assert not late, f"the executive planned on no fresh target while the tracker was down: {late}"
 
 
 def test_executive_kill_with_the_object_in_the_hand(ho: HandoverScenario) -> None:
@@ -197,9 +201,10 @@ def test_executive_kill_with_the_object_in_the_hand(ho: HandoverScenario) -> Non
     after = [s for t, s in v.statuses if t > m["executive back"]]
     assert after and "already in the hand" in after[0].detail or any(
         "already in the hand" in s.detail for s in after), {s.detail for s in after}
-    dropped = [e for t, e in v.events if m["executive killed"] <= t and e.kind in ("dropped", "falling")]
-    deposited = [e for t, e in v.events if m["executive killed"] <= t and e.kind == "deposited"]
+    # the fate of the object carried at the kill: the first landing after it ("falling" comes before either;
+    # later handovers of the restarted executive have objects of their own)
+    fate = next((e for t, e in v.events if m["executive killed"] <= t and e.kind in ("dropped", "deposited")), None)
     report("executive-kill-carry", down_s=round(m["executive back"] - m["executive killed"], 3),
-           deposited=bool(deposited), dropped=bool(dropped))
-    assert deposited and not dropped, (deposited, dropped)
+           fate=fate.kind if fate else "none", detail=fate.detail if fate else "")
+    assert fate is not None and fate.kind == "deposited", (fate.kind, fate.detail) if fate else "never landed"
     assert v.peak_current(m["executive killed"]) < 500
