@@ -178,3 +178,15 @@ def parse_kv(items: Sequence[str]) -> dict[str, str]:
         k, _, v = it.partition("=")
         out[k] = v
     return out
+
+
+def die_with_parent() -> None:
+    """For subprocess's preexec_fn: the child gets SIGTERM when its parent dies (Linux prctl
+    PR_SET_PDEATHSIG), so a launch started by a test or a tool that is killed does not live on."""
+    import ctypes
+    import signal as _signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(_signal.SIGTERM), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: nothing to do

@@ -26,6 +26,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp import channels as C
 from gentlegrasp.bus import Bus, now_utime
 from gentlegrasp.mcaplog import iter_messages, log_gaps, series_paths
+from gentlegrasp.runtime import die_with_parent
 
 ROOT = Path(__file__).resolve().parent.parent
 S = msgs.handover_status_t
@@ -114,7 +115,8 @@ class SystemRun:
         self._out = open(self.out_path, "w")  # noqa: SIM115 (closed in stop)
         self.started_utime = now_utime()
         self.proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, LCM_DEFAULT_URL=self.url),
-                                     stdout=self._out, stderr=subprocess.STDOUT, start_new_session=True)
+                                     stdout=self._out, stderr=subprocess.STDOUT, start_new_session=True,
+                                     preexec_fn=die_with_parent)
 
     def logger_queue(self) -> int | None:
         """Messages the logger has received but not yet written (its heartbeat counter), None if unknown."""

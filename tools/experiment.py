@@ -36,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from gentlegrasp import experiment as ex  # noqa: E402
+from gentlegrasp.runtime import die_with_parent  # noqa: E402
 from gentlegrasp.sim.objects import CATEGORIES, ObjectSpec, load_objects, object_by_id  # noqa: E402
 
 CATEGORY_LABELS = {"rigid": "rigid", "household": "household", "soft": "soft", "fruit_veg": "fruit & veg",
@@ -148,7 +149,8 @@ def run_live_trial(spec: ObjectSpec, k: int, seed: int, experiment: str, out_dir
     t0 = time.perf_counter()
     with open(txt, "w") as fh:
         try:
-            proc = subprocess.run(cmd, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, timeout=timeout_s)
+            proc = subprocess.run(cmd, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, timeout=timeout_s,
+                                  preexec_fn=die_with_parent)
             rc = proc.returncode
         except subprocess.TimeoutExpired:
             rc = "timeout"
