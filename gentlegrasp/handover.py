@@ -256,6 +256,7 @@ class PlausibilityConfig:
     max_reproj_px: float = 2.0  # RMS reprojection error above this: a bad detection
     reacquire_s: float = 0.5  # after this long without an accepted pose, accept a new one outright
     confirm_frames: int = 3  # this many mutually consistent frames after a jump re-anchor the track
+    acquire_frames: int = 3  # and (re)acquire it at the start or after reacquire_s without a pose
 
 
 @dataclass
@@ -339,8 +340,13 @@ class PlausibilityFilter:
     def _jump(self, tr: _Track, utime: int, p: Array) -> str:
         cfg = self.cfg
         if tr.p is None or (utime - tr.utime) * 1e-6 > cfg.reacquire_s:
-            tr.p, tr.utime, tr.candidates = p, utime, []
-            return ""
+            # (Re)acquiring: no track to compare with, so the position must confirm itself. Accepting the
+            # first frame after an occlusion outright let one spurious detection through as a valid target.
+            self._add_candidate(tr, utime, p)
+            if len(tr.candidates) >= cfg.acquire_frames:
+                tr.p, tr.utime, tr.candidates = p, utime, []
+                return ""
+            return f"acquiring: {len(tr.candidates)} of {cfg.acquire_frames} consistent frames"
         dt = max((utime - tr.utime) * 1e-6, 1e-6)
         speed = float(np.linalg.norm(p - tr.p)) / dt
         if speed <= cfg.max_speed_mps:
@@ -348,17 +354,22 @@ class PlausibilityFilter:
             return ""
         # A jump. If the new positions agree with each other for confirm_frames frames, the marker
         # really is there (e.g. it moved while hidden): re-anchor instead of rejecting forever.
-        if tr.candidates:
-            cu, cp = tr.candidates[-1]
-            cdt = max((utime - cu) * 1e-6, 1e-6)
-            if float(np.linalg.norm(p - cp)) / cdt > cfg.max_speed_mps:
-                tr.candidates = []
-        tr.candidates.append((utime, p))
+        self._add_candidate(tr, utime, p)
         if len(tr.candidates) >= cfg.confirm_frames:
             tr.p, tr.utime, tr.candidates = p, utime, []
             return ""
         jump = float(np.linalg.norm(p - tr.p))
         return f"jumped {100 * jump:.1f} cm in {1e3 * dt:.0f} ms ({speed:.1f} m/s > {cfg.max_speed_mps:.1f} m/s)"
+
+
+    def _add_candidate(self, tr: _Track, utime: int, p: Array) -> None:
+        """A position waiting for confirmation; one inconsistent with the previous candidate starts over."""
+        if tr.candidates:
+            cu, cp = tr.candidates[-1]
+            cdt = max((utime - cu) * 1e-6, 1e-6)
+            if float(np.linalg.norm(p - cp)) / cdt > self.cfg.max_speed_mps:
+                tr.candidates = []
+        tr.candidates.append((utime, p))
 
 
 def rotation_error_deg(R_est: Array, R_true: Array) -> float:

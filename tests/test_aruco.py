@@ -98,8 +98,11 @@ def test_tracker_bd_end_to_end():
         T_a, T_c = _scene(rng, p_B, p_D)
         img = r.render([(ho.MARKER_A_ID, T_a, L), (ho.MARKER_C_ID, T_c, L)])
         tr.filter.reset()  # independent scenes: no jump check between them
-        u = u0 + k * 33_333
-        am, ht = tr.process(img, u, now=u + 15_000)
+        for j in range(3):  # a new track is valid once 3 consistent frames confirm it
+            u = u0 + (3 * k + j) * 33_333
+            am, ht = tr.process(img, u, now=u + 15_000)
+            assert ht.valid == (j == 2), ht.reason
+        assert "acquiring" not in ht.reason
         assert am.utime == u and ht.utime == u
         assert sorted(m.id for m in am.markers) == [ho.MARKER_A_ID, ho.MARKER_C_ID]
         assert ht.valid, ht.reason
@@ -114,7 +117,7 @@ def test_tracker_bd_end_to_end():
 
 def test_tracker_rejects_a_jump_and_a_missing_marker():
     r = MarkerRenderer(CameraModel(), supersample=3, noise_sigma=2.0, seed=3)
-    tr = at.Tracker(r.cam.K, r.cam.dist)
+    tr = at.Tracker(r.cam.K, r.cam.dist, filter_config=ho.PlausibilityConfig(acquire_frames=1))
     rng = np.random.default_rng(8)
     p_B = np.array([-0.1, 0.05, 0.55])
     T_a, _ = _scene(rng, p_B, p_B)
@@ -157,7 +160,7 @@ def test_tracker_rejects_a_frame_whose_wrist_marker_disagrees_with_the_arm():
     hand used to be: the arm's own state says the wrist is elsewhere, and the target is not valid."""
     r = MarkerRenderer(CameraModel(), supersample=3, noise_sigma=2.0, seed=5)
     arm = ho.ArmWitness(0.05)
-    tr = at.Tracker(r.cam.K, r.cam.dist, arm=arm)
+    tr = at.Tracker(r.cam.K, r.cam.dist, filter_config=ho.PlausibilityConfig(acquire_frames=1), arm=arm)
     rng = np.random.default_rng(9)
     p_B, p_D = np.array([-0.1, 0.05, 0.55]), np.array([0.12, -0.03, 0.65])
     T_a, T_c = _scene(rng, p_B, p_D)

@@ -20,6 +20,7 @@ from conftest import fresh_lcm_url
 from faultlib import LOGGER_RAW, LogView, S, SystemRun, faults, report
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp import channels as C
 from gentlegrasp.bus import now_utime
 from gentlegrasp.executive import PHASE_NAMES, ExecutiveConfig
 from gentlegrasp.sim.scene import SceneConfig
@@ -68,12 +69,16 @@ def _run(tmp: Path) -> HandoverScenario:
             x.a_visible = x.c_visible = False
             return x
 
+        rng = np.random.default_rng(5)
+
         def jumping(i: int) -> msgs.sim_markers_t:
             now = run.markers or real  # the world's newest: the arm and the operator move meanwhile
             x = msgs.sim_markers_t()
             x.T_camera_a, x.T_camera_c = list(now.T_camera_a), list(now.T_camera_c)
-            if i % 2:  # every other frame the glove marker C is 25 cm to the side
-                x.T_camera_c[3] += 0.25
+            if i % 2:  # every other frame a spurious glove marker C, 25 cm away in a random direction
+                a = rng.uniform(0.0, 2 * np.pi)
+                x.T_camera_c[3] += 0.25 * np.cos(a)
+                x.T_camera_c[7] += 0.25 * np.sin(a)
             x.a_visible = x.c_visible = True
             return x
 
@@ -115,7 +120,26 @@ def _run(tmp: Path) -> HandoverScenario:
     finally:
         run.stop()
     sc.view = LogView.load(run.log)
+    sc.info["truth_d"] = _world_palm_track(run.log, set(run._own_markers))
     return sc
+
+
+def _world_palm_track(log: Path, own: set[int]) -> np.ndarray:
+    """(utime s, D x y z in the base frame) from the world's own SIM_MARKERS (not the test's floods)."""
+    from gentlegrasp import handover as hg
+    from gentlegrasp.mcaplog import iter_messages, series_paths
+
+    rows = []
+    for m in iter_messages(series_paths(log) or [log], channels=[C.SIM_MARKERS], on_problem=None):
+        x = m.msg
+        if x is None or x.utime in own:
+            continue
+        try:
+            d_cam = hg.palm_point(np.asarray(x.T_camera_c).reshape(4, 4), hg.DZ_CD)
+        except ValueError:  # no pose in this message (marker C out of the world's view)
+            continue
+        rows.append((x.utime * 1e-6, *(hg.DEFAULT_T_BASE_CAMERA @ np.append(d_cam, 1.0))[:3]))
+    return np.array(rows)
 
 
 @pytest.fixture(scope="module")
@@ -147,12 +171,12 @@ def test_every_plan_used_a_valid_fresh_target(ho: HandoverScenario) -> None:
     report("handover-plans", plans=len(plans), ages_s=[round(a - b, 3) for a, b in plans])
 
 
-def _points_at(v: LogView, row: np.ndarray) -> float:
-    """How far (m) the approach goal a target gives (TCP at its capture time + BD + the approach offset)
-    is from the operator's real handover pose."""
+def _points_at(v: LogView, truth_d: np.ndarray, row: np.ndarray) -> float:
+    """How far (m) the palm D a target gives (TCP at its capture time + BD) is from where the operator's
+    palm really was then (the world's truth; the operator may still be reaching)."""
     arm = v.at(v.sim_arm, row[0])
-    goal = arm[2:5] + row[3:6] + np.asarray(ExecutiveConfig().approach_offset)
-    return float(np.linalg.norm(goal - HANDOVER_STOP))
+    i = min(int(np.searchsorted(truth_d[:, 0], row[0])), len(truth_d) - 1)
+    return float(np.linalg.norm(arm[2:5] + row[3:6] - truth_d[i, 1:4]))
 
 
 def test_markers_lost_and_jumping_never_give_a_phantom_target(ho: HandoverScenario) -> None:
@@ -163,8 +187,9 @@ def test_markers_lost_and_jumping_never_give_a_phantom_target(ho: HandoverScenar
     lost = LogView.window(v.targets, m["lost"] + 0.2, m["jump"] - 0.05)
     jump = LogView.window(v.targets, m["jump"] + 0.2, m["jump end"] - 0.05)
     assert len(lost) and np.mean(lost[:, 1] == 0) > 0.3, "targets stayed valid with the markers lost"
-    assert len(jump) and np.mean(jump[:, 1] == 0) > 0.3, "targets stayed valid with marker C jumping"
-    off = [_points_at(v, r) for r in np.vstack([lost, jump]) if r[1] == 1]
+    # the tracker renders the newest SIM_MARKERS, ours nearly always, each a spurious C with even odds
+    assert len(jump) and np.mean(jump[:, 1] == 0) > 0.15, "targets stayed valid with marker C jumping"
+    off = [_points_at(v, ho.info["truth_d"], r) for r in np.vstack([lost, jump]) if r[1] == 1]
     assert all(d < 0.06 for d in off), f"a valid target pointed {max(off):.2f} m away from the operator"
     for t_status, _t in _plans(v):
         assert not (m["lost"] + 0.3 < t_status < m["jump end"]), "planned during the marker fault"

@@ -135,8 +135,11 @@ def _pose_at(p) -> tuple[np.ndarray, float]:
     return ur5.transform(np.eye(3), p), 0.2
 
 
+ONE = ho.PlausibilityConfig(acquire_frames=1)  # tests of other rules: a track from its first frame
+
+
 def test_filter_accepts_steady_tracking_and_quality_grows():
-    f = ho.PlausibilityFilter()
+    f = ho.PlausibilityFilter(ONE)
     u = 1_000_000
     qs = []
     for k in range(5):
@@ -148,7 +151,7 @@ def test_filter_accepts_steady_tracking_and_quality_grows():
 
 
 def test_filter_rejects_jumps_then_reanchors():
-    cfg = ho.PlausibilityConfig(max_speed_mps=1.5, confirm_frames=3)
+    cfg = ho.PlausibilityConfig(max_speed_mps=1.5, confirm_frames=3, acquire_frames=1)
     f = ho.PlausibilityFilter(cfg)
     u, dt = 1_000_000, 33_333
     steady = {"A": _pose_at([0, 0, 0.8]), "C": _pose_at([0.2, 0, 0.9])}
@@ -164,8 +167,28 @@ def test_filter_rejects_jumps_then_reanchors():
     assert not v.valid and "jumped" in v.reason
 
 
+def test_filter_acquires_only_on_consistent_frames_never_on_one_spurious_detection():
+    """After an occlusion (no pose for reacquire_s) the first detection is not trusted outright: one
+    spurious glove marker 25 cm away, seen first, used to come through as a valid target."""
+    f = ho.PlausibilityFilter()  # acquire_frames=3
+    u, dt = 1_000_000, 33_333
+    real = {"A": _pose_at([0, 0, 0.8]), "C": _pose_at([0.2, 0, 0.9])}
+    spurious = {"A": real["A"], "C": _pose_at([0.45, 0, 0.9])}
+    for k in range(3):
+        v = f.update(u + k * dt, u + k * dt + 1000, real)
+        assert v.valid == (k == 2), v.reason
+    u += 2_000_000  # hidden for 2 s
+    for k in range(12):  # then real and spurious frames alternate: never 3 consistent C in a row
+        v = f.update(u + k * dt, u + k * dt + 1000, spurious if k % 2 == 0 else real)
+        assert not v.valid, (k, v.reason)
+    assert "acquiring" in v.reason
+    for k in range(12, 15):  # the spurious one gone: 3 consistent frames reacquire at the real place
+        v = f.update(u + k * dt, u + k * dt + 1000, real)
+    assert v.valid and np.allclose(v.positions["C"], [0.2, 0, 0.9])
+
+
 def test_filter_rejects_stale_missing_far_and_badly_fitted():
-    f = ho.PlausibilityFilter(ho.PlausibilityConfig(max_age_s=0.2))
+    f = ho.PlausibilityFilter(ho.PlausibilityConfig(max_age_s=0.2, acquire_frames=1))
     u = 5_000_000
     ok = {"A": _pose_at([0, 0, 0.8]), "C": _pose_at([0.2, 0, 0.9])}
     v = f.update(u, u + 300_000, ok)
