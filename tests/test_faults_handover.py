@@ -75,10 +75,12 @@ def _run(tmp: Path) -> HandoverScenario:
             now = run.markers or real  # the world's newest: the arm and the operator move meanwhile
             x = msgs.sim_markers_t()
             x.T_camera_a, x.T_camera_c = list(now.T_camera_a), list(now.T_camera_c)
-            if i % 2:  # every other frame a spurious glove marker C, 25 cm away in a random direction
-                a = rng.uniform(0.0, 2 * np.pi)
-                x.T_camera_c[3] += 0.25 * np.cos(a)
-                x.T_camera_c[7] += 0.25 * np.sin(a)
+            if i % 2:  # every other frame a spurious glove marker C, 25-60 cm away in a random direction
+                d = rng.normal(size=3)
+                d *= rng.uniform(0.25, 0.6) / np.linalg.norm(d)
+                x.T_camera_c[3] += d[0]
+                x.T_camera_c[7] += d[1]
+                x.T_camera_c[11] += d[2]
             x.a_visible = x.c_visible = True
             return x
 
