@@ -254,7 +254,9 @@ def wait_period(bus: Bus, t_end: float) -> None:
         if left <= 0:
             break
         bus.handle(max(left, 0.001))  # LCM waits in whole ms: a shorter wait would spin (a busy core under RT)
-    bus.drain()
+    # All of it: after a stall of 0.5 s the socket holds ~1,500 datagrams of the whole bus, and stopping
+    # at drain()'s default 1,000 left the newest GRASP_STATE unread ("grasp controller silent", in the soak).
+    bus.drain(limit=1_000_000)
 
 
 def next_trial_due(phase: int, trial: int, trials: int, estop_engaged: bool, arm_fault: str = "",

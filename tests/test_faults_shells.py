@@ -196,6 +196,15 @@ def test_executive_late_loop_still_takes_waiting_messages() -> None:
     exe.wait_period(bus, time.monotonic() - 0.5)  # the period ended long ago
     msg, recv = latest.get(C.GRASP_STATE)
     assert msg is not None and msg.utime == gs.utime and abs(recv - now_utime()) < 1_000_000
+    # a long stall: the whole bus's traffic waits (3,000 datagrams), the newest GRASP_STATE last
+    other = msgs.hand_command_t()
+    bus.subscribe(C.HAND_COMMAND, msgs.hand_command_t, lambda *_: None)  # on udpm every datagram is read
+    for _ in range(3000):
+        bus.publish(C.HAND_COMMAND, other)
+    gs.utime += 1
+    bus.publish(C.GRASP_STATE, gs)
+    exe.wait_period(bus, time.monotonic() - 0.5)
+    assert latest.get(C.GRASP_STATE)[0].utime == gs.utime, "the newest GRASP_STATE was left unread"
 
 
 def test_executive_starts_no_new_trial_while_the_estop_is_engaged() -> None:
