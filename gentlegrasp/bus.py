@@ -49,13 +49,13 @@ def age_s(utime: int, now: int | None = None) -> float:
     return ((now_utime() if now is None else now) - utime) * 1e-6
 
 
-RECV_BUF_BYTES = 2 * 1024 * 1024  # per process: ~4 s of the simulated system's traffic
+RECV_BUF_BYTES = 2 * 1024 * 1024  # per process: seconds of the simulated system's ~2,600 messages/s
 
 
 def with_recv_buffer(url: str, size: int) -> str:
     """A udpm URL with recv_buf_size set (unless the URL already sets it). LCM's default socket buffer
-    (the kernel's 208 KiB) holds ~0.4 s of this system's traffic: a process starved for longer than
-    that loses datagrams, and the lost one can be the single ESTOP message."""
+    (the kernel's 208 KiB) holds well under a second of this system's traffic: a process starved for
+    longer loses datagrams, and the lost one can be the single ESTOP message."""
     parts = urlsplit(url)
     if parts.scheme != "udpm" or size <= 0:
         return url
@@ -174,7 +174,9 @@ class Bus:
             return False
 
     def drain(self, limit: int = 1000) -> int:
-        """Handle every message already waiting (never blocks); returns how many."""
+        """Handle what is already waiting, at most limit messages (never blocks); returns how many. The
+        cap bounds one call's time in a 1 kHz loop during a flood; a caller that judges ages from what it
+        read (the executive, after a stall) must pass a limit above the backlog."""
         n = 0
         while n < limit and self.handle(0):
             n += 1

@@ -254,7 +254,7 @@ class PlausibilityConfig:
     min_range_m: float = 0.15  # marker distance from the camera, m
     max_range_m: float = 2.0
     max_reproj_px: float = 2.0  # RMS reprojection error above this: a bad detection
-    reacquire_s: float = 0.5  # after this long without an accepted pose, accept a new one outright
+    reacquire_s: float = 0.5  # after this long without an accepted pose, the track is acquired anew
     confirm_frames: int = 3  # this many mutually consistent frames after a jump re-anchor the track
     acquire_frames: int = 3  # and (re)acquire it at the start or after reacquire_s without a pose
 
@@ -360,7 +360,6 @@ class PlausibilityFilter:
             return ""
         jump = float(np.linalg.norm(p - tr.p))
         return f"jumped {100 * jump:.1f} cm in {1e3 * dt:.0f} ms ({speed:.1f} m/s > {cfg.max_speed_mps:.1f} m/s)"
-
 
     def _add_candidate(self, tr: _Track, utime: int, p: Array) -> None:
         """A position waiting for confirmation; one inconsistent with the previous candidate starts over."""

@@ -127,11 +127,15 @@ def bench_render() -> list[dict]:
         r = TacTipRenderer(tip)
         pp = Preprocess(sim_preprocess_config(tip))
         rng = np.random.default_rng(1)
-        c = Contact(1.5, 0.2, -0.1, 0.3, 0.0)
-        t_r = _timeit(lambda r=r, c=c, rng=rng: r.render(c, rng), 100)
-        t_rp = _timeit(lambda r=r, pp=pp, c=c, rng=rng: pp(r.render(c, rng)), 100)
+        # touched: the contact changes every frame (as SIM_CONTACT does), so the pins are drawn each time;
+        # untouched: the same contact, so the renderer reuses its drawn pins (only light and noise are new)
+        cs = [Contact(1.5, 0.2, -0.1, 0.3, 0.0), Contact(1.5, 0.2, -0.1, 0.3, 0.001)]
+        it = iter(range(1 << 30))
+        t_r = _timeit(lambda r=r, rng=rng, cs=cs, it=it: r.render(cs[next(it) % 2], rng), 100)
+        t_rp = _timeit(lambda r=r, pp=pp, rng=rng, cs=cs, it=it: pp(r.render(cs[next(it) % 2], rng)), 100)
+        t_u = _timeit(lambda r=r, rng=rng: r.render(Contact(), rng), 100)
         rows.append(dict(pins=tip.n_pins, native=f"{tip.native_size[0]}x{tip.native_size[1]}",
-                         render_ms=t_r * 1e3, render_preprocess_ms=t_rp * 1e3))
+                         render_ms=t_r * 1e3, render_preprocess_ms=t_rp * 1e3, untouched_render_ms=t_u * 1e3))
     return rows
 
 
