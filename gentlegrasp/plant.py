@@ -193,6 +193,9 @@ def solve_link_equilibrium(
     contact evaluation (an empty hand costs one call).
     """
     free = np.asarray(free_closure, dtype=float)
+    fast = getattr(contact, "solve_links", None)  # a model's own scalar form of this solve (same numbers)
+    if fast is not None:
+        return fast(free, link_stiffness_n, guess, tol_n)
     f_free = np.asarray(contact.finger_forces(free), dtype=float)
     if not np.any(f_free > 0.0):
         return free.copy(), np.zeros(NUM_FINGERS)
@@ -282,8 +285,9 @@ class SoftHandPlant:
     def _load_current(self, q: np.ndarray, force: np.ndarray) -> float:
         """Current needed to hold the motor still against the ligaments and the link forces."""
         p = self.params
-        ret = p.return_current_ma * float(np.mean(q)) ** p.return_exponent
-        return ret + p.current_per_newton_ma * float(np.sum(force))
+        # sum(list) adds in np.sum's order for five elements (and / 5 is np.mean): the same numbers, cheaper
+        ret = p.return_current_ma * (sum(q.tolist()) / len(q)) ** p.return_exponent
+        return ret + p.current_per_newton_ma * sum(force.tolist())
 
     def load_current_at(self, motor_ticks: float) -> float:
         """Static load current (mA, idle included) if the motor were at motor_ticks, object as now."""

@@ -57,6 +57,22 @@ class ManagedProcess:
         return now - self.last_heartbeat if self.last_heartbeat else -1.0
 
 
+def set_autogroup_nice(nice: int) -> bool:
+    """Give the calling process's autogroup this niceness; True if it took.
+
+    Each process starts its own session (so that a stop reaches its whole group), and on Linux with
+    autogroup scheduling (kernel.sched_autogroup_enabled = 1, the default on desktop and many server
+    kernels) each session is a scheduling group of its own: CPU is then shared fairly between the groups
+    and a process's own nice value only ranks it within its group, i.e. has no effect. Setting the
+    group's nice (proc(5), /proc/<pid>/autogroup) restores the meaning of `nice` in a profile."""
+    try:
+        with open("/proc/self/autogroup", "w") as fh:
+            fh.write(str(nice))
+        return True
+    except OSError:  # no autogroup support, or no privilege for a negative value
+        return False
+
+
 def _proc_usage(pid: int) -> tuple[float, int]:
     """(cpu seconds, rss bytes) of a pid from /proc; zeros when it is gone."""
     try:
@@ -133,6 +149,7 @@ class Supervisor:
                     os.setpriority(os.PRIO_PROCESS, 0, nice)
                 except OSError:
                     pass
+                set_autogroup_nice(nice)
             if rt:
                 try:
                     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt))

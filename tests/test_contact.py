@@ -143,3 +143,33 @@ def test_in_plant_gentle_grasp_below_350_ma(oid: int) -> None:
         plant.step(0.001)
     plant.step(0.5)
     assert plant.currents_ma()[0] < 350
+
+
+class _ArrayOnly:
+    """The same contact model seen without its scalar link solve: solve_link_equilibrium's array path."""
+
+    def __init__(self, c: ObjectContact) -> None:
+        self.finger_forces = c.finger_forces
+        self.finger_forces_and_stiffness = c.finger_forces_and_stiffness
+
+
+def test_scalar_link_solve_and_lookups_give_the_array_numbers_exactly() -> None:
+    # ObjectContact.solve_links and SeriesSpring.force1/stiffness1 exist for speed only: the live world and
+    # the batch experiments must get the same numbers as the array forms, bit for bit
+    rng = np.random.default_rng(7)
+    for spec in load_objects()[::3]:
+        c = ObjectContact(spec, Placement.nominal(spec))
+        arr = _ArrayOnly(c)
+        p = np.concatenate([[0.0, c.object_spring.p_grid[5], c.object_spring.p_grid[-1]],
+                            rng.uniform(-1.0, 1.2 * c.object_spring.p_grid[-1], 40)])
+        f, k = c.object_spring.force_and_stiffness(p)
+        assert [c.object_spring.force1(x) for x in p.tolist()] == f.tolist()
+        assert [c.object_spring.stiffness1(x) for x in p.tolist()] == k.tolist()
+        for trial in range(30):
+            c.delta_mm = float(rng.uniform(-1.0, 8.0))
+            c.present = trial % 10 != 9  # now and then the object has left the hand
+            free = np.minimum(1.0, P.synergy_arr * rng.uniform(0.0, 1.0))
+            guess = None if trial % 3 == 0 else free * rng.uniform(0.3, 1.0, 5)
+            q1, f1 = solve_link_equilibrium(free, P.link_stiffness_n, c, guess=guess)
+            q2, f2 = solve_link_equilibrium(free, P.link_stiffness_n, arr, guess=guess)
+            assert q1.tolist() == q2.tolist() and f1.tolist() == f2.tolist(), (spec.name, trial)

@@ -21,6 +21,7 @@ Pure and deterministic: the placement is drawn from a numpy Generator the caller
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -72,6 +73,10 @@ class SeriesSpring:
         self._slope_f = (f[-1] - f[-2]) / self._dp
         seg = np.diff(f) / np.diff(self.p_grid)
         self._seg_slope = np.concatenate([seg, [self._slope_f]])
+        # the same tables as Python lists, for the scalar lookups of the link solve (force1, stiffness1)
+        self._p_list, self._f_list = self.p_grid.tolist(), self.f_grid.tolist()
+        self._slope_list = self._seg_slope.tolist()
+        self._p_end, self._f_end = float(self.p_grid[-1]), float(self.f_grid[-1])
 
     def skin_indentation_mm(self, p: np.ndarray) -> np.ndarray:
         p = np.maximum(0.0, p)
@@ -97,6 +102,27 @@ class SeriesSpring:
 
     def force_and_stiffness(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.force_n(p), self.stiffness(p)
+
+    # Scalar forms of force_n and stiffness for one penetration. They give the same numbers as the
+    # array forms (np.interp's own steps: the bracketing segment by bisection, an exact hit returns the
+    # table value, else slope * (p - p_j) + f_j), without numpy's per-call cost on five-element arrays,
+    # which made the link solve most of the live world's CPU (docs/perf-physics.md).
+    def force1(self, p: float) -> float:
+        if p < 0.0:
+            p = 0.0
+        if p > self._p_end:
+            return self._f_end + (p - self._p_end) * self._slope_f
+        xp, fp = self._p_list, self._f_list
+        j = bisect_right(xp, p) - 1
+        if j >= len(xp) - 1 or xp[j] == p:
+            return fp[j]
+        return (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j]) * (p - xp[j]) + fp[j]
+
+    def stiffness1(self, p: float) -> float:
+        if p < 0.0:
+            p = 0.0
+        j = bisect_right(self._p_list, p) - 1
+        return self._slope_list[min(max(j, 0), len(self._slope_list) - 1)]
 
 
 @dataclass(frozen=True)
@@ -342,6 +368,52 @@ class ObjectContact:
             p_obj = np.zeros(NUM_FINGERS)
             p_palm = np.maximum(0.0, (q - self._palm_c) * self._travel)
         return p_obj, p_palm
+
+    def solve_links(self, free: np.ndarray, link_stiffness_n: float, guess: np.ndarray | None,
+                    tol_n: float) -> tuple[np.ndarray, np.ndarray]:
+        """gentlegrasp.plant.solve_link_equilibrium for this model, finger by finger in scalars: the same
+        safeguarded Newton iteration, the same numbers (each finger's root depends on its own closure
+        only, so solving them one at a time changes nothing), about three times faster."""
+        on = (self.geometry.on_object & self.present).tolist()
+        travel, k = self._travel, link_stiffness_n
+        base, appr = self._base_obj.tolist(), np.broadcast_to(self._approach, (NUM_FINGERS,)).tolist()
+        palm_c = self._palm_c.tolist()
+        obj, palm = self.object_spring, self.palm_spring
+        free_l = np.asarray(free, dtype=float).tolist()
+        guess_l = None if guess is None else np.asarray(guess, dtype=float).tolist()
+        q_out, f_out = [0.0] * NUM_FINGERS, [0.0] * NUM_FINGERS
+
+        def force(i: int, q: float) -> tuple[float, float]:  # (F, dF/dq) of finger i at closure q
+            if on[i]:
+                p = q * travel + base[i] + appr[i]  # the order penetration_mm adds them in
+                return obj.force1(p) + palm.force1(0.0), obj.stiffness1(p) * travel
+            p = (q - palm_c[i]) * travel
+            return obj.force1(0.0) + palm.force1(p), palm.stiffness1(p) * travel
+
+        for i in range(NUM_FINGERS):
+            fr = free_l[i]
+            f_free = force(i, fr)[0]
+            if not f_free > 0.0:  # not blocked: the finger is where its tendon puts it
+                q_out[i], f_out[i] = fr, f_free
+                continue
+            lo, hi = 0.0, fr
+            q = fr if guess_l is None else min(max(guess_l[i], 0.0), fr)
+            done = False
+            for _ in range(60):
+                f, df = force(i, q)
+                g = k * (fr - q) - f
+                if abs(g) <= tol_n or hi - lo <= 1e-13:
+                    done = True
+                    break
+                if g > 0.0:
+                    lo = q
+                else:
+                    hi = q
+                newton = q - g / (-k - max(df, 0.0))
+                q = newton if lo < newton < hi else 0.5 * (lo + hi)
+            q_out[i] = q
+            f_out[i] = f if done else force(i, q)[0]
+        return np.array(q_out), np.array(f_out)
 
     def finger_forces(self, closure: np.ndarray) -> np.ndarray:
         p_obj, p_palm = self.penetration_mm(closure)

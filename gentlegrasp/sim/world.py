@@ -284,9 +284,10 @@ class World:
         c = self.contact
         q = self.plant.finger_closure
         p_obj, _ = c.penetration_mm(q)
-        pressing = p_obj > 0.0
-        f, k = c.object_spring.force_and_stiffness(p_obj)
-        return np.where(pressing, f, 0.0), np.where(pressing, k, 0.0), q
+        spring = c.object_spring  # scalar lookups: the same numbers as force_and_stiffness, less overhead
+        f = [spring.force1(x) if x > 0.0 else 0.0 for x in p_obj.tolist()]
+        k = [spring.stiffness1(x) if x > 0.0 else 0.0 for x in p_obj.tolist()]
+        return np.array(f), np.array(k), q
 
     def _in_hand(self, h: float) -> None:
         p, c, spec = self.params, self.contact, self.spec
