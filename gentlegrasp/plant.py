@@ -371,7 +371,7 @@ class SoftHandPlant:
         p = self.params
         m = self.motor_position
         e2 = min(m * p.encoder2_scale, float(p.max_ticks))
-        e3 = float(np.mean(self.finger_closure)) * p.max_ticks
+        e3 = sum(self.finger_closure.tolist()) / NUM_FINGERS * p.max_ticks  # = np.mean, cheaper
         return int(round(m)), int(round(e2)), int(round(e3))
 
     def currents_ma(self) -> tuple[int, int]:

@@ -163,7 +163,8 @@ class Supervisor:
             )
         except OSError as exc:
             self.say(f"{mp.spec.name}: cannot start {mp.argv[0]}: {exc.strerror}")
-            self._died(mp, 127, time.monotonic())
+            mp.started_at = time.monotonic()  # it ran for 0 s (not since the clock's epoch)
+            self._died(mp, 127, mp.started_at)
             return
         mp.state = "starting" if mp.spec.heartbeat else "running"
         mp.started_at = time.monotonic()

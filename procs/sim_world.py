@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as exc:
         print(f"sim_world: cannot create the SoftHand pty at {args.pty_link}: {exc}", file=sys.stderr)
         return 2
-    arm: dict = {"msg": None}
+    arm: dict = {"msg": None, "used": None}
     ended: dict = {"at": None}
     bus.subscribe(SIM_ARM, msgs.sim_arm_t, lambda m, c, t: arm.__setitem__("msg", m))
 
@@ -122,7 +122,9 @@ def main(argv: list[str] | None = None) -> int:
         bus.drain(200)
         # -- one physics step ------------------------------------------------------------------
         m = arm["msg"]
-        motion = HandMotion.from_tcp(m.tcp_pose, m.tcp_speed, m.tcp_accel) if m is not None else None
+        motion = None  # None: the world keeps the hand's last motion (SIM_ARM comes at 125 Hz, steps at 1 kHz)
+        if m is not None and m is not arm["used"]:
+            motion, arm["used"] = HandMotion.from_tcp(m.tcp_pose, m.tcp_speed, m.tcp_accel), m
         world.step(dt, motion)
         fw.poll()
         steps += 1
@@ -156,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         if ended["at"] is not None and args.next_trial_s > 0 and time.monotonic() - ended["at"] > args.next_trial_s:
             ended["at"] = None
             world, op = new_trial(world.plant)
+            arm["used"] = None  # the new world starts from rest: give it the arm's motion at its first step
             for tick in (contact_tick, marker_tick, object_tick):  # the new world's clock starts at 0
                 tick.next = 0.0
             log.info("trial %d: new object offered", trial[0])

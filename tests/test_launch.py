@@ -220,3 +220,31 @@ def test_wrong_fingerprint_is_counted_and_the_process_goes_on(lcm_url: str, proc
 def test_parse_profile_defaults_apply() -> None:
     prof = parse_profile('[defaults]\nrestart = "always"\n[[process]]\nname = "a"\ncmd = ["a.py"]\n')
     assert prof.process("a").restart == "always"
+
+
+@pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="no autogroup scheduling on this kernel")
+def test_nice_takes_effect_under_autogroup_scheduling(tmp_path: Path, lcm_url: str) -> None:
+    # Each process starts its own session, hence (autogroup) its own scheduling group, where a plain
+    # setpriority() only ranks it within the group. The supervisor must set the group's nice too.
+    script = tmp_path / "show_nice.py"
+    script.write_text("import os\nprint('NICE', os.getpriority(os.PRIO_PROCESS, 0), "
+                      "open('/proc/self/autogroup').read())\n")
+    prof = tmp_path / "p.toml"
+    prof.write_text(f"""
+[profile]
+name = "nice"
+release_wait_s = 0.0
+
+[[process]]
+name = "polite"
+cmd = ["{script}"]
+restart = "never"
+heartbeat = false
+nice = 7
+""")
+    r = subprocess.run([sys.executable, "launch.py", "--profile", str(prof), "--no-colour", "--duration", "2"],
+                       cwd=ROOT, env=dict(os.environ, LCM_DEFAULT_URL=lcm_url), capture_output=True, text=True,
+                       timeout=30)
+    line = next((ln for ln in r.stdout.splitlines() if "NICE" in ln), "")
+    assert line.split("NICE", 1)[1].split()[0] == "7", r.stdout
+    assert line.rstrip().endswith("nice 7"), r.stdout  # the autogroup's own nice
