@@ -190,3 +190,18 @@ def die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, int(_signal.SIGTERM), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass  # not Linux: nothing to do
+
+
+def set_timer_slack(ns: int) -> bool:
+    """Let this thread's timed waits (sleep, select and poll timeouts) end up to `ns` late (Linux prctl
+    PR_SET_TIMERSLACK); threads created afterwards inherit it. Waking on data is not delayed.
+
+    For processes whose libraries poll: ur_rtde's receive threads test the socket and sleep ~0.1 ms in a
+    loop, which cost the executive ~19 % of a core in system time (docs/reliability.md); with 1 ms of
+    slack the kernel coalesces those wake-ups. True if it took."""
+    import ctypes
+
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(29, int(ns), 0, 0, 0) == 0  # 29 = PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False

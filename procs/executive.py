@@ -24,13 +24,13 @@ from gentlegrasp.channels import (
     HANDOVER_TARGET,
 )
 from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
-from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, setup_logging
+from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, set_timer_slack, setup_logging
 
 log = logging.getLogger("executive")
 HB = msgs.heartbeat_t
 
 
-def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_hz: float):
+def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_hz: float, control_hz: float):
     """Connect ur_rtde receive + control interfaces, retrying until timeout; clear error otherwise."""
     import rtde_control
     import rtde_receive
@@ -40,7 +40,7 @@ def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_
     while not stop and time.monotonic() < end:
         try:
             rcv = rtde_receive.RTDEReceiveInterface(host, receive_hz)
-            ctl = rtde_control.RTDEControlInterface(host)
+            ctl = rtde_control.RTDEControlInterface(host, control_hz)
             return rcv, ctl
         except RuntimeError as exc:
             last = str(exc)
@@ -58,6 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=200.0, help="loop rate, Hz")
     ap.add_argument("--receive-hz", type=float, default=125.0,
                     help="RTDE state rate for the executive (-1 = the controller's full rate, 500 Hz on e-Series)")
+    ap.add_argument("--control-hz", type=float, default=-1.0,
+                    help="RTDE rate of the control interface (-1 = the controller's full rate; 125 = a CB-series UR5)")
     ap.add_argument("--stop-decel", type=float, default=2.0, help="stopL deceleration, m/s^2")
     ap.add_argument("--rtde-watchdog-hz", type=float, default=0.0,
                     help="ur_rtde watchdog: the control script stops the arm when this process has not kicked it "
@@ -65,8 +67,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--estop-rearm-s", type=float, default=3.0,
                     help="after an ESTOP is released, the next handover starts only once it has stayed released "
                     "this long: releasing an E-stop must not by itself restart the machine (ISO 13850)")
+    ap.add_argument("--timer-slack-us", type=float, default=1000.0,
+                    help="timer slack for this process's threads, ur_rtde's included (0 = the kernel's default): "
+                    "its receive threads poll the socket, and 1 ms lets the kernel coalesce those wake-ups")
     args = ap.parse_args(argv)
     setup_logging(args.log_level, args.name)
+    if args.timer_slack_us > 0:  # before ur_rtde starts its threads, which inherit it
+        set_timer_slack(int(args.timer_slack_us * 1000))
     stop = StopFlag().install()
     try:
         bus = Bus(args.lcm_url, name=args.name)
@@ -78,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     latest.track(HANDOVER_TARGET, msgs.handover_target_t).track(GRASP_STATE, msgs.grasp_state_t)
     latest.track(HAND_STATE, msgs.hand_state_t)
     estop = {"engaged": False, "released": time.monotonic()}  # released: when it was last released
-    rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz)
+    rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz, args.control_hz)
 
     def on_estop(m: msgs.estop_t, _c: str, _t: int) -> None:
         if m.engaged and not estop["engaged"]:

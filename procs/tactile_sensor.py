@@ -128,9 +128,10 @@ def build_parser():
     g.add_argument("--dark-level", type=float, default=6.0, help="mean grey level below which a frame is dark")
     g.add_argument("--preview-hz", type=float, default=2.0, help="preview image rate (0 = none)")
     g.add_argument("--preview-size", type=int, default=96, help="preview image side, px")
-    g.add_argument("--ssim-backend", choices=("auto", "numba", "opencv"), default="auto",
-                   help="SSIM kernel; both give skimage's value. auto (default): numba when installed, which at "
-                        "256x256 saves ~0.2 ms a frame (0.36 vs 0.59 ms) for ~150 MB and ~0.5 s start-up a process")
+    g.add_argument("--ssim-backend", choices=("auto", "numba", "opencv"), default="opencv",
+                   help="SSIM kernel; both give skimage's value. opencv by default: numba is faster alone (0.36 vs "
+                        "0.59 ms at 256x256) but five sensor processes used no less CPU with it (docs/perf-tactile.md) "
+                        "and costs ~115 MB and ~0.5 s start-up a process (auto: numba if installed)")
     g.add_argument("--cv-threads", type=int, default=1,
                    help="OpenCV worker threads (1: five sensors share the cores; more only adds spin-waiting)")
     g = ap.add_argument_group("simulated TacTip")

@@ -322,10 +322,11 @@ def test_live_trial_agrees_with_batch(tmp_path):
     seed = ex.trial_seed(1, 28, 0)
     live = tool.run_live_trial(spec, 0, seed, "exp2", tmp_path, 300.0, prefix)
     batch = ex.run_exp2(spec, seed)
-    # docs/experiments.md: same placement and outcome, settle within 0.1 s, PMC within 10 mA (two batch
-    # runs of one placement differ by <= 0.04 s and 1 mA); live_health says whether live kept real time
+    # docs/experiments.md: same placement and outcome, settle within 0.15 s, PMC within 10 mA (two batch
+    # runs of one placement differ by <= 0.04 s and 1 mA; five live runs by -0.11..+0.08 s, their hand link
+    # at 250-350 round trips/s against batch's 1 kHz); live_health says whether live kept real time
     why = f"live {live.row()}\nbatch {batch.row()}\nlive system: {live.live_health}"
     assert live.placement == batch.placement, why  # same world seed: the same placement
     assert live.outcome == batch.outcome, why
-    assert abs(live.settle_time_s - batch.settle_time_s) <= 0.1, why
+    assert abs(live.settle_time_s - batch.settle_time_s) <= 0.15, why
     assert abs(live.pmc_ma - batch.pmc_ma) <= 10, why

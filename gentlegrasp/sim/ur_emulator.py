@@ -726,6 +726,7 @@ class Controller:
         self.t0 = time.monotonic()
         self.ticks = 0
         self.events: list[str] = []
+        self.dt = 1.0 / float(getattr(args, "cycle_hz", TICK_HZ))  # the control cycle
 
     # -- program / safety events ------------------------------------------------------------
     @property
@@ -792,13 +793,13 @@ class Controller:
     def tick(self) -> None:
         now = time.monotonic()
         self.vm.step(now)
-        fault = self.arm.step(DT)
+        fault = self.arm.step(self.dt)
         if fault:
             self.protective_stop(fault)
         self.ticks += 1
 
     def timestamp(self) -> float:
-        return self.ticks * DT
+        return self.ticks * self.dt
 
     def snapshot(self) -> dict[str, Any]:
         """Every non-register output field, for this cycle."""
@@ -928,7 +929,7 @@ class RTDEConn(Conn):
         self.out_names: list[str] = []
         self.out_struct: struct.Struct | None = None
         self.out_getters: list[Callable[[dict[str, Any]], Any]] = []
-        self.period = DT
+        self.period = server.ctl.dt
         self.started = False
         self.next_send = 0.0
         self.sent = 0
@@ -969,7 +970,7 @@ class RTDEConn(Conn):
                 self.out_names = names
                 self.out_struct = struct.Struct(">B" + "".join(FMT[t] for t in types))
                 self.out_getters = [ctl.value_getter(n) for n in names]
-                self.period = 1.0 / min(TICK_HZ, max(1.0, freq))
+                self.period = max(ctl.dt, 1.0 / max(1.0, freq))  # at most one packet a cycle
             self._reply(mtype, struct.pack(">B", 0 if missing else 1) + ",".join(types).encode())
         elif mtype == RTDE_CONTROL_PACKAGE_SETUP_INPUTS:
             names = [n.strip() for n in payload.decode("ascii", "replace").split(",") if n.strip()]
@@ -1257,8 +1258,6 @@ class Server:
             tag, obj = key.data
             if tag == "listen":
                 self._accept(obj)
-            elif tag == "bus":
-                self.bus.drain()
             else:
                 conn: Conn = obj
                 if mask & selectors.EVENT_READ and not conn.closed:
@@ -1294,6 +1293,10 @@ class Server:
                 rem = next_tick - time.monotonic()
                 if rem > 0:
                     time.sleep(rem)
+            if self.bus is not None:
+                # ESTOP is read once a cycle (a real UR samples its E-stop input each cycle too); woken by
+                # every datagram, the emulator spent its time on the whole group's ~3,000 messages/s.
+                self.bus.drain(1_000_000)
             self.ctl.tick()
             self._snap = None
             now = time.monotonic()
@@ -1301,10 +1304,10 @@ class Server:
                 if isinstance(c, RTDEConn):
                     c.maybe_stream(now, self.snapshot)
             on_tick(self.ctl.ticks)
-            next_tick += DT
+            next_tick += self.ctl.dt
             if now - next_tick > 0.05:  # stalled (machine busy): resume without a burst
                 self.late_ticks += 1
-                next_tick = now + DT
+                next_tick = now + self.ctl.dt
 
     def close(self) -> None:
         for c in list(self.conns):
@@ -1339,7 +1342,9 @@ def build_parser() -> Any:
     ap.add_argument("--rtde-port", type=int, default=30004)
     ap.add_argument("--script-port", type=int, default=30003)
     ap.add_argument("--publish-sim", action="store_true", help="publish SIM_ARM (sim_arm_t) at 125 Hz")
-    ap.add_argument("--sim-rate", type=float, default=125.0, help="SIM_ARM rate, Hz (divides 500)")
+    ap.add_argument("--sim-rate", type=float, default=125.0, help="SIM_ARM rate, Hz (divides the cycle rate)")
+    ap.add_argument("--cycle-hz", type=float, default=TICK_HZ,
+                    help="control cycle and fastest RTDE rate: 500 (e-Series, default) or 125 (CB-series UR5)")
     ap.add_argument("--ignore-estop", action="store_true",
                     help="do not act on LCM ESTOP, as a real UR controller (which hears no LCM): only the "
                     "client's stopL over RTDE stops the arm (to test and measure that path)")
@@ -1411,11 +1416,9 @@ def main(argv: list[str] | None = None) -> int:
         if hb is not None:
             hb.set(msgs.heartbeat_t.FAULT, f"cannot listen on {args.host}: {exc.strerror or exc}")
         return 2
-    if bus is not None:
-        server.sel.register(bus.fileno(), selectors.EVENT_READ, ("bus", None))
     log.info("UR5 emulator on %s: dashboard %d, RTDE %d, script %d%s", args.host, args.dashboard_port,
              args.rtde_port, args.script_port, ", publishing SIM_ARM" if args.publish_sim else "")
-    sim_every = max(1, round(TICK_HZ / max(1.0, args.sim_rate)))
+    sim_every = max(1, round(1.0 / ctl.dt / max(1.0, args.sim_rate)))
 
     def on_tick(ticks: int) -> None:
         if bus is None:
