@@ -49,6 +49,13 @@ def _flood(run: SystemRun, seconds: float, make) -> int:  # noqa: ANN001
     return n
 
 
+def kill_tracker(run: SystemRun, m: dict) -> None:
+    k = run.kill("aruco_tracker")
+    m["tracker killed"] = k.utime * 1e-6
+    run.wait_back(k, 60)
+    m["tracker back"] = k.back_utime * 1e-6
+
+
 def _run(tmp: Path) -> HandoverScenario:
     profile = faults.derive_profile(tmp / "handover.toml", name="faults-handover", stop_when="",
                                     options={"executive": {"--trials": "4"}, "logger": LOGGER_RAW})
@@ -90,10 +97,7 @@ def _run(tmp: Path) -> HandoverScenario:
         sc.info["jump_frames"] = _flood(run, 2.0, jumping)
         m["jump end"] = now_utime() * 1e-6
         if run.phase == S.APPROACH:
-            k = run.kill("aruco_tracker")
-            m["tracker killed"] = k.utime * 1e-6
-            run.wait_back(k, 60)
-            m["tracker back"] = k.back_utime * 1e-6
+            kill_tracker(run, m)
         # a carry, in this or (if this one aborts on a loaded machine) a later handover
         try:
             run.wait_for(lambda: run.phase == S.CARRY, 400, "a carry")
@@ -119,6 +123,12 @@ def _run(tmp: Path) -> HandoverScenario:
                 return ok
 
             run.wait_for(ended, 120, "the restarted executive finishing the handover")
+        if "tracker killed" not in m:  # the approach ended within the marker faults: kill it in a later one
+            try:
+                run.wait_for(lambda: run.phase == S.APPROACH and run.arm_speed > 0.01, 120, "a later approach")
+                kill_tracker(run, m)
+            except AssertionError:
+                pass  # no later approach: test_tracker_kill_during_the_approach says so
     finally:
         run.stop()
     sc.view = LogView.load(run.log)
@@ -193,8 +203,13 @@ def test_markers_lost_and_jumping_never_give_a_phantom_target(ho: HandoverScenar
     assert len(jump) and np.mean(jump[:, 1] == 0) > 0.15, "targets stayed valid with marker C jumping"
     off = [_points_at(v, ho.info["truth_d"], r) for r in np.vstack([lost, jump]) if r[1] == 1]
     assert all(d < 0.06 for d in off), f"a valid target pointed {max(off):.2f} m away from the operator"
-    for t_status, _t in _plans(v):
-        assert not (m["lost"] + 0.3 < t_status < m["jump end"]), "planned during the marker fault"
+    # A plan during the fault is right if its target came from a real frame (the world's own SIM_MARKERS
+    # still reach the tracker now and then, more often the faster it runs): it must point at the operator.
+    for t_status, t_target in _plans(v):
+        if m["lost"] + 0.3 < t_status < m["jump end"]:
+            row = v.targets[np.argmin(np.abs(v.targets[:, 0] - t_target))]
+            d = _points_at(v, ho.info["truth_d"], row)
+            assert d < 0.06, f"planned during the marker fault on a target {d:.2f} m from the operator"
     report("markers", lost_valid_fraction=round(float(np.mean(lost[:, 1])), 3),
            jump_valid_fraction=round(float(np.mean(jump[:, 1])), 3), lost_frames=ho.info["lost_frames"],
            jump_frames=ho.info["jump_frames"], valid_goal_error_m=round(max(off, default=0.0), 3))
