@@ -315,6 +315,7 @@ class ObjectContact:
         self.present = True
         self._travel = self.hand.travel_mm
         self._palm_c = np.array(self.hand.palm_contact_closure, dtype=float)
+        self._lateral_sine: dict[bool, np.ndarray] = {}
 
     # -- geometry of the object's displacement ---------------------------------------------------
     @property
@@ -445,10 +446,17 @@ class ObjectContact:
         return np.where(p_obj > 0.0, self.object_spring.stiffness(p_obj), 0.0)
 
     def lateral_sine(self) -> np.ndarray:
-        """Sine of each contact normal's tilt across the palm (0 = square on, 1 = on the object's side)."""
-        g = self.geometry
-        reach = 0.5 * np.maximum(g.wrap_mm, 1.0) + self.hand.tip_radius_mm
-        return np.where(g.on_object & self.present, np.clip(g.lateral_mm / reach, -1.0, 1.0), 0.0)
+        """Sine of each contact normal's tilt across the palm (0 = square on, 1 = on the object's side).
+        Fixed by the placement: computed once for each value of `present` (the world asks every step)."""
+        key = bool(self.present)
+        cached = self._lateral_sine.get(key)
+        if cached is None:
+            g = self.geometry
+            reach = 0.5 * np.maximum(g.wrap_mm, 1.0) + self.hand.tip_radius_mm
+            cached = np.where(g.on_object & key, np.clip(g.lateral_mm / reach, -1.0, 1.0), 0.0)
+            cached.setflags(write=False)
+            self._lateral_sine[key] = cached
+        return cached
 
     def contact_position(self, closure: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Contact centre on each tip, (x along the finger -1 base .. +1 tip end, y across -1..1)."""

@@ -407,12 +407,18 @@ class World:
         # --- shear on each skin (renderer): the fingertips' share of the friction load ------------
         if f_tot > 0 and cap_lin > 0:
             tips = lin * min(1.0, mu * f_tot / cap_lin)  # the palm's friction carries the rest
-            t_tip = np.array([tips[0] + tips[2], tips[1]])  # normal load carried by friction runs along the finger
-            share = f[:, None] / f_tot * t_tip[None, :]
-            cap = (mu * f)[:, None]
-            mag = np.linalg.norm(share, axis=1, keepdims=True)
-            share = np.where(mag > cap, share * cap / np.maximum(mag, 1e-12), share)
-            self._shear = share / p.skin_shear_stiffness_n_per_mm
+            t0, t1 = float(tips[0] + tips[2]), float(tips[1])  # normal load carried by friction runs along the finger
+            # per finger, in scalars (the same operations as the array form, in the same order)
+            k_skin = p.skin_shear_stiffness_n_per_mm
+            rows = []
+            for fi in f.tolist():
+                s0, s1 = fi / f_tot * t0, fi / f_tot * t1
+                cap = mu * fi
+                mag = math.sqrt(s0 * s0 + s1 * s1)
+                if mag > cap:
+                    s0, s1 = s0 * cap / max(mag, 1e-12), s1 * cap / max(mag, 1e-12)
+                rows.append((s0 / k_skin, s1 / k_skin))
+            self._shear = np.array(rows)
         else:
             self._shear = np.zeros((NUM_FINGERS, 2))
 
