@@ -64,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rtde-watchdog-hz", type=float, default=0.0,
                     help="ur_rtde watchdog: the control script stops the arm when this process has not kicked it "
                     "for 1/HZ s (it died or hung); 0 = off. Needs the executive scheduled reliably (rt_priority)")
+    ap.add_argument("--trial-gap-s", type=float, default=0.0,
+                    help="with --trials > 1, wait this long after a handover ends before the next: started at once,"
+                    " the arm went to where the last operator's retreating hand was and waited there in vain")
     ap.add_argument("--estop-rearm-s", type=float, default=3.0,
                     help="after an ESTOP is released, the next handover starts only once it has stayed released "
                     "this long: releasing an E-stop must not by itself restart the machine (ISO 13850)")
@@ -105,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     period = 1.0 / args.rate
     next_status = 0
     last_phase = -1
+    ended_at = 0.0  # when the current handover ended (monotonic s), 0 while it runs
     moving = False
     grasp_mode: int | None = None
     while not stop:
@@ -179,8 +183,13 @@ def main(argv: list[str] | None = None) -> int:
             next_status = now + 100_000
             bus.publish(HANDOVER_STATUS, exe.status(now))
         clear_s = time.monotonic() - estop["released"]
+        if exe.phase in (msgs.handover_status_t.DONE, msgs.handover_status_t.ABORTED):
+            ended_at = ended_at or time.monotonic()
+        else:
+            ended_at = 0.0
         if next_trial_due(exe.phase, trial, args.trials, estop["engaged"], x.arm_fault,
-                          clear_s=clear_s, rearm_s=args.estop_rearm_s):
+                          clear_s=clear_s, rearm_s=args.estop_rearm_s,
+                          since_end_s=time.monotonic() - ended_at, gap_s=args.trial_gap_s):
             trial += 1
             exe = Executive(ExecutiveConfig(), trial=trial)
             grasp_mode = None
@@ -267,12 +276,15 @@ def wait_period(bus: Bus, t_end: float) -> None:
 
 
 def next_trial_due(phase: int, trial: int, trials: int, estop_engaged: bool, arm_fault: str = "",
-                   clear_s: float = float("inf"), rearm_s: float = 0.0) -> bool:
+                   clear_s: float = float("inf"), rearm_s: float = 0.0, since_end_s: float = float("inf"),
+                   gap_s: float = 0.0) -> bool:
     """Start the next handover after one ended, but never while the ESTOP is engaged or the arm is faulted
     (protective stop, RTDE lost): every step would abort at once and use up the remaining trials. After an
-    ESTOP release (clear_s ago) the next handover waits rearm_s: a pulsed or bouncing ESTOP starts nothing."""
+    ESTOP release (clear_s ago) the next handover waits rearm_s: a pulsed or bouncing ESTOP starts nothing.
+    It also waits gap_s after the last one ended (since_end_s ago): the next person needs time to come."""
     ended = phase in (msgs.handover_status_t.DONE, msgs.handover_status_t.ABORTED)
-    return ended and trial < trials and not estop_engaged and not arm_fault and clear_s >= rearm_s
+    return (ended and trial < trials and not estop_engaged and not arm_fault and clear_s >= rearm_s
+            and since_end_s >= gap_s)
 
 
 def publish_request(bus: Bus, now: int, mode: int, source: str) -> None:

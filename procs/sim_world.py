@@ -88,12 +88,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim_world: cannot create the SoftHand pty at {args.pty_link}: {exc}", file=sys.stderr)
         return 2
     arm: dict = {"msg": None, "used": None}
-    ended: dict = {"at": None}
+    ended: dict = {"at": None, "was": False}
     bus.subscribe(SIM_ARM, msgs.sim_arm_t, lambda m, c, t: arm.__setitem__("msg", m))
 
     def on_status(m: msgs.handover_status_t, _c: str, _t: int) -> None:
-        if m.phase in (S.DONE, S.ABORTED) and ended["at"] is None:
+        # On the handover's end, not on every status that repeats it: the executive keeps publishing DONE
+        # until it starts the next one, and each repeat used to offer yet another object, resetting the
+        # operator while the arm was on its way (soak: most handovers then failed with no object placed).
+        now_ended = m.phase in (S.DONE, S.ABORTED)
+        if now_ended and not ended["was"] and ended["at"] is None:
             ended["at"] = time.monotonic()
+        ended["was"] = now_ended
 
     bus.subscribe(HANDOVER_STATUS, msgs.handover_status_t, on_status)
     dt = 1.0 / args.rate

@@ -218,6 +218,9 @@ def test_executive_starts_no_new_trial_while_the_estop_is_engaged() -> None:
     # an ESTOP released 0.25 s ago (a pulse, a bounce) starts nothing; released for longer than the re-arm time does
     assert not exe.next_trial_due(S.ABORTED, 1, 3, False, clear_s=0.25, rearm_s=3.0)
     assert exe.next_trial_due(S.ABORTED, 1, 3, False, clear_s=3.5, rearm_s=3.0)
+    # the gap after a handover before the next (the next operator has to come first)
+    assert not exe.next_trial_due(S.DONE, 1, 3, False, since_end_s=1.0, gap_s=3.0)
+    assert exe.next_trial_due(S.DONE, 1, 3, False, since_end_s=3.1, gap_s=3.0)
 
 
 def test_executive_period_wait_does_not_spin() -> None:

@@ -168,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--profile", default=str(faults.SIM_PROFILE))
     ap.add_argument("--trials", type=int, default=100000, help="executive --trials (handovers to repeat)")
+    ap.add_argument("--trial-gap-s", type=float, default=3.0,
+                    help="executive --trial-gap-s: after a handover the world offers the next object 2 s later "
+                    "(sim_world --next-trial-s); starting sooner sent the arm to the last operator's retreating hand")
     ap.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="passed on to launch.py")
     ap.add_argument("--sample-s", type=float, default=10.0, help="RSS/CPU sampling period")
     ap.add_argument("--warmup-s", type=float, default=60.0, help="RSS growth is fitted after this")
@@ -180,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="gentlegrasp-soak-"))
     profile = faults.derive_profile(work / "soak.toml", a.profile, name="soak", stop_when="",
-                                    options={"executive": {"--trials": str(a.trials)}})
+                                    options={"executive": {"--trials": str(a.trials),
+                                                           "--trial-gap-s": str(a.trial_gap_s)}})
     url = resolve_url(a.lcm_url)
     bus = Bus(url, name="soak")
     soak = Soak(bus, a.sample_s, a.warmup_s)
