@@ -250,6 +250,11 @@ class ArmWitness:
 @dataclass
 class PlausibilityConfig:
     max_speed_mps: float = 1.5  # a marker moving faster than this between frames is a jump
+    # ... and so is one farther than this from the last accepted (or candidate) position, however long
+    # ago: a speed gate alone widens with the time since the last good frame (0.75 m after 0.5 s), and
+    # spurious detections 25-60 cm away were then taken for the hand having moved there. A hand that
+    # really moved that far while hidden is re-anchored by confirm_frames consistent frames.
+    max_jump_m: float = 0.10
     max_age_s: float = 0.2  # a frame older than this when processed is stale
     min_range_m: float = 0.15  # marker distance from the camera, m
     max_range_m: float = 2.0
@@ -348,8 +353,9 @@ class PlausibilityFilter:
                 return ""
             return f"acquiring: {len(tr.candidates)} of {cfg.acquire_frames} consistent frames"
         dt = max((utime - tr.utime) * 1e-6, 1e-6)
-        speed = float(np.linalg.norm(p - tr.p)) / dt
-        if speed <= cfg.max_speed_mps:
+        dist = float(np.linalg.norm(p - tr.p))
+        speed = dist / dt
+        if speed <= cfg.max_speed_mps and dist <= cfg.max_jump_m:
             tr.p, tr.utime, tr.candidates = p, utime, []
             return ""
         # A jump. If the new positions agree with each other for confirm_frames frames, the marker
@@ -358,15 +364,16 @@ class PlausibilityFilter:
         if len(tr.candidates) >= cfg.confirm_frames:
             tr.p, tr.utime, tr.candidates = p, utime, []
             return ""
-        jump = float(np.linalg.norm(p - tr.p))
-        return f"jumped {100 * jump:.1f} cm in {1e3 * dt:.0f} ms ({speed:.1f} m/s > {cfg.max_speed_mps:.1f} m/s)"
+        return (f"jumped {100 * dist:.1f} cm in {1e3 * dt:.0f} ms (limits {cfg.max_speed_mps:.1f} m/s, "
+                f"{100 * cfg.max_jump_m:.0f} cm)")
 
     def _add_candidate(self, tr: _Track, utime: int, p: Array) -> None:
         """A position waiting for confirmation; one inconsistent with the previous candidate starts over."""
         if tr.candidates:
             cu, cp = tr.candidates[-1]
             cdt = max((utime - cu) * 1e-6, 1e-6)
-            if float(np.linalg.norm(p - cp)) / cdt > self.cfg.max_speed_mps:
+            d = float(np.linalg.norm(p - cp))
+            if d / cdt > self.cfg.max_speed_mps or d > self.cfg.max_jump_m:
                 tr.candidates = []
         tr.candidates.append((utime, p))
 

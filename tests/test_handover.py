@@ -167,6 +167,36 @@ def test_filter_rejects_jumps_then_reanchors():
     assert not v.valid and "jumped" in v.reason
 
 
+def test_filter_a_slow_looking_jump_after_a_gap_is_still_a_jump():
+    # Frames with a spurious marker C were rejected for 0.4 s; a speed gate alone would then pass a
+    # detection 30 cm away (0.75 m/s), as the fault suite found. Spurious positions scattered 25-60 cm
+    # around never confirm each other either; a hand that really moved is re-anchored by 3 frames.
+    f = ho.PlausibilityFilter(ho.PlausibilityConfig())  # the tracker's defaults (3 frames to acquire)
+    dt = 66_667
+    a = _pose_at([0, 0, 0.8])
+    for k in range(3):
+        v = f.update(1_000_000 + (k - 2) * dt, 1_000_000 + (k - 2) * dt + 1000, {"A": a, "C": _pose_at([0.2, 0, 0.9])})
+    assert v.valid, v.reason
+    u = 1_000_000
+    v = f.update(u + 400_000, u + 401_000, {"A": a, "C": _pose_at([0.5, 0, 0.9])})
+    assert not v.valid and "marker C jumped 30.0 cm" in v.reason
+    rng = np.random.default_rng(3)
+    t = u + 400_000
+    for _ in range(30):  # spurious detections near each other in time, scattered in space
+        t += dt // 2
+        d = rng.normal(size=3)
+        d *= rng.uniform(0.25, 0.6) / np.linalg.norm(d)
+        p = np.array([0.2, 0, 0.9]) + d
+        if not 0.15 <= np.linalg.norm(p) <= 2.0:
+            continue
+        assert not f.update(t, t + 1000, {"A": a, "C": _pose_at(p)}).valid
+    for k in range(1, 3):  # the hand really is at a new place: the third consistent frame re-anchors
+        t += dt
+        assert not f.update(t, t + 1000, {"A": a, "C": _pose_at([0.5, 0, 0.9 + 0.005 * k])}).valid
+    t += dt
+    assert f.update(t, t + 1000, {"A": a, "C": _pose_at([0.5, 0, 0.915])}).valid
+
+
 def test_filter_acquires_only_on_consistent_frames_never_on_one_spurious_detection():
     """After an occlusion (no pose for reacquire_s) the first detection is not trusted outright: one
     spurious glove marker 25 cm away, seen first, used to come through as a valid target."""
