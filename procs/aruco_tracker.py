@@ -382,6 +382,8 @@ def build_parser() -> Any:
     ap.add_argument("--supersample", type=int, default=3, help="sim render oversampling")
     ap.add_argument("--seed", type=int, default=0, help="sim noise seed")
     ap.add_argument("--max-speed", type=float, default=1.5, help="marker jump threshold, m/s")
+    ap.add_argument("--max-jump", type=float, default=0.10,
+                    help="and farther than this (m) from the last accepted position, however long ago, is a jump")
     ap.add_argument("--max-age", type=float, default=0.2, help="stale frame threshold, s")
     ap.add_argument("--min-range", type=float, default=0.15)
     ap.add_argument("--max-range", type=float, default=2.0)
@@ -424,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
             K, dist, _ = load_calibration(args.calibration)
         elif args.source == "opencv":
             raise ConfigError("--source opencv needs --calibration FILE (K and dist of that camera)")
-        fcfg = ho.PlausibilityConfig(max_speed_mps=args.max_speed, max_age_s=args.max_age,
+        fcfg = ho.PlausibilityConfig(max_speed_mps=args.max_speed, max_jump_m=args.max_jump, max_age_s=args.max_age,
                                      min_range_m=args.min_range, max_range_m=args.max_range,
                                      max_reproj_px=args.max_reproj)
         arm = ho.ArmWitness(args.arm_check) if args.arm_check > 0 else None
