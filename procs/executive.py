@@ -30,7 +30,7 @@ log = logging.getLogger("executive")
 HB = msgs.heartbeat_t
 
 
-def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_hz: float, control_hz: float):
+def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_hz: float):
     """Connect ur_rtde receive + control interfaces, retrying until timeout; clear error otherwise."""
     import rtde_control
     import rtde_receive
@@ -40,7 +40,7 @@ def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_
     while not stop and time.monotonic() < end:
         try:
             rcv = rtde_receive.RTDEReceiveInterface(host, receive_hz)
-            ctl = rtde_control.RTDEControlInterface(host, control_hz)
+            ctl = rtde_control.RTDEControlInterface(host)
             return rcv, ctl
         except RuntimeError as exc:
             last = str(exc)
@@ -58,15 +58,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=200.0, help="loop rate, Hz")
     ap.add_argument("--receive-hz", type=float, default=125.0,
                     help="RTDE state rate for the executive (-1 = the controller's full rate, 500 Hz on e-Series)")
-    ap.add_argument("--control-hz", type=float, default=-1.0,
-                    help="RTDE rate of the control interface (-1 = the controller's full rate; 125 = a CB-series UR5)")
     ap.add_argument("--stop-decel", type=float, default=2.0, help="stopL deceleration, m/s^2")
     ap.add_argument("--rtde-watchdog-hz", type=float, default=0.0,
                     help="ur_rtde watchdog: the control script stops the arm when this process has not kicked it "
                     "for 1/HZ s (it died or hung); 0 = off. Needs the executive scheduled reliably (rt_priority)")
     ap.add_argument("--trial-gap-s", type=float, default=0.0,
-                    help="with --trials > 1, wait this long after a handover ends before the next: started at once,"
-                    " the arm went to where the last operator's retreating hand was and waited there in vain")
+                    help="with --trials > 1, wait this long after a handover ends before the next, so that the "
+                    "next operator is reaching when the approach is planned")
     ap.add_argument("--estop-rearm-s", type=float, default=3.0,
                     help="after an ESTOP is released, the next handover starts only once it has stayed released "
                     "this long: releasing an E-stop must not by itself restart the machine (ISO 13850)")
@@ -88,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     latest.track(HANDOVER_TARGET, msgs.handover_target_t).track(GRASP_STATE, msgs.grasp_state_t)
     latest.track(HAND_STATE, msgs.hand_state_t)
     estop = {"engaged": False, "released": time.monotonic()}  # released: when it was last released
-    rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz, args.control_hz)
+    rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz)
 
     def on_estop(m: msgs.estop_t, _c: str, _t: int) -> None:
         if m.engaged and not estop["engaged"]:

@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=100000, help="executive --trials (handovers to repeat)")
     ap.add_argument("--trial-gap-s", type=float, default=3.0,
                     help="executive --trial-gap-s: after a handover the world offers the next object 2 s later "
-                    "(sim_world --next-trial-s); starting sooner sent the arm to the last operator's retreating hand")
+                    "(sim_world --next-trial-s), and the arm should plan on that operator (docs/reliability.md)")
     ap.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="passed on to launch.py")
     ap.add_argument("--sample-s", type=float, default=10.0, help="RSS/CPU sampling period")
     ap.add_argument("--warmup-s", type=float, default=60.0, help="RSS growth is fitted after this")

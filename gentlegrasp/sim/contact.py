@@ -374,7 +374,7 @@ class ObjectContact:
                     tol_n: float) -> tuple[np.ndarray, np.ndarray]:
         """gentlegrasp.plant.solve_link_equilibrium for this model, finger by finger in scalars: the same
         safeguarded Newton iteration, the same numbers (each finger's root depends on its own closure
-        only, so solving them one at a time changes nothing), about three times faster."""
+        only, so solving them one at a time changes nothing), without numpy's per-call cost."""
         on = (self.geometry.on_object & self.present).tolist()
         travel, k = self._travel, link_stiffness_n
         base, appr = self._base_obj.tolist(), np.broadcast_to(self._approach, (NUM_FINGERS,)).tolist()
@@ -383,13 +383,14 @@ class ObjectContact:
         free_l = np.asarray(free, dtype=float).tolist()
         guess_l = None if guess is None else np.asarray(guess, dtype=float).tolist()
         q_out, f_out = [0.0] * NUM_FINGERS, [0.0] * NUM_FINGERS
+        obj0, palm0 = obj.force1(0.0), palm.force1(0.0)  # the spring not pressed (added as the array form does)
 
         def force(i: int, q: float) -> tuple[float, float]:  # (F, dF/dq) of finger i at closure q
             if on[i]:
                 p = q * travel + base[i] + appr[i]  # the order penetration_mm adds them in
-                return obj.force1(p) + palm.force1(0.0), obj.stiffness1(p) * travel
+                return obj.force1(p) + palm0, obj.stiffness1(p) * travel
             p = (q - palm_c[i]) * travel
-            return obj.force1(0.0) + palm.force1(p), palm.stiffness1(p) * travel
+            return obj0 + palm.force1(p), palm.stiffness1(p) * travel
 
         for i in range(NUM_FINGERS):
             fr = free_l[i]

@@ -416,7 +416,8 @@ class World:
                 cap = mu * fi
                 mag = math.sqrt(s0 * s0 + s1 * s1)
                 if mag > cap:
-                    s0, s1 = s0 * cap / max(mag, 1e-12), s1 * cap / max(mag, 1e-12)
+                    m = max(mag, 1e-12)
+                    s0, s1 = s0 * cap / m, s1 * cap / m
                 rows.append((s0 / k_skin, s1 / k_skin))
             self._shear = np.array(rows)
         else:
