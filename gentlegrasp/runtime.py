@@ -155,6 +155,20 @@ def realtime_setup(priority: int = 0, cpu: int | None = None) -> str:
     return ", ".join(notes)
 
 
+def thread_fifo(priority: int) -> str:
+    """SCHED_FIFO for the calling thread only, with SCHED_RESET_ON_FORK: threads a library starts later
+    (ur_rtde's, on a reconnect) begin on normal scheduling. For a process whose libraries poll in their
+    own threads (they would take whole cores at real-time priority, where timer slack does not apply)
+    but whose main thread must answer an ESTOP at once. Returns a note for the log."""
+    if priority <= 0:
+        return "normal scheduling"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    except (PermissionError, OSError) as exc:
+        return f"no SCHED_FIFO ({exc.strerror})"
+    return f"main thread SCHED_FIFO {priority}"
+
+
 def base_parser(description: str, name: str) -> argparse.ArgumentParser:
     """Options every process shell takes: its name, the LCM URL, log level."""
     ap = argparse.ArgumentParser(description=description)

@@ -1,7 +1,9 @@
 """UR5 executive: runs the handover state machine (gentlegrasp.executive) against a UR controller with ur_rtde.
 
 The same code drives the emulated controller in simulation (127.0.0.1) and a real UR5 (its address from
-the profile). ESTOP is handled in the main loop's bus wait, so the arm is stopped within one bus wakeup.
+the profile). ESTOP is handled in the main loop's bus wait, so the arm is stopped within one bus wakeup;
+with --priority that thread (alone: ur_rtde's own threads stay on normal scheduling) is real-time, so the
+wakeup does not wait behind the rest of the machine.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from gentlegrasp.channels import (
     HANDOVER_TARGET,
 )
 from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
-from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, set_timer_slack, setup_logging
+from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, set_timer_slack, setup_logging, thread_fifo
 
 log = logging.getLogger("executive")
 HB = msgs.heartbeat_t
@@ -71,6 +73,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timer-slack-us", type=float, default=1000.0,
                     help="timer slack for this process's threads, ur_rtde's included (0 = the kernel's default): "
                     "its receive threads poll the socket, and 1 ms lets the kernel coalesce those wake-ups")
+    ap.add_argument("--priority", type=int, default=0,
+                    help="SCHED_FIFO priority for the main thread (the ESTOP, the state machine, the RTDE "
+                    "commands), set after ur_rtde has started its threads, which stay on normal scheduling; "
+                    "0 = normal scheduling")
     args = ap.parse_args(argv)
     setup_logging(args.log_level, args.name)
     if args.timer_slack_us > 0:  # before ur_rtde starts its threads, which inherit it
@@ -87,12 +93,16 @@ def main(argv: list[str] | None = None) -> int:
     latest.track(HAND_STATE, msgs.hand_state_t)
     estop = {"engaged": False, "released": time.monotonic()}  # released: when it was last released
     rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz)
+    log.info("scheduling: %s", thread_fifo(args.priority))  # after connect: ur_rtde's threads stay normal
 
-    def on_estop(m: msgs.estop_t, _c: str, _t: int) -> None:
+    def on_estop(m: msgs.estop_t, _c: str, recv: int) -> None:
         if m.engaged and not estop["engaged"]:
             estop["engaged"] = True
+            sent = now_utime()
             arm_stop(ctl, 10.0)  # stop at once, in this thread: no wait for the next tick
-            log.warning("ESTOP from %s: %s; arm stopped", m.source, m.reason)
+            log.warning("ESTOP from %s: %s; arm stop sent %.1f ms after the ESTOP's utime (its handler "
+                        "ran at %.1f ms; stopL returned after %.1f ms more)", m.source, m.reason,
+                        (sent - m.utime) / 1e3, (recv - m.utime) / 1e3, (now_utime() - sent) / 1e3)
         if estop["engaged"] and not m.engaged:
             estop["released"] = time.monotonic()
             log.warning("ESTOP released by %s; the next handover waits %.1f s", m.source, args.estop_rearm_s)

@@ -22,7 +22,7 @@ from gentlegrasp.bus import Bus, BusError, now_utime
 from gentlegrasp.channels import HANDOVER_STATUS, SIM_ARM, SIM_CONTACT, SIM_EVENT, SIM_MARKERS, SIM_OBJECT
 from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, setup_logging
 from gentlegrasp.sim.objects import ObjectSpecError, load_objects, object_by_id
-from gentlegrasp.sim.scene import Operator, SceneConfig, markers_in_camera
+from gentlegrasp.sim.scene import NextOffer, Operator, SceneConfig, markers_in_camera
 from gentlegrasp.sim.softhand_emulator import Firmware, PtyServer
 from gentlegrasp.sim.truth import sim_contact_msg, sim_event_msg, sim_object_msg
 from gentlegrasp.sim.world import HandMotion, World
@@ -88,17 +88,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim_world: cannot create the SoftHand pty at {args.pty_link}: {exc}", file=sys.stderr)
         return 2
     arm: dict = {"msg": None, "used": None}
-    ended: dict = {"at": None, "was": False}
+    offer = NextOffer(args.next_trial_s)
     bus.subscribe(SIM_ARM, msgs.sim_arm_t, lambda m, c, t: arm.__setitem__("msg", m))
 
     def on_status(m: msgs.handover_status_t, _c: str, _t: int) -> None:
-        # On the handover's end, not on every status that repeats it: the executive keeps publishing DONE
-        # until it starts the next one, and each repeat used to offer yet another object, resetting the
-        # operator while the arm was on its way (soak: most handovers then failed with no object placed).
-        now_ended = m.phase in (S.DONE, S.ABORTED)
-        if now_ended and not ended["was"] and ended["at"] is None:
-            ended["at"] = time.monotonic()
-        ended["was"] = now_ended
+        offer.on_status(m.phase in (S.DONE, S.ABORTED), time.monotonic())
 
     bus.subscribe(HANDOVER_STATUS, msgs.handover_status_t, on_status)
     dt = 1.0 / args.rate
@@ -160,8 +154,7 @@ def main(argv: list[str] | None = None) -> int:
                 mk.T_camera_a, mk.T_camera_c = Ta.ravel().tolist(), Tc.ravel().tolist()
                 mk.a_visible, mk.c_visible = True, True
             bus.publish(SIM_MARKERS, mk)
-        if ended["at"] is not None and args.next_trial_s > 0 and time.monotonic() - ended["at"] > args.next_trial_s:
-            ended["at"] = None
+        if offer.due(time.monotonic()):
             world, op = new_trial(world.plant)
             arm["used"] = None  # the new world starts from rest: give it the arm's motion at its first step
             for tick in (contact_tick, marker_tick, object_tick):  # the new world's clock starts at 0

@@ -1,11 +1,13 @@
 """E-stop through the whole simulated system: every actuator path stops, and how fast (measured).
 
 One launch. The UR emulator runs with --ignore-estop, as a real UR controller (which hears no LCM): the
-arm stops only through the executive's ur_rtde stopL, the path being measured. SIM_ARM at 500 Hz
-resolves the arm's deceleration to 2 ms. The first ESTOP comes while the arm carries (or returns) at
-speed with the hand closed; then ESTOP pulses while the hand holds give the controller's and the hand
-driver's latency distributions. The 10 ms target is a measurement reported (docs/reliability.md); on a
-loaded 2-core machine the test asserts generous bounds only.
+arm stops only through the executive's ur_rtde stopL, the path being measured. SIM_ARM is published at
+every controller cycle (125 Hz in the sim profile, as a CB-series UR5), so the first decelerating sample
+is the cycle that acted on the stop. The first ESTOP comes while the arm carries (or returns) at speed
+with the hand closed; ESTOP pulses while the hand holds then give the controller's and the hand
+driver's latency distributions; then the ESTOP is released and engaged again in each of the next
+handovers while the arm moves, for the arm's distribution. The 10 ms target is a measurement reported
+(docs/reliability.md); on a loaded 2-core machine the test asserts generous bounds only.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from faultlib import LOGGER_RAW, LogView, S, SystemRun, faults, report
 from gentlegrasp import channels as C
 
 PULSES = 12
+ARM_STOPS = 4  # more ESTOPs while the arm moves, one per handover
 
 
 @pytest.mark.system
@@ -27,8 +30,8 @@ PULSES = 12
 def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
     profile = faults.derive_profile(
         tmp_path / "estop.toml", name="faults-estop", stop_when="",
-        options={"ur_emulator": {"--ignore-estop": "", "--sim-rate": "500"}, "executive": {"--trials": "4"},
-                 "logger": LOGGER_RAW},
+        options={"ur_emulator": {"--ignore-estop": "", "--sim-rate": "500"},
+                 "executive": {"--trials": str(2 + 2 * ARM_STOPS)}, "logger": LOGGER_RAW},
     )
     with SystemRun(tmp_path, lcm_url, profile) as run:
         # a carry (or, if the grasp did not settle, a return): the arm at speed with the hand closed. On a
@@ -45,11 +48,34 @@ def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
             faults.publish_estop(run.bus, True, "fault test: pulse")
             time.sleep(0.25)
         assert run.trial <= trial + 1, "the executive ran trials while the ESTOP was engaged"
+        arm_stops = 0
+        deadline = time.monotonic() + 240
+        while arm_stops < ARM_STOPS and time.monotonic() < deadline:
+            faults.publish_estop(run.bus, False, "fault test: release for the next handover")
+            last = run.trial
+            try:  # the next handover starts 3 s after the release (--estop-rearm-s); take the arm at speed
+                run.wait_for(lambda last=last: run.trial > last and run.arm_speed > 0.05
+                             and run.phase not in (S.DONE, S.ABORTED), 60, "the arm moving in the next handover")
+            except AssertionError:
+                if run.trial >= 2 + 2 * ARM_STOPS:
+                    break  # out of trials (handovers that aborted before the arm moved)
+                raise
+            moving = run.trial
+            faults.publish_estop(run.bus, True, "fault test: stop the moving arm")
+            arm_stops += 1
+            end = run.wait_phase(S.ABORTED, 10, trial=moving)
+            assert "ESTOP" in end.msg.detail, end.msg.detail
+            time.sleep(1.0)  # the arm comes to rest (< 1.5 s, asserted from the log)
         run.stop()
     v = LogView.load(run.log)
     lat = v.estop_latencies()
-    assert len(lat) == PULSES + 1, [round(r["utime"], 3) for r in lat]
+    assert len(lat) == PULSES + 1 + arm_stops, [round(r["utime"], 3) for r in lat]
+    assert arm_stops >= ARM_STOPS // 2, f"only {arm_stops} of {ARM_STOPS} more ESTOPs found the arm moving"
     first = lat[0]
+    arm = [lat[0]] + [r for r in lat[PULSES + 1:] if np.isfinite(r.get("arm_decel", np.nan))]
+    assert len(arm) >= 1 + ARM_STOPS // 2, lat[PULSES + 1:]
+    for r in arm:  # every stop of a moving arm: braking begins and the arm comes to rest
+        assert r["arm_decel"] < 0.5 and r["arm_stopped"] < 1.5, r
     # the arm was moving and stopped through ur_rtde; the executive aborted
     assert first["arm_speed"] > 0.05
     assert first["arm_decel"] < 0.5 and first["arm_stopped"] < 1.5, first
@@ -65,6 +91,20 @@ def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
     assert len(g) and np.all(g[:, 3] == 3)
     assert v.peak_current() < 500
     report("estop", controller_ms=(ctl * 1e3).round(2).tolist(), hand_driver_ms=(drv * 1e3).round(2).tolist(),
-           arm_decel_ms=round(first["arm_decel"] * 1e3, 2), arm_stopped_ms=round(first["arm_stopped"] * 1e3, 2),
-           arm_speed=round(first["arm_speed"], 3), samples=len(lat), channels=sorted(k for k in v.counts
-                                                                                       if k == C.ESTOP))
+           arm_decel_ms=[round(r["arm_decel"] * 1e3, 2) for r in arm],
+           arm_stopped_ms=[round(r["arm_stopped"] * 1e3, 2) for r in arm],
+           arm_speed=[round(r["arm_speed"], 3) for r in arm], executive_ms=executive_estop_ms(run.output),
+           samples=len(lat), channels=sorted(k for k in v.counts if k == C.ESTOP))
+
+
+def executive_estop_ms(launch_output: str) -> list[float]:
+    """The executive's own account of each ESTOP it acted on: ms from the ESTOP's utime until its stopL was
+    sent (its log line), the part of the arm's latency before the UR controller's cycle."""
+    out = []
+    for line in launch_output.splitlines():
+        if "[executive]" in line and "arm stop sent" in line:
+            try:
+                out.append(float(line.split("arm stop sent", 1)[1].split("ms", 1)[0]))
+            except ValueError:
+                pass
+    return out

@@ -9,6 +9,7 @@ executive with the object in the hand takes it to the bin.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp import channels as C
 from gentlegrasp.bus import now_utime
 from gentlegrasp.executive import PHASE_NAMES, ExecutiveConfig
+from gentlegrasp.runtime import thread_fifo
 from gentlegrasp.sim.scene import SceneConfig
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(900)]  # the shared scenario runs in the first test
@@ -36,17 +38,29 @@ class HandoverScenario:
     info: dict = field(default_factory=dict)
 
 
-def _flood(run: SystemRun, seconds: float, make) -> int:  # noqa: ANN001
-    """Publish SIM_MARKERS from make(i) at ~1 kHz: the tracker renders the newest, nearly always ours."""
-    n = 0
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        m = make(n)
-        m.utime = now_utime()
-        run.publish_markers(m)
-        n += 1
-        time.sleep(0.001)
-    return n
+def _flood(run: SystemRun, seconds: float, make) -> list[int]:  # noqa: ANN001
+    """Publish SIM_MARKERS from make(i) at ~1 kHz: the tracker renders the newest, nearly always ours.
+    Returns the utimes given to message 0, 1, ...: a frame's capture utime is the utime of the state it
+    shows, so the log tells which of the tracker's frames showed which message."""
+    utimes: list[int] = []
+    # A faulty camera source does not wait its turn: at normal priority (a test process on a full
+    # machine) the flood reached only 3 of the tracker's 21 frames in one CI run. Real-time (below every
+    # process of the system) for the flood, where the machine allows it.
+    thread_fifo(10)
+    try:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = make(len(utimes))
+            m.utime = now_utime()
+            run.publish_markers(m)
+            utimes.append(m.utime)
+            time.sleep(0.001)
+    finally:
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+    return utimes
 
 
 def kill_tracker(run: SystemRun, m: dict) -> None:
@@ -92,9 +106,11 @@ def _run(tmp: Path) -> HandoverScenario:
             return x
 
         m["lost"] = now_utime() * 1e-6
-        sc.info["lost_frames"] = _flood(run, 2.0, lost)
+        sc.info["lost_frames"] = len(_flood(run, 2.0, lost))
         m["jump"] = now_utime() * 1e-6
-        sc.info["jump_frames"] = _flood(run, 2.0, jumping)
+        sent = _flood(run, 2.0, jumping)
+        sc.info["jump_frames"] = len(sent)
+        sc.info["spurious_utimes"] = sent[1::2]  # the odd ones carry the spurious marker C
         m["jump end"] = now_utime() * 1e-6
         if run.phase == S.APPROACH:
             kill_tracker(run, m)
@@ -199,8 +215,15 @@ def test_markers_lost_and_jumping_never_give_a_phantom_target(ho: HandoverScenar
     lost = LogView.window(v.targets, m["lost"] + 0.2, m["jump"] - 0.05)
     jump = LogView.window(v.targets, m["jump"] + 0.2, m["jump end"] - 0.05)
     assert len(lost) and np.mean(lost[:, 1] == 0) > 0.3, "targets stayed valid with the markers lost"
-    # the tracker renders the newest SIM_MARKERS, ours nearly always, each a spurious C with even odds
-    assert len(jump) and np.mean(jump[:, 1] == 0) > 0.15, "targets stayed valid with marker C jumping"
+    # The frames that showed a spurious marker C (a frame's utime is that of the SIM_MARKERS it rendered):
+    # every one must be flagged invalid. How many there are depends on how often the flood, in this
+    # normal-priority test process, was the newest state when the tracker took a frame.
+    spurious = np.asarray(ho.info["spurious_utimes"], dtype=np.int64)
+    frame_us = np.rint(v.targets[:, 0] * 1e6).astype(np.int64)
+    showed = v.targets[np.isin(frame_us, spurious)]
+    assert len(showed) >= 2, f"only {len(showed)} tracker frames showed the spurious marker (premise)"
+    assert np.all(showed[:, 1] == 0), f"{int(showed[:, 1].sum())} of {len(showed)} frames with a spurious " \
+        "marker C gave a valid target"
     off = [_points_at(v, ho.info["truth_d"], r) for r in np.vstack([lost, jump]) if r[1] == 1]
     assert all(d < 0.06 for d in off), f"a valid target pointed {max(off):.2f} m away from the operator"
     # A plan during the fault is right if its target came from a real frame (the world's own SIM_MARKERS
@@ -211,7 +234,8 @@ def test_markers_lost_and_jumping_never_give_a_phantom_target(ho: HandoverScenar
             d = _points_at(v, ho.info["truth_d"], row)
             assert d < 0.06, f"planned during the marker fault on a target {d:.2f} m from the operator"
     report("markers", lost_valid_fraction=round(float(np.mean(lost[:, 1])), 3),
-           jump_valid_fraction=round(float(np.mean(jump[:, 1])), 3), lost_frames=ho.info["lost_frames"],
+           jump_valid_fraction=round(float(np.mean(jump[:, 1])), 3), spurious_frames=len(showed),
+           lost_frames=ho.info["lost_frames"],
            jump_frames=ho.info["jump_frames"], valid_goal_error_m=round(max(off, default=0.0), 3))
 
 

@@ -248,3 +248,32 @@ nice = 7
     line = next((ln for ln in r.stdout.splitlines() if "NICE" in ln), "")
     assert line.split("NICE", 1)[1].split()[0] == "7", r.stdout
     assert line.rstrip().endswith("nice 7"), r.stdout  # the autogroup's own nice
+
+
+def test_thread_fifo_is_for_the_calling_thread_only_and_not_inherited() -> None:
+    # The executive's main thread answers ESTOP at real-time priority; ur_rtde's polling threads, started
+    # before it (and again on a reconnect, after it), must stay on normal scheduling.
+    code = """
+import os, threading
+from gentlegrasp.runtime import thread_fifo
+before = threading.Thread(target=lambda: threading.Event().wait(2), daemon=True)
+before.start()
+note = thread_fifo(7)
+seen = {}
+def child():
+    seen['child'] = os.sched_getscheduler(0)
+after = threading.Thread(target=child)
+after.start(); after.join()
+tid = before.native_id
+print('NOTE', note)
+print('POLICIES', os.sched_getscheduler(0) & 0xff, seen['child'], os.sched_getscheduler(tid))
+"""
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    note = next(ln for ln in r.stdout.splitlines() if ln.startswith("NOTE"))
+    if "no SCHED_FIFO" in note:
+        pytest.skip(f"this machine does not allow SCHED_FIFO: {note}")
+    main, child, before = (int(x) for x in r.stdout.split("POLICIES", 1)[1].split())
+    assert main == os.SCHED_FIFO, r.stdout
+    assert child == os.SCHED_OTHER, "a thread started after thread_fifo() inherited SCHED_FIFO"
+    assert before == os.SCHED_OTHER, "a thread started before thread_fifo() became real-time"

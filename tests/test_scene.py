@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from gentlegrasp import handover as hg
 from gentlegrasp.sim import scene
@@ -47,3 +48,25 @@ def test_operator_does_not_place_while_the_hand_moves() -> None:
     for _ in range(3000):
         op.step(0.001, op.handover_stop, 0.05, False)
     assert op.phase == scene.OFFERING
+
+
+def test_next_object_is_offered_once_per_handover_end_not_per_repeated_status() -> None:
+    offer = scene.NextOffer(wait_s=1.95)
+    offer.on_status(False, 0.0)
+    assert not offer.due(10.0)  # nothing ended
+    fired = []
+    for k in range(70):  # the executive repeats DONE every 0.1 s from t = 1 until the next handover
+        t = 1.0 + 0.1 * k
+        offer.on_status(True, t)
+        if offer.due(t):
+            fired.append(t)
+    assert fired == pytest.approx([3.0])  # once, 1.95 s after the end, not after each repeat
+    offer.on_status(False, 9.0)  # the next handover runs
+    offer.on_status(True, 20.0)  # and ends (ABORTED counts the same)
+    assert not offer.due(21.0) and offer.due(22.0) and not offer.due(23.0)
+
+
+def test_next_offer_disabled_with_no_wait() -> None:
+    offer = scene.NextOffer(wait_s=0.0)
+    offer.on_status(True, 0.0)
+    assert not offer.due(1e6)

@@ -113,6 +113,31 @@ class Operator:
         return _marker_for_point(pose_matrix(self.palm, R_FACING), (0.0, 0.0, self.cfg.dz_cd))
 
 
+@dataclass
+class NextOffer:
+    """When the next operator brings the next object: wait_s after a handover ends, once per end.
+
+    Driven by the executive's HANDOVER_STATUS, which repeats DONE (or ABORTED) until the next handover
+    starts: offering on every repeat reset the operator while the arm was on its way (in the soak most
+    handovers then failed with no object placed). wait_s <= 0: never offer."""
+
+    wait_s: float
+    _was_ended: bool = False
+    _ended_at: float | None = None
+
+    def on_status(self, ended: bool, now: float) -> None:
+        if ended and not self._was_ended and self._ended_at is None:
+            self._ended_at = now
+        self._was_ended = ended
+
+    def due(self, now: float) -> bool:
+        """True once, wait_s after an end; then not again until the next end."""
+        if self._ended_at is None or self.wait_s <= 0 or now - self._ended_at <= self.wait_s:
+            return False
+        self._ended_at = None
+        return True
+
+
 def _marker_for_point(T_point: np.ndarray, offset: tuple[float, float, float]) -> np.ndarray:
     """handover.marker_for_point without its input validation: this runs at the marker rate in the
     world's real-time loop on transforms built here (test_scene checks the two agree)."""
