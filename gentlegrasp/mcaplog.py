@@ -565,7 +565,7 @@ class LogWriter:
         path: str | Path,
         *,
         json: bool = False,
-        chunk_kb: float = 64,
+        chunk_kb: float = 1024,
         compression: str = "zstd",
         rotate_mb: float | None = None,
         rotate_s: float | None = None,

@@ -254,7 +254,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="channels recorded raw only, without a JSON copy (e.g. 'TACTILE_PREVIEW_.*')")
     ap.add_argument("--rotate-mb", type=float, default=None, help="start a new file after N MB")
     ap.add_argument("--rotate-s", type=float, default=None, help="start a new file after S seconds")
-    ap.add_argument("--chunk-kb", type=float, default=64, help="MCAP chunk size (default 64 KB)")
+    ap.add_argument("--chunk-kb", type=float, default=1024,
+                    help="MCAP chunk size limit, KB: a chunk also ends at every flush (--flush-s), so at the "
+                    "system's rates this limit is rarely reached. Each chunk costs ~2.5 KB of memory until the "
+                    "file closes (its summary index): 64 KB chunks held 180 MB per hour of the system's "
+                    "traffic, 1 MB 39 (tools/bench_logger.py index)")
     ap.add_argument("--flush-s", type=float, default=0.25,
                     help="hand the open chunk to the OS at least this often (bounds SIGKILL loss)")
     ap.add_argument("--fsync", action="store_true", help="fsync at every flush (power-loss safety)")

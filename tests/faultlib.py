@@ -170,7 +170,8 @@ class SystemRun:
 
     @property
     def output(self) -> str:
-        self._out.flush()
+        if not self._out.closed:  # after stop() the file is complete
+            self._out.flush()
         return self.out_path.read_text(errors="replace")
 
     def tail(self, n: int = 80) -> str:
@@ -504,9 +505,14 @@ class LogView:
                 row["arm_decel"] = row["arm_stopped"] = np.nan
             else:
                 after = a[a[:, 0] >= t_e]
-                dec = after[after[:, 1] < b[1] - 0.002]
+                # braking begins at the first sample slower than the fastest since the ESTOP (a late
+                # controller cycle may still accelerate first: that delay is part of the latency)
+                dec = after[after[:, 1] < np.maximum.accumulate(np.r_[b[1], after[:, 1]])[:-1] - 0.002]
                 rest = after[after[:, 1] < 1e-3]
                 row["arm_speed"] = float(b[1])
+                # already braking on its own (the end of a move): its first slower sample says nothing
+                prev = self.at(self.sim_arm, t_e - 0.025)
+                row["arm_was_slowing"] = float(prev is not None and prev[1] - b[1] > 0.002)
                 row["arm_decel"] = float(dec[0, 0] - t_e) if len(dec) else np.inf
                 row["arm_stopped"] = float(rest[0, 0] - t_e) if len(rest) else np.inf
             # the hand never closes further while the ESTOP is engaged

@@ -76,6 +76,7 @@ def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
     assert len(arm) >= 1 + ARM_STOPS // 2, lat[PULSES + 1:]
     for r in arm:  # every stop of a moving arm: braking begins and the arm comes to rest
         assert r["arm_decel"] < 0.5 and r["arm_stopped"] < 1.5, r
+    timed = [r for r in arm if not r["arm_was_slowing"]]  # braking on its own already: not a latency
     # the arm was moving and stopped through ur_rtde; the executive aborted
     assert first["arm_speed"] > 0.05
     assert first["arm_decel"] < 0.5 and first["arm_stopped"] < 1.5, first
@@ -91,9 +92,10 @@ def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
     assert len(g) and np.all(g[:, 3] == 3)
     assert v.peak_current() < 500
     report("estop", controller_ms=(ctl * 1e3).round(2).tolist(), hand_driver_ms=(drv * 1e3).round(2).tolist(),
-           arm_decel_ms=[round(r["arm_decel"] * 1e3, 2) for r in arm],
-           arm_stopped_ms=[round(r["arm_stopped"] * 1e3, 2) for r in arm],
-           arm_speed=[round(r["arm_speed"], 3) for r in arm], executive_ms=executive_estop_ms(run.output),
+           arm_decel_ms=[round(r["arm_decel"] * 1e3, 2) for r in timed],
+           arm_stopped_ms=[round(r["arm_stopped"] * 1e3, 2) for r in timed],
+           arm_speed=[round(r["arm_speed"], 3) for r in timed], arm_already_slowing=len(arm) - len(timed),
+           executive_ms=executive_estop_ms(run.output),
            samples=len(lat), channels=sorted(k for k in v.counts if k == C.ESTOP))
 
 

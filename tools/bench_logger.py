@@ -11,6 +11,10 @@
           network namespace as the system, e.g.
           tools/netns.sh bash -c 'python launch.py --profile sim & sleep 5;
                                   python tools/bench_logger.py system --seconds 30'
+- index:  no bus: the writer alone, fed the simulated system's channel mix (~3,200 messages/s) for
+          --seconds of log time, as fast as it goes, flushed every 0.25 s of log time, at --chunk-kb
+          64 and 1024: chunks written and the memory the writer holds until the file is closed (the
+          MCAP summary's chunk index, one entry per chunk and channel), per hour of recording
 Both loggers record at once; "captured" counts distinct messages of the bench channels in each file.
 CPU is user+system time of the logger process over the traffic period, in % of one core.
 Everything runs in a private network namespace (re-executes itself under tools/netns.sh).
@@ -331,6 +335,56 @@ def bench_system(seconds: float, json_copy: bool, tmp: Path) -> dict:
     }
 
 
+# The simulated system's channel mix (tools/bench_system.py, rounded): channel, type, rate Hz
+SYSTEM_MIX = (("GRASP_STATE", "grasp_state_t", 1000), ("HAND_COMMAND", "hand_command_t", 1000),
+              ("HAND_STATE", "hand_state_t", 400), ("SIM_CONTACT", "sim_contact_t", 200),
+              ("SIM_ARM", "sim_arm_t", 125), ("ARM_STATE", "arm_state_t", 100),
+              ("SIM_MARKERS", "sim_markers_t", 60), ("SIM_OBJECT", "sim_object_t", 50),
+              ("HEARTBEAT", "heartbeat_t", 40)) + tuple(
+    (f"TACTILE_{f}", "tactile_state_t", 30) for f in ("THUMB", "INDEX", "MIDDLE", "RING", "LITTLE"))
+
+
+def bench_index(seconds: float, chunk_kb: float, json_copy: bool, tmp: Path) -> dict:
+    """Memory the LogWriter keeps for the summary while it records (see the module docstring)."""
+    import tracemalloc
+
+    import gentlegrasp_msgs as msgs
+    from gentlegrasp.mcaplog import LogWriter
+
+    payloads = []
+    for ch, tname, hz in SYSTEM_MIX:
+        m = getattr(msgs, tname)()
+        m.utime = 1
+        payloads.append((ch, m.encode(), 1e9 / hz))
+    path = tmp / f"index-{chunk_kb:g}.mcap"
+    tracemalloc.start()
+    w = LogWriter(path, json=json_copy, chunk_kb=chunk_kb, exact_path=True)
+    t0 = time.perf_counter()
+    events = sorted((k * period, i) for i, (_c, _d, period) in enumerate(payloads)
+                    for k in range(int(seconds * 1e9 / period)))
+    next_flush, n = 0.25e9, 0
+    base = tracemalloc.get_traced_memory()[0]
+    for t, i in events:
+        if t >= next_flush:
+            w.flush()
+            next_flush += 0.25e9
+        ch, data, _p = payloads[i]
+        w.write(ch, data, int(t) + 1)
+        n += 1
+    w.flush()
+    held = tracemalloc.get_traced_memory()[0] - base
+    w.close()
+    tracemalloc.stop()
+    from mcap.reader import make_reader
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    chunks = len(summary.chunk_indexes) if summary else -1
+    return {"bench": "index", "chunk_kb": chunk_kb, "json": json_copy, "log_seconds": seconds, "messages": n,
+            "chunks": chunks, "chunks_per_s": round(chunks / seconds, 2), "held_mb": round(held / 1e6, 2),
+            "bytes_per_chunk": round(held / max(1, chunks)), "held_mb_per_hour": round(held / 1e6 * 3600 / seconds, 1),
+            "file_mb": round(path.stat().st_size / 1e6, 2), "wall_s": round(time.perf_counter() - t0, 1)}
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["_publish"]:
@@ -341,7 +395,8 @@ def main(argv: list[str] | None = None) -> int:
         os.execvp(str(ROOT / "tools/netns.sh"), [str(ROOT / "tools/netns.sh"), PY, __file__, *argv])
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", nargs="?", default="all", choices=("small", "large", "kill", "replay", "system", "all"))
+    ap.add_argument("what", nargs="?", default="all",
+                    choices=("small", "large", "kill", "replay", "system", "index", "all"))
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--rate", type=float, default=20000, help="small messages per second")
     ap.add_argument("--json", action="store_true", help="logger writes JSON copies too")
@@ -382,6 +437,11 @@ def main(argv: list[str] | None = None) -> int:
             r = bench_replay(small, tmp)
             results["results"].append(r)
             print(json.dumps(r), flush=True)
+        if args.what == "index":
+            for kb in (64, 1024):
+                r = bench_index(args.seconds, kb, True, tmp)
+                results["results"].append(r)
+                print(json.dumps(r), flush=True)
         if args.what == "system":
             r = bench_system(args.seconds, args.json, tmp)
             results["results"].append(r)
