@@ -140,12 +140,8 @@ def realtime_setup(priority: int = 0, cpu: int | None = None) -> str:
     gc.freeze()
     gc.disable()
     notes.append("gc off")
-    if priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            notes.append(f"SCHED_FIFO {priority}")
-        except (PermissionError, OSError) as exc:
-            notes.append(f"no SCHED_FIFO ({exc.strerror})")
+    if priority > 0:  # every thread: LCM's receive thread delivers the ESTOP
+        notes.append(threads_fifo(priority, reset_on_fork=False))
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})
@@ -155,18 +151,31 @@ def realtime_setup(priority: int = 0, cpu: int | None = None) -> str:
     return ", ".join(notes)
 
 
-def thread_fifo(priority: int) -> str:
-    """SCHED_FIFO for the calling thread only, with SCHED_RESET_ON_FORK: threads a library starts later
-    (ur_rtde's, on a reconnect) begin on normal scheduling. For a process whose libraries poll in their
-    own threads (they would take whole cores at real-time priority, where timer slack does not apply)
-    but whose main thread must answer an ESTOP at once. Returns a note for the log."""
+def threads_fifo(priority: int, reset_on_fork: bool = True) -> str:
+    """SCHED_FIFO for every thread the process has now: the caller and the threads libraries already
+    started, above all LCM's receive thread (started at the first subscribe, it inherits the policy of
+    the thread that subscribed: raising only the main thread afterwards left the datagrams, the ESTOP
+    among them, to a normal-priority thread, and the controller saw an ESTOP 203 ms late while its
+    loop ran on time). With reset_on_fork, threads started later (ur_rtde's, which poll their sockets
+    and would take whole cores at real-time priority, where timer slack does not apply) begin on
+    normal scheduling. Returns a note for the log."""
     if priority <= 0:
         return "normal scheduling"
+    policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
-    except (PermissionError, OSError) as exc:
-        return f"no SCHED_FIFO ({exc.strerror})"
-    return f"main thread SCHED_FIFO {priority}"
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    done = 0
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, policy, os.sched_param(priority))
+            done += 1
+        except ProcessLookupError:
+            pass  # the thread ended meanwhile
+        except (PermissionError, OSError) as exc:
+            return f"no SCHED_FIFO ({exc.strerror})"
+    return f"SCHED_FIFO {priority} for {done} thread(s)" + (", not inherited" if reset_on_fork else "")
 
 
 def base_parser(description: str, name: str) -> argparse.ArgumentParser:

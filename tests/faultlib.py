@@ -15,7 +15,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -309,6 +310,27 @@ class SystemRun:
 
 PHASES = {getattr(S, n): n.lower() for n in ("IDLE", "APPROACH", "WAIT_OBJECT", "GRASP", "CARRY", "RELEASE",
                                                "RETURN", "DONE", "ABORTED")}
+
+
+@contextmanager
+def realtime(priority: int) -> Iterator[str]:
+    """The calling thread on SCHED_FIFO for a while (where the machine allows it), then back to normal.
+
+    For a test that stands in for a device: an E-stop button or a faulty camera does not wait for a
+    core. A test process at normal priority on a full machine was preempted for up to ~0.75 s between
+    stamping an ESTOP and sending it, and that delay was counted as every actuator's latency."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        note = f"SCHED_FIFO {priority}"
+    except OSError as exc:
+        note = f"no SCHED_FIFO ({exc.strerror})"
+    try:
+        yield note
+    finally:
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
 
 
 def _killpg(pid: int) -> None:

@@ -17,12 +17,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from faultlib import LOGGER_RAW, LogView, S, SystemRun, faults, report
+from faultlib import LOGGER_RAW, LogView, S, SystemRun, faults, realtime, report
 
 from gentlegrasp import channels as C
 
 PULSES = 12
 ARM_STOPS = 4  # more ESTOPs while the arm moves, one per handover
+
+
+def estop(run: SystemRun, engaged: bool, reason: str) -> None:
+    """Stamp and send the ESTOP at once, as an E-stop button's node would: from a real-time thread, so
+    that the test process's own scheduling delay is not counted as the actuators' latency."""
+    with realtime(60):
+        faults.publish_estop(run.bus, engaged, reason)
 
 
 @pytest.mark.system
@@ -38,20 +45,20 @@ def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
         # loaded machine a handover may abort first (no valid target in time): the next one is taken then
         run.wait_for(lambda: run.phase in (S.CARRY, S.RETURN) and run.arm_speed > 0.05, 600, "the arm carrying")
         trial = run.trial
-        faults.publish_estop(run.bus, True, "fault test: first ESTOP")
+        estop(run, True, "fault test: first ESTOP")
         end = run.wait_phase(S.ABORTED, 10, trial=trial)
         assert "ESTOP" in end.msg.detail, end.msg.detail
         time.sleep(1.0)
         for _ in range(PULSES):  # the hand holds the object (or what is left of the grasp): pulse
-            faults.publish_estop(run.bus, False, "fault test: release")
+            estop(run, False, "fault test: release")
             time.sleep(0.25)
-            faults.publish_estop(run.bus, True, "fault test: pulse")
+            estop(run, True, "fault test: pulse")
             time.sleep(0.25)
         assert run.trial <= trial + 1, "the executive ran trials while the ESTOP was engaged"
         arm_stops = 0
         deadline = time.monotonic() + 240
         while arm_stops < ARM_STOPS and time.monotonic() < deadline:
-            faults.publish_estop(run.bus, False, "fault test: release for the next handover")
+            estop(run, False, "fault test: release for the next handover")
             last = run.trial
             try:  # the next handover starts 3 s after the release (--estop-rearm-s); take the arm at speed
                 run.wait_for(lambda last=last: run.trial > last and run.arm_speed > 0.05
@@ -61,7 +68,7 @@ def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
                     break  # out of trials (handovers that aborted before the arm moved)
                 raise
             moving = run.trial
-            faults.publish_estop(run.bus, True, "fault test: stop the moving arm")
+            estop(run, True, "fault test: stop the moving arm")
             arm_stops += 1
             end = run.wait_phase(S.ABORTED, 10, trial=moving)
             assert "ESTOP" in end.msg.detail, end.msg.detail

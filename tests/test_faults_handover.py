@@ -9,7 +9,6 @@ executive with the object in the hand takes it to the bin.
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -18,13 +17,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import fresh_lcm_url
-from faultlib import LOGGER_RAW, LogView, S, SystemRun, faults, report
+from faultlib import LOGGER_RAW, LogView, S, SystemRun, faults, realtime, report
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp import channels as C
 from gentlegrasp.bus import now_utime
 from gentlegrasp.executive import PHASE_NAMES, ExecutiveConfig
-from gentlegrasp.runtime import thread_fifo
 from gentlegrasp.sim.scene import SceneConfig
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(900)]  # the shared scenario runs in the first test
@@ -46,8 +44,7 @@ def _flood(run: SystemRun, seconds: float, make) -> list[int]:  # noqa: ANN001
     # A faulty camera source does not wait its turn: at normal priority (a test process on a full
     # machine) the flood reached only 3 of the tracker's 21 frames in one CI run. Real-time (below every
     # process of the system) for the flood, where the machine allows it.
-    thread_fifo(10)
-    try:
+    with realtime(10):
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             m = make(len(utimes))
@@ -55,11 +52,6 @@ def _flood(run: SystemRun, seconds: float, make) -> list[int]:  # noqa: ANN001
             run.publish_markers(m)
             utimes.append(m.utime)
             time.sleep(0.001)
-    finally:
-        try:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        except OSError:
-            pass
     return utimes
 
 
