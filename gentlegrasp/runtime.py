@@ -151,6 +151,21 @@ def realtime_setup(priority: int = 0, cpu: int | None = None) -> str:
     return ", ".join(notes)
 
 
+def thread_fifo(priority: int) -> str:
+    """SCHED_FIFO for the calling thread only, with SCHED_RESET_ON_FORK (threads it starts later begin
+    on normal scheduling). For the executive: its main thread answers the ESTOP, while LCM's receive
+    thread and ur_rtde's polling threads stay normal. Raising LCM's thread too (threads_fifo) cut the
+    executive's ESTOP tail but doubled its CPU (~10 -> 19 % of a core: every datagram woke two
+    real-time threads at once), which starved the tracker on 2 cores (docs/reliability.md)."""
+    if priority <= 0:
+        return "normal scheduling"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    except (PermissionError, OSError) as exc:
+        return f"no SCHED_FIFO ({exc.strerror})"
+    return f"main thread SCHED_FIFO {priority}, not inherited"
+
+
 def threads_fifo(priority: int, reset_on_fork: bool = True) -> str:
     """SCHED_FIFO for every thread the process has now: the caller and the threads libraries already
     started, above all LCM's receive thread (started at the first subscribe, it inherits the policy of

@@ -2,8 +2,8 @@
 
 The same code drives the emulated controller in simulation (127.0.0.1) and a real UR5 (its address from
 the profile). ESTOP is handled in the main loop's bus wait, so the arm is stopped within one bus wakeup;
-with --priority that thread and LCM's receive thread (not ur_rtde's, which stay on normal scheduling) are
-real-time, so the wakeup does not wait behind the rest of the machine.
+with --priority that thread alone (not LCM's receive thread or ur_rtde's, which stay on normal scheduling)
+is real-time, so the wakeup does not wait behind the rest of the machine.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from gentlegrasp.channels import (
     HANDOVER_TARGET,
 )
 from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
-from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, set_timer_slack, setup_logging, threads_fifo
+from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, set_timer_slack, setup_logging, thread_fifo
 
 log = logging.getLogger("executive")
 HB = msgs.heartbeat_t
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
                     "its receive threads poll the socket, and 1 ms lets the kernel coalesce those wake-ups")
     ap.add_argument("--priority", type=int, default=0,
                     help="SCHED_FIFO priority for the main thread (the ESTOP, the state machine, the RTDE "
-                    "commands) and LCM's receive thread; ur_rtde's threads stay on normal scheduling; "
+                    "commands) alone: LCM's receive thread and ur_rtde's threads stay on normal scheduling; "
                     "0 = normal scheduling")
     args = ap.parse_args(argv)
     setup_logging(args.log_level, args.name)
@@ -92,9 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     latest.track(HANDOVER_TARGET, msgs.handover_target_t).track(GRASP_STATE, msgs.grasp_state_t)
     latest.track(HAND_STATE, msgs.hand_state_t)
     estop = {"engaged": False, "released": time.monotonic()}  # released: when it was last released
-    # Before connect: this thread and LCM's receive thread real-time; ur_rtde's, started after, normal.
-    log.info("scheduling: %s", threads_fifo(args.priority))
     rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz)
+    log.info("scheduling: %s", thread_fifo(args.priority))  # after connect: ur_rtde's threads stay normal
 
     def on_estop(m: msgs.estop_t, _c: str, recv: int) -> None:
         if m.engaged and not estop["engaged"]:

@@ -281,3 +281,31 @@ print('CHILD', seen['child'])
     assert n >= 2, "LCM started no receive thread: the test no longer covers it"
     assert policies == [os.SCHED_FIFO] * n, f"not every thread there was became real-time: {policies}"
     assert int(out["CHILD"]) == os.SCHED_OTHER, "a thread started after threads_fifo() inherited SCHED_FIFO"
+
+
+def test_thread_fifo_is_for_the_calling_thread_only_and_not_inherited() -> None:
+    # The executive's main thread answers ESTOP at real-time priority; ur_rtde's polling threads, started
+    # before it (and again on a reconnect, after it), must stay on normal scheduling.
+    code = """
+import os, threading
+from gentlegrasp.runtime import thread_fifo
+before = threading.Thread(target=lambda: threading.Event().wait(2), daemon=True)
+before.start()
+note = thread_fifo(7)
+seen = {}
+def child():
+    seen['child'] = os.sched_getscheduler(0)
+after = threading.Thread(target=child)
+after.start(); after.join()
+print('NOTE', note)
+print('POLICIES', os.sched_getscheduler(0) & 0xff, seen['child'], os.sched_getscheduler(before.native_id))
+"""
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    note = next(ln for ln in r.stdout.splitlines() if ln.startswith("NOTE"))
+    if "no SCHED_FIFO" in note:
+        pytest.skip(f"this machine does not allow SCHED_FIFO: {note}")
+    main, child, before = (int(x) for x in r.stdout.split("POLICIES", 1)[1].split())
+    assert main == os.SCHED_FIFO, r.stdout
+    assert child == os.SCHED_OTHER, "a thread started after thread_fifo() inherited SCHED_FIFO"
+    assert before == os.SCHED_OTHER, "a thread started before thread_fifo() became real-time"
