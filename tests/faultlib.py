@@ -317,8 +317,9 @@ def realtime(priority: int) -> Iterator[str]:
     """The calling thread on SCHED_FIFO for a while (where the machine allows it), then back to normal.
 
     For a test that stands in for a device: an E-stop button or a faulty camera does not wait for a
-    core. A test process at normal priority on a full machine was preempted for up to ~0.75 s between
-    stamping an ESTOP and sending it, and that delay was counted as every actuator's latency."""
+    core. A test process at normal priority on a full machine could be preempted between stamping an
+    ESTOP and sending it (one ESTOP showed 330-445 ms on every path at once), and that delay was
+    counted as every actuator's latency."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         note = f"SCHED_FIFO {priority}"
