@@ -140,8 +140,16 @@ def realtime_setup(priority: int = 0, cpu: int | None = None) -> str:
     gc.freeze()
     gc.disable()
     notes.append("gc off")
-    if priority > 0:  # every thread: LCM's receive thread delivers the ESTOP
-        notes.append(threads_fifo(priority, reset_on_fork=False))
+    if priority > 0:
+        # The calling thread only. LCM's receive thread (started at the first subscribe, before this)
+        # stays on normal scheduling: raising it too delivered the controller's ESTOP within 4.7 ms
+        # (was up to 203 ms) but cost ~10 % of a core, and on 2 cores the soak then aborted 3 of 26
+        # handovers ("grasp controller silent"; docs/reliability.md).
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            notes.append(f"SCHED_FIFO {priority}")
+        except (PermissionError, OSError) as exc:
+            notes.append(f"no SCHED_FIFO ({exc.strerror})")
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})
@@ -154,7 +162,7 @@ def realtime_setup(priority: int = 0, cpu: int | None = None) -> str:
 def thread_fifo(priority: int) -> str:
     """SCHED_FIFO for the calling thread only, with SCHED_RESET_ON_FORK (threads it starts later begin
     on normal scheduling). For the executive: its main thread answers the ESTOP, while LCM's receive
-    thread and ur_rtde's polling threads stay normal. Raising LCM's thread too (threads_fifo) cut the
+    thread and ur_rtde's polling threads stay normal. Raising LCM's thread too cut the
     executive's ESTOP tail but doubled its CPU (~10 -> 19 % of a core: every datagram woke two
     real-time threads at once), which starved the tracker on 2 cores (docs/reliability.md)."""
     if priority <= 0:
@@ -164,33 +172,6 @@ def thread_fifo(priority: int) -> str:
     except (PermissionError, OSError) as exc:
         return f"no SCHED_FIFO ({exc.strerror})"
     return f"main thread SCHED_FIFO {priority}, not inherited"
-
-
-def threads_fifo(priority: int, reset_on_fork: bool = True) -> str:
-    """SCHED_FIFO for every thread the process has now: the caller and the threads libraries already
-    started, above all LCM's receive thread (started at the first subscribe, it inherits the policy of
-    the thread that subscribed: raising only the main thread afterwards left the datagrams, the ESTOP
-    among them, to a normal-priority thread, and the controller saw an ESTOP 203 ms late while its
-    loop ran on time). With reset_on_fork, threads started later (ur_rtde's, which poll their sockets
-    and would take whole cores at real-time priority, where timer slack does not apply) begin on
-    normal scheduling. Returns a note for the log."""
-    if priority <= 0:
-        return "normal scheduling"
-    policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = [0]
-    done = 0
-    for tid in tids:
-        try:
-            os.sched_setscheduler(tid, policy, os.sched_param(priority))
-            done += 1
-        except ProcessLookupError:
-            pass  # the thread ended meanwhile
-        except (PermissionError, OSError) as exc:
-            return f"no SCHED_FIFO ({exc.strerror})"
-    return f"SCHED_FIFO {priority} for {done} thread(s)" + (", not inherited" if reset_on_fork else "")
 
 
 def base_parser(description: str, name: str) -> argparse.ArgumentParser:

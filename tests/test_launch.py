@@ -250,39 +250,6 @@ nice = 7
     assert line.rstrip().endswith("nice 7"), r.stdout  # the autogroup's own nice
 
 
-def test_threads_fifo_raises_the_threads_there_are_lcm_receiver_included_and_none_started_later(
-        lcm_url: str) -> None:
-    # The executive answers ESTOP at real-time priority: its main thread and LCM's receive thread (started
-    # at the first subscribe, it delivers every datagram) must be raised; ur_rtde's polling threads,
-    # started afterwards (at connect, and again on a reconnect), must stay on normal scheduling.
-    code = f"""
-import os, threading
-import lcm
-from gentlegrasp.runtime import threads_fifo
-lc = lcm.LCM({lcm_url!r})
-lc.subscribe('ESTOP', lambda c, d: None)  # LCM starts its receive thread here
-before = sorted(int(t) for t in os.listdir('/proc/self/task'))
-note = threads_fifo(7)
-seen = {{}}
-def child():
-    seen['child'] = os.sched_getscheduler(0)
-after = threading.Thread(target=child)
-after.start(); after.join()
-print('NOTE', note)
-print('BEFORE', len(before), *(os.sched_getscheduler(t) & 0xff for t in before))
-print('CHILD', seen['child'])
-"""
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=30)
-    assert r.returncode == 0, r.stderr
-    out = dict(ln.split(" ", 1) for ln in r.stdout.splitlines() if " " in ln)
-    if "no SCHED_FIFO" in out["NOTE"]:
-        pytest.skip(f"this machine does not allow SCHED_FIFO: {out['NOTE']}")
-    n, *policies = (int(x) for x in out["BEFORE"].split())
-    assert n >= 2, "LCM started no receive thread: the test no longer covers it"
-    assert policies == [os.SCHED_FIFO] * n, f"not every thread there was became real-time: {policies}"
-    assert int(out["CHILD"]) == os.SCHED_OTHER, "a thread started after threads_fifo() inherited SCHED_FIFO"
-
-
 def test_thread_fifo_is_for_the_calling_thread_only_and_not_inherited() -> None:
     # The executive's main thread answers ESTOP at real-time priority; ur_rtde's polling threads, started
     # before it (and again on a reconnect, after it), must stay on normal scheduling.
