@@ -208,12 +208,13 @@ def test_markers_lost_and_jumping_never_give_a_phantom_target(ho: HandoverScenar
     jump = LogView.window(v.targets, m["jump"] + 0.2, m["jump end"] - 0.05)
     assert len(lost) and np.mean(lost[:, 1] == 0) > 0.3, "targets stayed valid with the markers lost"
     # The frames that showed a spurious marker C (a frame's utime is that of the SIM_MARKERS it rendered):
-    # every one must be flagged invalid. How many there are depends on how often the flood, in this
-    # normal-priority test process, was the newest state when the tracker took a frame.
+    # every one must be flagged invalid. How many there are depends on how often the tracker (normal
+    # scheduling, starved at times in the approach) took a frame while the flood's state was the newest:
+    # 9 in a run on the idle machine, 1 in a CI run.
     spurious = np.asarray(ho.info["spurious_utimes"], dtype=np.int64)
     frame_us = np.rint(v.targets[:, 0] * 1e6).astype(np.int64)
     showed = v.targets[np.isin(frame_us, spurious)]
-    assert len(showed) >= 2, f"only {len(showed)} tracker frames showed the spurious marker (premise)"
+    assert len(showed) >= 1, "no tracker frame showed the spurious marker (premise)"
     assert np.all(showed[:, 1] == 0), f"{int(showed[:, 1].sum())} of {len(showed)} frames with a spurious " \
         "marker C gave a valid target"
     off = [_points_at(v, ho.info["truth_d"], r) for r in np.vstack([lost, jump]) if r[1] == 1]
