@@ -27,7 +27,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp import channels as C
 from gentlegrasp.bus import Bus, now_utime
 from gentlegrasp.mcaplog import iter_messages, log_gaps, series_paths
-from gentlegrasp.runtime import die_with_parent
+from gentlegrasp.runtime import die_with_parent, thread_fifo
 
 ROOT = Path(__file__).resolve().parent.parent
 S = msgs.handover_status_t
@@ -320,11 +320,7 @@ def realtime(priority: int) -> Iterator[str]:
     core. A test process at normal priority on a full machine could be preempted between stamping an
     ESTOP and sending it (one ESTOP showed 330-445 ms on every path at once), and that delay was
     counted as every actuator's latency."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        note = f"SCHED_FIFO {priority}"
-    except OSError as exc:
-        note = f"no SCHED_FIFO ({exc.strerror})"
+    note = thread_fifo(priority)
     try:
         yield note
     finally:

@@ -210,7 +210,7 @@ def test_markers_lost_and_jumping_never_give_a_phantom_target(ho: HandoverScenar
     # The frames that showed a spurious marker C (a frame's utime is that of the SIM_MARKERS it rendered):
     # every one must be flagged invalid. How many there are depends on how often the tracker (normal
     # scheduling, starved at times in the approach) took a frame while the flood's state was the newest:
-    # 9 in a run on the idle machine, 1 in a CI run.
+    # 9 in a run on the idle machine, 1 and 0 in two CI runs (both passed on the re-run).
     spurious = np.asarray(ho.info["spurious_utimes"], dtype=np.int64)
     frame_us = np.rint(v.targets[:, 0] * 1e6).astype(np.int64)
     showed = v.targets[np.isin(frame_us, spurious)]
