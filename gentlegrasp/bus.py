@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import os
 import re
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -17,6 +18,8 @@ from typing import Any
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 import lcm
+
+from .channels import GROUPS, MAIN, SAFETY, group_of, groups_for_pattern
 
 DEFAULT_URL = "udpm://239.255.76.67:7667?ttl=0"
 log = logging.getLogger("gentlegrasp.bus")
@@ -49,6 +52,7 @@ def age_s(utime: int, now: int | None = None) -> float:
     return ((now_utime() if now is None else now) - utime) * 1e-6
 
 
+SAFETY_RX_PRIORITY = 60  # above every process's own (controller 50): the thread only passes ESTOPs on
 RECV_BUF_BYTES = 2 * 1024 * 1024  # per process: seconds of the simulated system's ~2,600 messages/s
 
 
@@ -62,6 +66,27 @@ def with_recv_buffer(url: str, size: int) -> str:
     q = dict(parse_qsl(parts.query))
     q.setdefault("recv_buf_size", str(size))
     return urlunsplit(parts._replace(query=urlencode(q)))
+
+
+def group_url(url: str, group: str) -> str:
+    """The URL of one channel group (channels.GROUPS): a udpm URL with its port raised by the group's
+    index, i.e. LCM's default 7667 for main, 7668 for hand_loop, 7669 for safety, same address, ttl
+    and options. The port, not the address, must differ: on Linux a socket bound to a port receives
+    that port's datagrams of every group joined on the host. Other providers (memq://, file://) carry
+    every group in one instance."""
+    parts = urlsplit(url)
+    if parts.scheme != "udpm" or group == MAIN:
+        return url
+    host, _, port = parts.netloc.rpartition(":")
+    if not host:
+        host, port = parts.netloc or "239.255.76.67", "7667"
+    try:
+        p = int(port) + GROUPS.index(group)
+    except ValueError:
+        raise BusError(f"cannot read the port of LCM URL {url!r}") from None
+    if p > 65535:
+        raise BusError(f"LCM URL {url!r}: the {group} group needs port {p}; choose a port below {65535 - 2}")
+    return urlunsplit(parts._replace(netloc=f"{host}:{p}"))
 
 
 def resolve_url(url: str | None = None) -> str:
@@ -87,31 +112,69 @@ class ChannelStats:
     last_logged: float = field(default=0.0)
 
 
-class Bus:
-    """One LCM instance with typed subscriptions and decode-failure accounting."""
+class Subscription:
+    """One subscription, joined in every group its channel regex needs (one LCM subscription each)."""
 
-    def __init__(self, url: str | None = None, name: str = "") -> None:
+    def __init__(self, parts: list[tuple[Any, Any]]) -> None:
+        self.parts = parts  # (lcm.LCM, lcm subscription)
+
+    def set_queue_capacity(self, n: int) -> None:
+        for _lc, sub in self.parts:
+            sub.set_queue_capacity(n)
+
+
+class Bus:
+    """The system's LCM groups (channels.GROUPS) behind one interface: typed publish/subscribe routed by
+    the channel table, decode-failure accounting, and handling that serves the safety group first.
+
+    One LCM instance per group, opened at first use (LCM starts an instance's receive thread at its
+    first subscription). safety_priority > 0 runs the safety group's receive thread at that SCHED_FIFO
+    priority: it wakes only for ESTOP, so an actuator hears the ESTOP however busy the machine is."""
+
+    def __init__(self, url: str | None = None, name: str = "", safety_priority: int = 0) -> None:
         self.url = resolve_url(url)
         self.name = name
-        try:
-            self.lc = lcm.LCM(with_recv_buffer(self.url, RECV_BUF_BYTES))
-        except RuntimeError as exc:
-            raise BusError(MULTICAST_HELP.format(url=self.url)) from exc
+        self.safety_priority = safety_priority
+        self.safety_note = ""  # how the safety group's receive thread was scheduled (for the process log)
+        self._by_url: dict[str, Any] = {}
+        self._by_channel: dict[str, Any] = {}
+        self._active: list[tuple[int, Any]] = []  # (GROUPS rank, instance) with a subscription, safety first
+        self.lc = self._instance(MAIN)
         self.stats: dict[str, ChannelStats] = {}
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
+    def _instance(self, group: str) -> Any:
+        url = group_url(self.url, group)
+        lc = self._by_url.get(url)
+        if lc is None:
+            try:
+                lc = self._by_url[url] = lcm.LCM(with_recv_buffer(url, RECV_BUF_BYTES))
+            except RuntimeError as exc:
+                raise BusError(MULTICAST_HELP.format(url=url)) from exc
+        return lc
+
+    def group_urls(self) -> dict[str, str]:
+        """Each group's URL (for docs, logs and external LCM tools such as lcm-spy)."""
+        return {g: group_url(self.url, g) for g in GROUPS}
+
     # -- publishing -------------------------------------------------------------------------
+    def _publisher(self, channel: str) -> Any:
+        lc = self._by_channel.get(channel)
+        if lc is None:
+            lc = self._by_channel[channel] = self._instance(group_of(channel))
+        return lc
+
     def publish(self, channel: str, msg: Any) -> None:
-        self.lc.publish(channel, msg.encode())
+        self._publisher(channel).publish(channel, msg.encode())
 
     def publish_raw(self, channel: str, data: bytes) -> None:
-        self.lc.publish(channel, data)
+        self._publisher(channel).publish(channel, data)
 
     # -- subscribing ------------------------------------------------------------------------
     def subscribe(
         self, channel: str, msg_type: type, callback: Callable[[Any, str, int], None], queue: int = 30
-    ) -> Any:
+    ) -> Subscription:
         """Call callback(msg, channel, recv_utime) for each message that decodes as msg_type.
 
         channel is an LCM regex (a plain name matches itself). Undecodable data is counted.
@@ -131,14 +194,60 @@ class Bus:
             except Exception:  # a bug in one handler must not kill the process loop
                 log.exception("handler for %s failed", ch)
 
-        return self._subscribe(channel, handler, queue)
+        return self.subscribe_bytes(channel, handler, queue)
 
-    def _subscribe(self, channel: str, handler: Callable[[str, bytes], None], queue: int) -> Any:
-        sub = self.lc.subscribe(channel, handler)
-        if sub is None:  # seen once under heavy load; LCM gives no reason
-            raise BusError(f"LCM refused the subscription to {channel!r} on {self.url}")
-        sub.set_queue_capacity(queue)
-        return sub
+    def subscribe_bytes(self, channel: str, handler: Callable[[str, bytes], None], queue: int) -> Subscription:
+        """handler(channel, data) for every message on channels matching the regex, in every group."""
+        parts: list[tuple[Any, Any]] = []
+        for group in groups_for_pattern(channel):
+            lc = self._instance(group)
+            if any(lc is p[0] for p in parts):  # one provider carries several groups (memq://)
+                continue
+            first = all(lc is not a[1] for a in self._active)
+            if group == SAFETY and first and self.safety_priority > 0:
+                sub = self._subscribe_realtime(lc, channel, handler)
+            else:
+                sub = lc.subscribe(channel, handler)
+            if sub is None:  # seen once under heavy load; LCM gives no reason
+                raise BusError(f"LCM refused the subscription to {channel!r} on {group_url(self.url, group)}")
+            sub.set_queue_capacity(queue)
+            parts.append((lc, sub))
+            if first:
+                self._active.append((GROUPS.index(group), lc))
+                self._active.sort(key=lambda a: -a[0])  # safety, hand_loop, main
+        return Subscription(parts)
+
+    def _subscribe_realtime(self, lc: Any, channel: str, handler: Callable[[str, bytes], None]) -> Any:
+        """Subscribe from a helper thread at SCHED_FIFO safety_priority: LCM's receive thread, started by
+        this first subscription, inherits the helper's scheduling (and no other thread is touched)."""
+        out: dict[str, Any] = {}
+
+        def run() -> None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.safety_priority))
+            except (PermissionError, OSError) as exc:
+                out["error"] = exc.strerror or str(exc)
+            before = set(os.listdir("/proc/self/task"))
+            out["sub"] = lc.subscribe(channel, handler)
+            out["tids"] = sorted(int(t) for t in set(os.listdir("/proc/self/task")) - before)
+
+        t = threading.Thread(target=run, name="safety-subscribe")
+        t.start()
+        t.join()
+        fifo = []
+        for tid in out.get("tids", []):
+            try:
+                if os.sched_getscheduler(tid) == os.SCHED_FIFO:
+                    fifo.append(tid)
+            except OSError:
+                pass
+        if fifo:
+            self.safety_note = f"safety receive thread (tid {fifo[0]}) SCHED_FIFO {self.safety_priority}"
+        else:
+            why = out.get("error", "not inherited")
+            self.safety_note = f"safety receive thread on normal scheduling (no SCHED_FIFO: {why})"
+            log.warning("%s", self.safety_note)
+        return out.get("sub")
 
     def subscribe_raw(self, channel: str, callback: Callable[[str, bytes, int], None], queue: int = 1000) -> Any:
         """callback(channel, data, recv_utime) for every message on matching channels."""
@@ -146,10 +255,11 @@ class Bus:
         def handler(ch: str, data: bytes) -> None:
             callback(ch, data, now_utime())
 
-        return self._subscribe(channel, handler, queue)
+        return self.subscribe_bytes(channel, handler, queue)
 
-    def unsubscribe(self, sub: Any) -> None:
-        self.lc.unsubscribe(sub)
+    def unsubscribe(self, sub: Subscription) -> None:
+        for lc, s in sub.parts:
+            lc.unsubscribe(s)
 
     def _undecodable(self, ch: str, st: ChannelStats, err: str) -> None:
         st.undecodable += 1
@@ -165,25 +275,43 @@ class Bus:
 
     # -- handling ---------------------------------------------------------------------------
     def handle(self, timeout_s: float = 0.0) -> bool:
-        """Handle at most one message, waiting up to timeout_s; True if one was handled.
+        """Handle at most one message, waiting up to timeout_s; True if one was handled. Of the groups
+        with a message waiting, the safety group is served first.
 
         A signal arriving during the wait (EINTR) is not an error: it returns False."""
+        act = self._active
         try:
-            return self.lc.handle_timeout(max(0, int(timeout_s * 1000))) > 0
+            if len(act) == 1:
+                return act[0][1].handle_timeout(max(0, int(timeout_s * 1000))) > 0
+            if not act:
+                if timeout_s > 0:
+                    time.sleep(timeout_s)
+                return False
+            ready, _, _ = select.select([lc.fileno() for _, lc in act], [], [], max(0.0, timeout_s))
+            for _, lc in act:
+                if lc.fileno() in ready:
+                    return lc.handle_timeout(0) > 0
+            return False
         except OSError:
             return False
 
     def drain(self, limit: int = 1000) -> int:
         """Handle what is already waiting, at most limit messages (never blocks); returns how many. The
-        cap bounds one call's time in a 1 kHz loop during a flood; a caller that judges ages from what it
-        read (the executive, after a stall) must pass a limit above the backlog."""
+        safety group is drained first. The cap bounds one call's time in a 1 kHz loop during a flood; a
+        caller that judges ages from what it read (the executive, after a stall) must pass a limit above
+        the backlog."""
         n = 0
-        while n < limit and self.handle(0):
-            n += 1
+        for _, lc in self._active:
+            try:
+                while n < limit and lc.handle_timeout(0) > 0:
+                    n += 1
+            except OSError:
+                pass
         return n
 
-    def fileno(self) -> int:
-        return self.lc.fileno()
+    def filenos(self) -> list[int]:
+        """The descriptors to select on: readable when a subscribed group has a message waiting."""
+        return [lc.fileno() for _, lc in self._active]
 
     def start_thread(self) -> None:
         """Handle messages in a background thread (callbacks then run in that thread)."""
@@ -192,7 +320,8 @@ class Bus:
 
         def run() -> None:
             while not self._stop.is_set():
-                self.handle(0.05)
+                if self.handle(0.05):
+                    self.drain()
 
         self._thread = threading.Thread(target=run, name=f"lcm-{self.name}", daemon=True)
         self._thread.start()

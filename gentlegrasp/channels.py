@@ -1,7 +1,15 @@
-"""The one channel table: every LCM channel of the system, its type, publisher and expected rate.
+"""The one channel table: every LCM channel of the system, its type, publisher, expected rate and group.
 
 The logger, monitor, replay, staleness checks and docs/channels.md all read this table, so a
 channel is named in exactly one place. `python -m gentlegrasp.channels` prints the markdown table.
+
+Groups: the channels travel in three LCM multicast groups (same address, consecutive UDP ports; see
+gentlegrasp.bus.group_url). LCM has no receive-side filter: every process subscribed to a group
+receives, in its LCM thread, every datagram of the group. The 1 kHz hand loop (HAND_STATE,
+HAND_COMMAND, GRASP_STATE: ~3,000 of the system's ~3,600 messages/s) has its own group, so that the
+sensors, the tracker and the simulated world (on a LAN: their computers) never wake for it; ESTOP has
+its own, so that an actuator's receive thread for it wakes only for ESTOPs and can run at real-time
+priority for almost nothing.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ class Channel:
     rate_hz: float  # expected rate; 0 = on event
     logged: bool = True
     sim_only: bool = False  # ground truth: no control process may subscribe
+    group: str = "main"  # LCM multicast group (GROUPS)
 
     @property
     def type_name(self) -> str:
@@ -62,20 +71,23 @@ SIM_EVENT = "SIM_EVENT"
 SIM_MARKERS = "SIM_MARKERS"
 SIM_ARM = "SIM_ARM"
 
+MAIN, HAND_LOOP, SAFETY = "main", "hand_loop", "safety"
+GROUPS: tuple[str, ...] = (MAIN, HAND_LOOP, SAFETY)  # the order is the UDP port offset (bus.group_url)
+
 _TABLE: list[Channel] = [
     *(Channel(tactile_channel(f), msgs.tactile_state_t, f"tactile_{f}", 30.0) for f in FINGERS),
     *(Channel(preview_channel(f), msgs.tactile_preview_t, f"tactile_{f}", 2.0) for f in FINGERS),
     Channel(TACTILE_REREFERENCE, msgs.tactile_rereference_t, "any (operator, executive)", 0),
-    Channel(HAND_STATE, msgs.hand_state_t, "hand_driver", 1000.0),
-    Channel(HAND_COMMAND, msgs.hand_command_t, "grasp_controller", 1000.0),
-    Channel(GRASP_STATE, msgs.grasp_state_t, "grasp_controller", 1000.0),
+    Channel(HAND_STATE, msgs.hand_state_t, "hand_driver", 1000.0, group=HAND_LOOP),
+    Channel(HAND_COMMAND, msgs.hand_command_t, "grasp_controller", 1000.0, group=HAND_LOOP),
+    Channel(GRASP_STATE, msgs.grasp_state_t, "grasp_controller", 1000.0, group=HAND_LOOP),
     Channel(GRASP_REQUEST, msgs.grasp_request_t, "executive (or operator)", 0),
     Channel(ARUCO_MARKERS, msgs.aruco_markers_t, "aruco_tracker", 30.0),
     Channel(HANDOVER_TARGET, msgs.handover_target_t, "aruco_tracker", 30.0),
     Channel(ARM_STATE, msgs.arm_state_t, "executive", 100.0),
     Channel(HANDOVER_STATUS, msgs.handover_status_t, "executive", 10.0),
     Channel(HEARTBEAT, msgs.heartbeat_t, "every process", 2.0),
-    Channel(ESTOP, msgs.estop_t, "any (operator, supervisor)", 0),
+    Channel(ESTOP, msgs.estop_t, "any (operator, supervisor)", 0, group=SAFETY),
     Channel(PROCESS_TABLE, msgs.process_table_t, "launch.py", 1.0),
     Channel(SIM_CONTACT, msgs.sim_contact_t, "sim_world", 100.0, sim_only=True),
     Channel(SIM_OBJECT, msgs.sim_object_t, "sim_world", 50.0, sim_only=True),
@@ -100,17 +112,41 @@ def channel(name: str) -> Channel:
         raise KeyError(f"unknown channel {name!r}; see gentlegrasp/channels.py") from None
 
 
+def group_of(name: str) -> str:
+    """The group a channel travels in; a channel not in the table travels in the main group."""
+    c = CHANNELS.get(name)
+    return c.group if c is not None else MAIN
+
+
+def groups_for_pattern(pattern: str) -> tuple[str, ...]:
+    """The groups a subscription to an LCM channel regex must join, in GROUPS order: those of the
+    table's channels it matches, and the main group unless it names one table channel exactly (a
+    channel outside the table travels in the main group)."""
+    import re
+
+    try:
+        rx = re.compile(pattern)
+    except re.error:
+        return (MAIN,)
+    found = {c.group for c in _TABLE if rx.fullmatch(c.name)}
+    exact = re.sub(r"\\(.)", r"\1", pattern) in CHANNELS  # a plain name, or re.escape of one
+    if not exact:
+        found.add(MAIN)
+    return tuple(g for g in GROUPS if g in found)
+
+
 def type_for_data(data: bytes) -> type | None:
     """The generated type whose fingerprint starts this encoded message, or None."""
     return TYPES_BY_FINGERPRINT.get(bytes(data[:8]))
 
 
 def markdown_table() -> str:
-    rows = ["| channel | type | publisher | rate (Hz) | logged |", "|---|---|---|---|---|"]
+    rows = ["| channel | type | publisher | rate (Hz) | group | logged |", "|---|---|---|---|---|---|"]
     for c in _TABLE:
         rate = f"{c.rate_hz:g}" if c.rate_hz else "on event"
         note = " (ground truth; sim only)" if c.sim_only else ""
-        rows.append(f"| `{c.name}` | `{c.type_name}` | {c.publisher}{note} | {rate} | {'yes' if c.logged else 'no'} |")
+        rows.append(f"| `{c.name}` | `{c.type_name}` | {c.publisher}{note} | {rate} | {c.group} "
+                    f"| {'yes' if c.logged else 'no'} |")
     return "\n".join(rows)
 
 

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp.bus import Bus, BusError, Latest, now_utime
+from gentlegrasp.bus import SAFETY_RX_PRIORITY, Bus, BusError, Latest, now_utime
 from gentlegrasp.channels import (
     ARM_STATE,
     ESTOP,
@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         set_timer_slack(int(args.timer_slack_us * 1000))
     stop = StopFlag().install()
     try:
-        bus = Bus(args.lcm_url, name=args.name)
+        bus = Bus(args.lcm_url, name=args.name, safety_priority=SAFETY_RX_PRIORITY)
     except BusError as exc:
         print(exc, file=sys.stderr)
         return 2
@@ -109,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         estop["engaged"] = m.engaged
 
     bus.subscribe(ESTOP, msgs.estop_t, on_estop)
+    log.info("ESTOP: %s", bus.safety_note)
     watchdog(ctl, args.rtde_watchdog_hz)
     hb.set(HB.OK, f"connected to {args.robot_host}")
     trial = 1

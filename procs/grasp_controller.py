@@ -27,7 +27,7 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp import channels
-from gentlegrasp.bus import Bus, BusError, now_utime
+from gentlegrasp.bus import SAFETY_RX_PRIORITY, Bus, BusError, now_utime
 from gentlegrasp.control import (
     GRASP,
     HOLD,
@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("bad controller setting: %s", exc)
         return 2
     try:
-        bus = Bus(args.lcm_url, name=args.name)
+        bus = Bus(args.lcm_url, name=args.name, safety_priority=SAFETY_RX_PRIORITY)
     except BusError as exc:
         log.error("%s", exc)
         return 1
@@ -202,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ctl = GraspController(cfg)
     hb = Heartbeat(bus, args.name)
-    notes = realtime_setup(args.priority, args.cpu)
+    notes = f"{realtime_setup(args.priority, args.cpu)}, {bus.safety_note}"
     if args.nice:
         try:
             os.setpriority(os.PRIO_PROCESS, 0, args.nice)

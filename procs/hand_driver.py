@@ -31,7 +31,7 @@ import serial
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp import qbproto as qb
-from gentlegrasp.bus import Bus, BusError, now_utime
+from gentlegrasp.bus import SAFETY_RX_PRIORITY, Bus, BusError, now_utime
 from gentlegrasp.channels import ESTOP, HAND_COMMAND, HAND_STATE
 from gentlegrasp.handsafety import STOP_MODES, Decision, HandSafety, HandSafetyConfig
 from gentlegrasp.qbproto import Cmd
@@ -55,7 +55,6 @@ class Link:
         self.parser = qb.FrameParser()
         self.ser: serial.Serial | None = None
         self.fd = -1
-        self._bus_fd = bus.fileno()
 
     def open(self) -> None:
         self.close()
@@ -128,7 +127,7 @@ class Link:
     def wait_reply(self, expect: int, timeout_s: float) -> qb.Frame | None:
         """The next frame with command `expect` from our device, serving the bus meanwhile; None on timeout."""
         deadline = time.perf_counter() + timeout_s
-        fds = [self.fd, self._bus_fd]
+        fds = [self.fd, *self.bus.filenos()]
         bad0 = self.parser.bad_frames
         while True:
             remaining = deadline - time.perf_counter()
@@ -227,15 +226,17 @@ class HandDriver:
         self._last_warn_log = 0.0
         bus.subscribe(HAND_COMMAND, msgs.hand_command_t, self._on_command)
         bus.subscribe(ESTOP, msgs.estop_t, self._on_estop)
+        log.info("ESTOP: %s", bus.safety_note)
 
     # -- bus callbacks ------------------------------------------------------------------------------
     def _on_command(self, msg: msgs.hand_command_t, _ch: str, _recv: int) -> None:
         self.command, self.command_rx = msg, time.monotonic()
         self.counters["commands"] += 1
 
-    def _on_estop(self, msg: msgs.estop_t, _ch: str, _recv: int) -> None:
+    def _on_estop(self, msg: msgs.estop_t, _ch: str, recv: int) -> None:
         if msg.engaged != self.estop:
-            log.warning("ESTOP %s by %s: %s", "engaged" if msg.engaged else "released", msg.source, msg.reason)
+            log.warning("ESTOP %s by %s: %s (handled %.1f ms after its utime)", "engaged" if msg.engaged else
+                        "released", msg.source, msg.reason, (recv - msg.utime) / 1e3)
         self.estop = bool(msg.engaged)
 
     # -- connection ---------------------------------------------------------------------------------
@@ -549,7 +550,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = StopFlag().install()
     try:
-        bus = Bus(args.lcm_url, name=args.name)
+        bus = Bus(args.lcm_url, name=args.name, safety_priority=SAFETY_RX_PRIORITY)
     except BusError as exc:
         print(f"{args.name}: {exc}", file=sys.stderr)
         return 2

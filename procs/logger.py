@@ -73,10 +73,10 @@ class Recorder:
         self._stop_rx = threading.Event()
         self._rx_done = threading.Event()
         self._stop_wr = threading.Event()
-        self.sub = bus.lc.subscribe(channels, self._on_message)
-        if self.sub is None:  # LCM returns no subscription for a regex it cannot compile
-            raise re.error(f"LCM refused the channel regex {channels!r}")
-        self.sub.set_queue_capacity(100_000)
+        try:
+            self.sub = bus.subscribe_bytes(channels, self._on_message, 100_000)  # every group
+        except BusError as exc:  # LCM returns no subscription for a regex it cannot compile
+            raise re.error(f"LCM refused the channel regex {channels!r}") from exc
         self._rx = threading.Thread(target=self._rx_loop, name="logger-rx", daemon=True)
         self._wr = threading.Thread(target=self._wr_loop, name="logger-wr", daemon=True)
 
@@ -119,9 +119,10 @@ class Recorder:
         self.q.append((channel, data, t, seq))
 
     def _rx_loop(self) -> None:
-        lc = self.bus.lc
+        bus = self.bus
         while not self._stop_rx.is_set():
-            lc.handle_timeout(50)
+            if bus.handle(0.05):
+                bus.drain(100_000)
         self._rx_done.set()
 
     # -- writer thread ------------------------------------------------------------------------
@@ -217,7 +218,7 @@ class Recorder:
         self._stop_wr.set()
         self._wr.join()
         try:
-            self.bus.lc.unsubscribe(self.sub)
+            self.bus.unsubscribe(self.sub)
         except Exception:
             pass
 

@@ -107,8 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     while not stop:
         now = time.monotonic()
         # Serial requests are answered before anything else, even when physics runs behind. The bus is
-        # drained once a step, not woken by each datagram: every process hears all of the group's
-        # ~3,000 messages/s, and a wake-up per message cost more than the physics.
+        # drained once a step, not woken by each datagram (a wake-up per message cost more than the
+        # physics when every process heard the 1 kHz hand loop; that now has its own group).
         try:
             ready, _, _ = select.select([pty_fd], [], [], max(0.0, nxt - now))
         except InterruptedError:

@@ -28,8 +28,8 @@ def _port_block() -> tuple[int, int]:
 
 
 _lo, _hi = _port_block()
-_ports = itertools.cycle(range(_lo, _hi))
-for _ in range((os.getpid() * 37) % (_hi - _lo)):  # a different start per pytest process
+_ports = itertools.cycle(range(_lo, _hi - 2, 3))  # a run's URL takes 3 ports: its groups (bus.group_url)
+for _ in range((os.getpid() * 37) % ((_hi - _lo) // 3)):  # a different start per pytest process
     next(_ports)
 
 

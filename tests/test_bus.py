@@ -2,13 +2,29 @@
 
 from __future__ import annotations
 
+import os
+import re
 import time
 
+import lcm
 import pytest
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp.bus import Bus, BusError, Latest, age_s, decode, now_utime, resolve_url
-from gentlegrasp.channels import HAND_COMMAND, channel, tactile_channel, type_for_data
+from gentlegrasp.bus import Bus, BusError, Latest, age_s, decode, group_url, now_utime, resolve_url
+from gentlegrasp.channels import (
+    ESTOP,
+    GROUPS,
+    HAND_COMMAND,
+    HAND_LOOP,
+    HAND_STATE,
+    HEARTBEAT,
+    MAIN,
+    SAFETY,
+    channel,
+    groups_for_pattern,
+    tactile_channel,
+    type_for_data,
+)
 
 
 def test_typed_roundtrip_and_undecodable_counted(lcm_url: str) -> None:
@@ -78,3 +94,99 @@ def test_channel_table_lookups() -> None:
     assert channel("HAND_STATE").type is msgs.hand_state_t
     assert type_for_data(msgs.estop_t().encode()) is msgs.estop_t
     assert abs(now_utime() / 1e6 - time.time()) < 1
+
+
+# -- channel groups ---------------------------------------------------------------------------------
+def test_group_urls_are_the_same_address_on_consecutive_ports() -> None:
+    base = "udpm://239.255.76.67:7667?ttl=1"
+    assert group_url(base, MAIN) == base
+    assert group_url(base, HAND_LOOP) == "udpm://239.255.76.67:7668?ttl=1"
+    assert group_url(base, SAFETY) == "udpm://239.255.76.67:7669?ttl=1"
+    assert group_url("udpm://?ttl=0", SAFETY) == "udpm://239.255.76.67:7669?ttl=0"  # LCM's default address
+    assert group_url("memq://", SAFETY) == "memq://"  # one instance carries every group
+    with pytest.raises(BusError, match="port"):
+        group_url("udpm://239.255.76.67:65534?ttl=0", SAFETY)
+
+
+def test_groups_for_pattern() -> None:
+    assert groups_for_pattern(ESTOP) == (SAFETY,)
+    assert groups_for_pattern(re.escape(HAND_STATE)) == (HAND_LOOP,)
+    assert groups_for_pattern(HEARTBEAT) == (MAIN,)
+    assert groups_for_pattern(".*") == GROUPS
+    assert groups_for_pattern("HAND_.*") == (MAIN, HAND_LOOP)  # HAND_X outside the table travels in main
+    assert groups_for_pattern("NOT_IN_THE_TABLE") == (MAIN,)
+
+
+class _Raw:
+    """A plain LCM instance on one URL, recording the channels it hears (what lcm-spy would see)."""
+
+    def __init__(self, url: str) -> None:
+        self.lc = lcm.LCM(url)
+        self.seen: list[str] = []
+        self.lc.subscribe(".*", lambda ch, _d: self.seen.append(ch))
+
+    def pump(self, s: float) -> None:
+        end = time.monotonic() + s
+        while time.monotonic() < end:
+            self.lc.handle_timeout(20)
+
+
+def test_each_channel_travels_in_its_group_and_a_bus_hears_them_all(lcm_url: str) -> None:
+    raws = {g: _Raw(group_url(lcm_url, g)) for g in GROUPS}
+    rx = Bus(lcm_url)
+    heard: list[str] = []
+    rx.subscribe_raw(".*", lambda ch, _d, _t: heard.append(ch))
+    tx = Bus(lcm_url)
+    tx.publish(HEARTBEAT, msgs.heartbeat_t())
+    tx.publish(HAND_STATE, msgs.hand_state_t())
+    tx.publish(ESTOP, msgs.estop_t())
+    tx.publish_raw("NOT_IN_THE_TABLE", b"x")
+    end = time.monotonic() + 2
+    while len(heard) < 4 and time.monotonic() < end:
+        if rx.handle(0.05):
+            rx.drain()
+    for r in raws.values():
+        r.pump(0.1)
+    assert sorted(heard) == sorted([HEARTBEAT, HAND_STATE, ESTOP, "NOT_IN_THE_TABLE"])
+    assert sorted(c for c in raws[MAIN].seen if c != "LCM_SELF_TEST") == [HEARTBEAT, "NOT_IN_THE_TABLE"]
+    assert [c for c in raws[HAND_LOOP].seen if c != "LCM_SELF_TEST"] == [HAND_STATE]
+    assert [c for c in raws[SAFETY].seen if c != "LCM_SELF_TEST"] == [ESTOP]
+
+
+def test_handle_serves_the_safety_group_first(lcm_url: str) -> None:
+    rx = Bus(lcm_url)
+    order: list[str] = []
+    rx.subscribe(HEARTBEAT, msgs.heartbeat_t, lambda m, c, t: order.append(c), queue=1000)
+    rx.subscribe(ESTOP, msgs.estop_t, lambda m, c, t: order.append(c))
+    tx = Bus(lcm_url)
+    for _ in range(200):
+        tx.publish(HEARTBEAT, msgs.heartbeat_t())
+    tx.publish(ESTOP, msgs.estop_t())
+    time.sleep(0.3)  # all of it waits in the receive queues
+    assert rx.handle(0) and order == [ESTOP]
+    assert rx.drain() == 200 and order.count(HEARTBEAT) == 200
+
+
+def test_the_safety_receive_thread_alone_runs_at_real_time_priority(lcm_url: str) -> None:
+    bus = Bus(lcm_url, safety_priority=7)
+    bus.subscribe(HEARTBEAT, msgs.heartbeat_t, lambda m, c, t: None)  # main group: its own thread
+    before = set(os.listdir("/proc/self/task"))
+    bus.subscribe(ESTOP, msgs.estop_t, lambda m, c, t: None)
+    if "no SCHED_FIFO" in bus.safety_note:
+        pytest.skip(f"this machine does not allow SCHED_FIFO: {bus.safety_note}")
+    new = [int(t) for t in set(os.listdir("/proc/self/task")) - before]
+    assert len(new) == 1, f"expected LCM's one receive thread for the safety group, got {new}"
+    assert os.sched_getscheduler(new[0]) == os.SCHED_FIFO
+    assert os.sched_getparam(new[0]).sched_priority == 7
+    assert f"tid {new[0]}" in bus.safety_note
+    others = [int(t) for t in before]
+    assert all(os.sched_getscheduler(t) == os.SCHED_OTHER for t in others), "another thread became real-time"
+    got: list[bool] = []
+    bus.subscribe(ESTOP, msgs.estop_t, lambda m, c, t: got.append(m.engaged))  # a second subscription
+    e = msgs.estop_t()
+    e.engaged = True
+    Bus(lcm_url).publish(ESTOP, e)
+    end = time.monotonic() + 2
+    while not got and time.monotonic() < end:
+        bus.handle(0.05)
+    assert got == [True]

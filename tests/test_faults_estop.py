@@ -102,18 +102,20 @@ def test_estop_stops_every_actuator(tmp_path: Path, lcm_url: str) -> None:
            arm_decel_ms=[round(r["arm_decel"] * 1e3, 2) for r in timed],
            arm_stopped_ms=[round(r["arm_stopped"] * 1e3, 2) for r in timed],
            arm_speed=[round(r["arm_speed"], 3) for r in timed], arm_already_slowing=len(arm) - len(timed),
-           executive_ms=executive_estop_ms(run.output),
+           executive_ms=logged_estop_ms(run.output, "executive", "arm stop sent"),
+           hand_driver_rx_ms=logged_estop_ms(run.output, "hand_driver", "handled"),
            samples=len(lat), channels=sorted(k for k in v.counts if k == C.ESTOP))
 
 
-def executive_estop_ms(launch_output: str) -> list[float]:
-    """The executive's own account of each ESTOP it acted on: ms from the ESTOP's utime until its stopL was
-    sent (its log line), the part of the arm's latency before the UR controller's cycle."""
+def logged_estop_ms(launch_output: str, process: str, words: str) -> list[float]:
+    """A process's own account of each ESTOP it acted on, from its log line: ms from the ESTOP's utime
+    until (executive) its stopL was sent, the part of the arm's latency before the UR controller's cycle;
+    (hand driver) its handler ran, the part before the next serial round trip."""
     out = []
     for line in launch_output.splitlines():
-        if "[executive]" in line and "arm stop sent" in line:
+        if f"[{process}]" in line and words in line and "ESTOP" in line and "released" not in line:
             try:
-                out.append(float(line.split("arm stop sent", 1)[1].split("ms", 1)[0]))
+                out.append(float(line.split(words, 1)[1].split("ms", 1)[0]))
             except ValueError:
                 pass
     return out

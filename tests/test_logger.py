@@ -111,7 +111,13 @@ def test_records_every_channel_byte_exact_and_finishes_cleanly(procs, lcm_url, w
     assert code == 0, err
     assert "dropped 0" in err
     got = recorded(out)
-    assert [(m.channel, m.data) for m in got] == sent
+    # every message, byte-exact, in the order sent on its channel (the channels' groups are separate
+    # sockets: the order between groups is the order the logger served them in)
+    def by_channel(pairs):
+        return {c: [d for c2, d in pairs if c2 == c] for c in {c for c, _ in pairs}}
+
+    assert by_channel([(m.channel, m.data) for m in got]) == by_channel(sent)
+    assert len(got) == len(sent)
     for m in got:
         if m.channel == HAND_STATE:
             assert m.publish_time_ns == m.msg.utime * 1000

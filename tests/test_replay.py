@@ -11,7 +11,6 @@ import threading
 import time
 from pathlib import Path
 
-import lcm
 import pytest
 
 import gentlegrasp_msgs as msgs
@@ -26,17 +25,16 @@ class Capture:
     """Everything published on the bus: (channel, data, monotonic receive time)."""
 
     def __init__(self, url: str) -> None:
-        self.lc = lcm.LCM(url + "&recv_buf_size=4194304")  # --fast bursts overflow the default buffer
+        self.bus = Bus(url + "&recv_buf_size=4194304")  # --fast bursts overflow the default buffer
         self.got: list[tuple[str, bytes, float]] = []
-        sub = self.lc.subscribe(".*", lambda ch, d: self.got.append((ch, d, time.monotonic())))
-        sub.set_queue_capacity(100_000)
+        self.bus.subscribe_bytes(".*", lambda ch, d: self.got.append((ch, d, time.monotonic())), 100_000)
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            self.lc.handle_timeout(20)
+            self.bus.handle(0.02)
 
     def wait_count(self, n: int, timeout: float = 10.0) -> None:
         end = time.monotonic() + timeout
@@ -123,12 +121,24 @@ def test_record_replay_record_again_is_byte_for_byte(procs, lcm_url, tmp_path):
     a = list(ml.iter_messages(first))
     b = list(ml.iter_messages(second))
     assert len(a) == 300 + 10 + 3
-    assert [(m.channel, m.data) for m in b] == [(m.channel, m.data) for m in a]
+    # per channel (the channels' groups are separate sockets: the order between groups is the order a
+    # receiver served them in): the same bytes in the same order
+    ca, cb = by_channel(a), by_channel(b)
+    assert {c: [m.data for m in ms] for c, ms in cb.items()} == {c: [m.data for m in ms] for c, ms in ca.items()}
     # the original timing: intervals between messages match to a few milliseconds
-    da = [(y.log_time_ns - x.log_time_ns) * 1e-6 for x, y in zip(a, a[1:], strict=False)]
-    db = [(y.log_time_ns - x.log_time_ns) * 1e-6 for x, y in zip(b, b[1:], strict=False)]
+    da = [(y.log_time_ns - x.log_time_ns) * 1e-6 for ms in ca.values() for x, y in zip(ms, ms[1:], strict=False)]
+    db = [(y.log_time_ns - x.log_time_ns) * 1e-6 for c in ca for x, y in zip(cb[c], cb[c][1:], strict=False)]
     errs = [abs(x - y) for x, y in zip(da, db, strict=True)]
-    assert statistics.median(errs) < 1.0 and sum(da) == pytest.approx(sum(db), abs=30)
+    assert statistics.median(errs) < 1.0
+    span = [(ms[-1].log_time_ns - ms[0].log_time_ns) * 1e-6 for ms in (a, b)]
+    assert span[0] == pytest.approx(span[1], abs=30)
+
+
+def by_channel(log: list) -> dict[str, list]:
+    out: dict[str, list] = {}
+    for m in log:
+        out.setdefault(m.channel, []).append(m)
+    return out
 
 
 def test_speed_and_fast(procs, capture, tmp_path):

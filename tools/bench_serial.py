@@ -136,7 +136,7 @@ def bench_driver(link: Path, seconds: float, emu_pid: int, max_rate: float, url:
                 bus.publish(HAND_COMMAND, c)
                 sent += 1
                 nxt += 0.001
-            r, _, _ = select.select([bus.fileno()], [], [], max(0.0, nxt - time.monotonic()))
+            r, _, _ = select.select(bus.filenos(), [], [], max(0.0, nxt - time.monotonic()))
             if r:
                 bus.handle(0)
         el = time.monotonic() - t_start

@@ -176,7 +176,7 @@ def garbage(
             else:
                 out.append(good[: rng.randrange(0, max(1, len(good) - 1))])
         payloads[c] = out
-    publish = bus.lc.publish
+    publish = bus.publish_raw
     for i in range(count):
         k = i % pool
         for c in names:

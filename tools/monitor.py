@@ -37,8 +37,7 @@ class Monitor:
         self.heartbeats: dict[tuple[str, str], Any] = {}
         self.process_table: Any = None
         self.started = time.monotonic()
-        sub = self.bus.lc.subscribe(".*", self._on_message)
-        sub.set_queue_capacity(10_000)
+        self.bus.subscribe_bytes(".*", self._on_message, 10_000)  # every group
         self.bus.start_thread()
 
     def _on_message(self, channel: str, data: bytes) -> None:

@@ -26,10 +26,8 @@ import threading
 import time
 from pathlib import Path
 
-import lcm
-
 from gentlegrasp import mcaplog
-from gentlegrasp.bus import resolve_url
+from gentlegrasp.bus import Bus, BusError, resolve_url
 
 
 class Control:
@@ -128,9 +126,9 @@ def parse_renames(items: list[str]) -> dict[str, str]:
 
 
 class Player:
-    def __init__(self, args: argparse.Namespace, lc: lcm.LCM, ctl: Control) -> None:
+    def __init__(self, args: argparse.Namespace, bus: Bus, ctl: Control) -> None:
         self.args = args
-        self.lc = lc
+        self.bus = bus
         self.ctl = ctl
         try:
             self.include = [re.compile(r) for r in args.include]
@@ -202,7 +200,7 @@ class Player:
                     time.sleep(min(dt, 0.1))
                 self.lateness.add(-dt)
             try:
-                self.lc.publish(out, m.data)
+                self.bus.publish_raw(out, m.data)  # in the channel's group
                 self.published += 1
             except OSError:
                 self.publish_errors += 1
@@ -239,9 +237,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     url = resolve_url(args.lcm_url)
     try:
-        lc = lcm.LCM(url)
-    except RuntimeError as exc:
-        print(f"replay: error: cannot open LCM {url!r}: {exc} (see tools/netns.sh)", file=sys.stderr)
+        bus = Bus(url, name="replay")
+    except BusError as exc:
+        print(f"replay: error: {exc}", file=sys.stderr)
         return 2
     ctl = Control(paused=args.paused)
     signal.signal(signal.SIGUSR1, lambda *_: ctl.toggle())
@@ -264,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
             pass
     if args.paused:
         _say(f"paused before the first message: press Enter/space, or kill -USR1 {os.getpid()}")
-    player = Player(args, lc, ctl)
+    player = Player(args, bus, ctl)
     t0 = time.monotonic()
     try:
         while True:
