@@ -205,7 +205,7 @@ class HandDriver:
         for k in (
             "round_trips", "timeouts", "bad_frames", "reconnects", "commands", "overcurrent_limited",
             "warning_cycles", "stale_hold_cycles", "estop_cycles", "stale_replies", "unexpected_frames",
-            "activations", "resync_hold_cycles", "corrupt_replies",
+            "activations", "resync_hold_cycles", "corrupt_replies", "estop_immediate_writes",
         ):
             self.counters[k] = 0
         self.link = Link(args.port, args.baud, args.device_id, bus, self.counters)
@@ -237,7 +237,26 @@ class HandDriver:
         if msg.engaged != self.estop:
             log.warning("ESTOP %s by %s: %s (handled %.1f ms after its utime)", "engaged" if msg.engaged else
                         "released", msg.source, msg.reason, (recv - msg.utime) / 1e3)
+        engaging = msg.engaged and not self.estop
         self.estop = bool(msg.engaged)
+        if engaging:
+            self._stop_now()
+
+    def _stop_now(self) -> None:
+        """Write the stop reference at once, from the newest measurement, instead of after the reply in
+        flight (SET_INPUTS has no reply, so the link stays in step). A hold at a position up to one round
+        trip old can only open the hand a little, never close it."""
+        m = self.meas
+        if not self.connected or m is None:
+            return  # the next cycle decides (a reconnect starts from a measurement)
+        d = self.safety.decide(position=m.positions[0], current_ma=m.currents[0], command_ref=None,
+                               command_age_s=None, stop=self._stop_mode(None))
+        try:
+            self.link.write(qb.set_inputs(self.args.device_id, d.reference, 0))
+        except LinkLost:
+            return  # the main loop meets the same failure on its next request
+        self.last_ref = d.reference
+        self.counters["estop_immediate_writes"] += 1
 
     # -- connection ---------------------------------------------------------------------------------
     def connect(self) -> bool:

@@ -8,6 +8,7 @@ can be injected at a chosen phase; a LogView turns the recorded channels into ar
 
 from __future__ import annotations
 
+import collections
 import importlib.util
 import os
 import signal
@@ -86,6 +87,7 @@ class SystemRun:
         self.grasp: msgs.grasp_state_t | None = None  # newest GRASP_STATE
         self.markers: msgs.sim_markers_t | None = None  # newest SIM_MARKERS with both markers visible
         self._own_markers: set[int] = set()  # utimes of the SIM_MARKERS a test published itself
+        self.target_utimes: collections.deque[int] = collections.deque(maxlen=5000)  # HANDOVER_TARGET
         self.events: list[tuple[int, str, str]] = []  # SIM_EVENT (recv, kind, detail)
         self._repeat: threading.Thread | None = None
         self._repeat_mode: int | None = None
@@ -108,6 +110,7 @@ class SystemRun:
         self.bus.subscribe(C.SIM_EVENT, msgs.sim_event_t, self._on_event)
         self.bus.subscribe(C.GRASP_STATE, msgs.grasp_state_t, self._on_grasp)
         self.bus.subscribe(C.SIM_MARKERS, msgs.sim_markers_t, self._on_markers)
+        self.bus.subscribe(C.HANDOVER_TARGET, msgs.handover_target_t, self._on_target)
         self.bus.start_thread()
         cmd = [sys.executable, "launch.py", "--no-colour", "--profile", str(self.profile), "--log", str(self.log)]
         for k, v in self.sets.items():
@@ -196,6 +199,9 @@ class SystemRun:
     def _on_markers(self, m: msgs.sim_markers_t, _c: str, _recv: int) -> None:
         if m.a_visible and m.c_visible and m.utime not in self._own_markers:  # the world's, not a test's
             self.markers = m
+
+    def _on_target(self, m: msgs.handover_target_t, _c: str, _recv: int) -> None:
+        self.target_utimes.append(m.utime)  # a frame's capture utime: that of the SIM_MARKERS it rendered
 
     def publish_markers(self, m: msgs.sim_markers_t) -> None:
         """Publish a SIM_MARKERS of the test's own (a fault), never taken for the world's truth."""

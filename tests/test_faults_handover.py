@@ -36,17 +36,22 @@ class HandoverScenario:
     info: dict = field(default_factory=dict)
 
 
-def _flood(run: SystemRun, seconds: float, make) -> list[int]:  # noqa: ANN001
+SPURIOUS_FRAMES = 3  # tracker frames with a spurious marker C the jumping flood waits for
+
+
+def _flood(run: SystemRun, seconds: float, make, until=None, max_s: float = 0.0) -> list[int]:  # noqa: ANN001
     """Publish SIM_MARKERS from make(i) at ~1 kHz: the tracker renders the newest, nearly always ours.
     Returns the utimes given to message 0, 1, ...: a frame's capture utime is the utime of the state it
-    shows, so the log tells which of the tracker's frames showed which message."""
+    shows, so the log tells which of the tracker's frames showed which message. With until(utimes), the
+    flood goes on past `seconds` until that is true, for at most max_s."""
     utimes: list[int] = []
     # A faulty camera source does not wait its turn: at normal priority (a test process on a full
     # machine) the flood reached only 3 of the tracker's 21 frames in one CI run. Real-time (below every
     # process of the system) for the flood, where the machine allows it.
     with realtime(10):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
+        t0 = time.monotonic()
+        end, last = t0 + seconds, t0 + max(seconds, max_s)
+        while (now := time.monotonic()) < end or (until is not None and now < last and not until(utimes)):
             m = make(len(utimes))
             m.utime = now_utime()
             run.publish_markers(m)
@@ -100,7 +105,17 @@ def _run(tmp: Path) -> HandoverScenario:
         m["lost"] = now_utime() * 1e-6
         sc.info["lost_frames"] = len(_flood(run, 2.0, lost))
         m["jump"] = now_utime() * 1e-6
-        sent = _flood(run, 2.0, jumping)
+        seen = {"checked": 0.0}
+
+        def shown(utimes: list[int]) -> bool:  # the tracker took SPURIOUS_FRAMES frames of a spurious C
+            now = time.monotonic()
+            if now - seen["checked"] < 0.05:  # cheap: the flood thread runs at real-time priority
+                return False
+            seen["checked"] = now
+            spurious = set(utimes[1::2])
+            return sum(u in spurious for u in list(run.target_utimes)) >= SPURIOUS_FRAMES
+
+        sent = _flood(run, 2.0, jumping, until=shown, max_s=8.0)
         sc.info["jump_frames"] = len(sent)
         sc.info["spurious_utimes"] = sent[1::2]  # the odd ones carry the spurious marker C
         m["jump end"] = now_utime() * 1e-6
@@ -210,11 +225,13 @@ def test_markers_lost_and_jumping_never_give_a_phantom_target(ho: HandoverScenar
     # The frames that showed a spurious marker C (a frame's utime is that of the SIM_MARKERS it rendered):
     # every one must be flagged invalid. How many there are depends on how often the tracker (normal
     # scheduling, starved at times in the approach) took a frame while the flood's state was the newest:
-    # 9 in a run on the idle machine, 1 and 0 in two CI runs (both passed on the re-run).
+    # with a fixed 2 s flood, 9 in a run on the idle machine, 1 and 0 in two CI runs. The flood now lasts
+    # until the tracker has published SPURIOUS_FRAMES of them (at most 8 s).
     spurious = np.asarray(ho.info["spurious_utimes"], dtype=np.int64)
     frame_us = np.rint(v.targets[:, 0] * 1e6).astype(np.int64)
     showed = v.targets[np.isin(frame_us, spurious)]
-    assert len(showed) >= 1, "no tracker frame showed the spurious marker (premise)"
+    assert len(showed) >= 1, f"no tracker frame showed the spurious marker in {ho.info['jump_frames']} " \
+        "messages (premise)"
     assert np.all(showed[:, 1] == 0), f"{int(showed[:, 1].sum())} of {len(showed)} frames with a spurious " \
         "marker C gave a valid target"
     off = [_points_at(v, ho.info["truth_d"], r) for r in np.vstack([lost, jump]) if r[1] == 1]

@@ -209,6 +209,8 @@ def test_driver_follows_commands_estop_stale_and_opens_on_shutdown(tmp_path: Pat
         lis.estop(True)
         spin_until(lis, lambda: emu.plant.motor_position < 300, 5, "opening on ESTOP", 15000)
         assert lis.states[-1].reference == 0
+        # the open reference went out as the ESTOP was handled, not after the reply then in flight
+        spin_until(lis, lambda: lis.counter("estop_immediate_writes") == 1, 3, "the immediate stop write")
         lis.estop(False)
         spin_until(lis, lambda: lis.states[-1].reference == 6000, 3, "following commands after release", 6000)
         lis.spin(0.3, command=6000)
