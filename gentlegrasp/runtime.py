@@ -52,6 +52,35 @@ class StopFlag:
         return self.event.wait(timeout)
 
 
+class GcWatch:
+    """Counts the cyclic garbage collector's pauses (a full collection of a large heap stops the
+    process's Python for tens of ms: a real-time loop must know). Installed by Heartbeat, reported
+    in its counters: gc_full (generation-2 collections), gc_max_us (the longest pause of any
+    generation), gc_over_1ms (pauses longer than 1 ms)."""
+
+    def __init__(self) -> None:
+        self.full = 0
+        self.max_us = 0
+        self.over_1ms = 0
+        self._t0 = 0.0
+        gc.callbacks.append(self._on_gc)
+
+    def _on_gc(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+            return
+        us = int((time.perf_counter() - self._t0) * 1e6)
+        if us > self.max_us:
+            self.max_us = us
+        if us > 1000:
+            self.over_1ms += 1
+        if info.get("generation") == 2:
+            self.full += 1
+
+    def counters(self) -> dict[str, int]:
+        return {"gc_full": self.full, "gc_max_us": self.max_us, "gc_over_1ms": self.over_1ms}
+
+
 class Heartbeat:
     """A process's heartbeat on HEARTBEAT: name, pid, state, counters. Call poll() from the main loop,
 
@@ -67,6 +96,7 @@ class Heartbeat:
         self.errors = 0
         self._next = 0
         self._host = socket.gethostname()
+        self.gc = GcWatch()
 
     def set(self, state: int, detail: str = "") -> None:
         changed = state != self.state
@@ -95,6 +125,7 @@ class Heartbeat:
         hb.detail = self.detail[:200]
         counters = dict(self.counters)
         counters["undecodable"] = self.bus.undecodable
+        counters.update(self.gc.counters())
         hb.num_counters = len(counters)
         hb.counter_names = list(counters)
         hb.counter_values = [int(v) for v in counters.values()]
