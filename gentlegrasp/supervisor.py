@@ -22,7 +22,8 @@ from pathlib import Path
 import gentlegrasp_msgs as msgs
 
 from .bus import Bus, now_utime
-from .channels import GRASP_REQUEST, HEARTBEAT, PROCESS_TABLE
+from .channels import ESTOP, GRASP_REQUEST, HEARTBEAT, PROCESS_TABLE
+from .estop import REPEAT_S, EstopRepeater
 from .profile import ProcessSpec, Profile, expand
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -115,8 +116,10 @@ class Supervisor:
                 script = Path(argv[0])
                 argv = [sys.executable, "-u", str(script if script.is_absolute() else ROOT / script), *argv[1:]]
             self.procs[spec.name] = ManagedProcess(spec=spec, argv=argv)
+        self.estop = EstopRepeater()  # repeats an engaged ESTOP for processes that (re)start during it
         if bus:
             bus.subscribe(HEARTBEAT, msgs.heartbeat_t, self._on_heartbeat)
+            bus.subscribe(ESTOP, msgs.estop_t, self._on_estop, queue=100)
 
     # -- output ------------------------------------------------------------------------------
     def _prefix(self, name: str) -> str:
@@ -230,6 +233,9 @@ class Supervisor:
                     self.start(mp)
         if self.bus:
             self.bus.drain()
+            repeat = self.estop.due(now)
+            if repeat is not None:
+                self.bus.publish(ESTOP, repeat)
             if now >= self._table_next or self._table_dirty:
                 self.publish_table(now)
 
@@ -251,6 +257,13 @@ class Supervisor:
             if spec.restart_on_unhealthy and mp.popen:
                 self.say(f"{spec.name}: restarting (restart_on_unhealthy)")
                 _kill_group(mp.popen, signal.SIGKILL)
+
+    def _on_estop(self, msg: msgs.estop_t, _ch: str, _recv: int) -> None:
+        was = self.estop.latch.engaged
+        self.estop.on_message(msg, time.monotonic())
+        if self.estop.latch.engaged != was:
+            self.say(f"ESTOP {'engaged' if msg.engaged else 'released'} by {msg.source!r}: {msg.reason}"
+                     + (f" (repeated every {REPEAT_S:g} s while engaged)" if msg.engaged else ""))
 
     def _on_heartbeat(self, msg: msgs.heartbeat_t, _ch: str, _recv: int) -> None:
         mp = self.procs.get(msg.name)

@@ -25,6 +25,7 @@ from gentlegrasp.channels import (
     HANDOVER_STATUS,
     HANDOVER_TARGET,
 )
+from gentlegrasp.estop import EstopLatch
 from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, set_timer_slack, setup_logging, thread_fifo
 
@@ -92,23 +93,33 @@ def main(argv: list[str] | None = None) -> int:
     latest.track(HANDOVER_TARGET, msgs.handover_target_t).track(GRASP_STATE, msgs.grasp_state_t)
     latest.track(HAND_STATE, msgs.hand_state_t)
     estop = {"engaged": False, "released": time.monotonic()}  # released: when it was last released
-    rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz)
-    log.info("scheduling: %s", thread_fifo(args.priority))  # after connect: ur_rtde's threads stay normal
+    latch = EstopLatch()
+    arm: dict = {"ctl": None}  # the RTDE control interface, once connected
 
     def on_estop(m: msgs.estop_t, _c: str, recv: int) -> None:
-        if m.engaged and not estop["engaged"]:
+        if not latch.update(m):
+            return  # the supervisor's repeat of what this process knows
+        if latch.engaged:
             estop["engaged"] = True
+            if arm["ctl"] is None:
+                log.warning("ESTOP from %s: %s (engaged before the arm was connected)", m.source, m.reason)
+                return
             sent = now_utime()
-            arm_stop(ctl, 10.0)  # stop at once, in this thread: no wait for the next tick
+            arm_stop(arm["ctl"], 10.0)  # stop at once, in this thread: no wait for the next tick
             log.warning("ESTOP from %s: %s; arm stop sent %.1f ms after the ESTOP's utime (its handler "
                         "ran at %.1f ms; stopL returned after %.1f ms more)", m.source, m.reason,
                         (sent - m.utime) / 1e3, (recv - m.utime) / 1e3, (now_utime() - sent) / 1e3)
-        if estop["engaged"] and not m.engaged:
+        else:
+            estop["engaged"] = False
             estop["released"] = time.monotonic()
             log.warning("ESTOP released by %s; the next handover waits %.1f s", m.source, args.estop_rearm_s)
-        estop["engaged"] = m.engaged
 
-    bus.subscribe(ESTOP, msgs.estop_t, on_estop)
+    # Before connecting: an ESTOP engaged while this process was down is repeated by the supervisor,
+    # and its repeats wait in the queue to be handled before the first handover step.
+    bus.subscribe(ESTOP, msgs.estop_t, on_estop, queue=200)
+    rcv, ctl = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz)
+    arm["ctl"] = ctl
+    log.info("scheduling: %s", thread_fifo(args.priority))  # after connect: ur_rtde's threads stay normal
     log.info("ESTOP: %s", bus.safety_note)
     watchdog(ctl, args.rtde_watchdog_hz)
     hb.set(HB.OK, f"connected to {args.robot_host}")

@@ -50,6 +50,7 @@ from gentlegrasp.control import (
     config_from_args,
     state_message,
 )
+from gentlegrasp.estop import EstopLatch
 from gentlegrasp.runtime import Heartbeat, RateKeeper, StopFlag, base_parser, realtime_setup, setup_logging
 
 log = logging.getLogger("grasp_controller")
@@ -77,6 +78,7 @@ class InputCache:
         self.requested = False  # a valid GRASP_REQUEST has arrived
         self.setpoint: float | None = None
         self.estop = False
+        self.estop_latch = EstopLatch()
         self.counters = {"tactile_frames": 0, "hand_states": 0, "requests": 0, "rejected": 0}
         self._last_reject_log = -1e9
         self.episode_start = 0  # utime the current GRASP/HOLD episode began (0: none)
@@ -149,10 +151,10 @@ class InputCache:
                      f", setpoint {self.setpoint:g}" if self.setpoint is not None else "", msg.source)
 
     def on_estop(self, msg, _channel: str, _recv: int) -> None:
-        if bool(msg.engaged) != self.estop:
+        if self.estop_latch.update(msg):  # news, not the supervisor's repeat of what it knows
             what = "engaged" if msg.engaged else "released"
             log.warning("ESTOP %s by %r: %s", what, msg.source, msg.reason)
-        self.estop = bool(msg.engaged)
+        self.estop = self.estop_latch.engaged
 
     def inputs(self, now: int) -> ControlInputs:
         utimes = tuple(0 if i in self.rereferenced else u for i, u in enumerate(self.tactile_utimes))

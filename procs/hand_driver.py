@@ -33,6 +33,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp import qbproto as qb
 from gentlegrasp.bus import SAFETY_RX_PRIORITY, Bus, BusError, now_utime
 from gentlegrasp.channels import ESTOP, HAND_COMMAND, HAND_STATE
+from gentlegrasp.estop import EstopLatch
 from gentlegrasp.handsafety import STOP_MODES, Decision, HandSafety, HandSafetyConfig
 from gentlegrasp.qbproto import Cmd
 from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, setup_logging
@@ -213,6 +214,7 @@ class HandDriver:
         self.command: msgs.hand_command_t | None = None
         self.command_rx = 0.0  # monotonic receive time of self.command
         self.estop = False
+        self.estop_latch = EstopLatch()
         self.active = False
         self.want_active = True
         self.seq = 0
@@ -234,12 +236,12 @@ class HandDriver:
         self.counters["commands"] += 1
 
     def _on_estop(self, msg: msgs.estop_t, _ch: str, recv: int) -> None:
-        if msg.engaged != self.estop:
-            log.warning("ESTOP %s by %s: %s (handled %.1f ms after its utime)", "engaged" if msg.engaged else
-                        "released", msg.source, msg.reason, (recv - msg.utime) / 1e3)
-        engaging = msg.engaged and not self.estop
-        self.estop = bool(msg.engaged)
-        if engaging:
+        if not self.estop_latch.update(msg):
+            return  # the supervisor's repeat of what this process knows
+        log.warning("ESTOP %s by %s: %s (handled %.1f ms after its utime)", "engaged" if msg.engaged else
+                    "released", msg.source, msg.reason, (recv - msg.utime) / 1e3)
+        self.estop = self.estop_latch.engaged
+        if self.estop:
             self._stop_now()
 
     def _stop_now(self) -> None:

@@ -379,6 +379,7 @@ class LogView:
     statuses: list = field(default_factory=list)  # (utime, handover_status_t)
     events: list = field(default_factory=list)  # (utime, sim_event_t)
     estops: list = field(default_factory=list)  # (utime, estop_t)
+    estops_logged: list = field(default_factory=list)  # (log time s, estop_t): the supervisor's repeats too
     tables: list = field(default_factory=list)  # (utime, process_table_t)
     heartbeats: list = field(default_factory=list)  # (utime, heartbeat_t)
     gaps: list = field(default_factory=list)
@@ -427,6 +428,7 @@ class LogView:
                 v.events.append((t, x))
             elif ch == C.ESTOP:
                 v.estops.append((t, x))
+                v.estops_logged.append((m.log_time_ns * 1e-9, x))
             elif ch == C.PROCESS_TABLE:
                 v.tables.append((t, x))
             elif ch == C.HEARTBEAT:

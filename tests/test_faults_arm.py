@@ -130,6 +130,20 @@ def _run(tmp: Path) -> ArmScenario:
         run.wait_back(k, 60)
         m["executive back"] = k.back_utime * 1e-6
         time.sleep(2.0)
+        # the executive killed during an ESTOP: the restarted one must not move (the ESTOP was sent once;
+        # the supervisor repeats it), and moves again after the release
+        run.wait_for(lambda: run.arm_speed < 1e-4, 30, "the arm at rest")
+        faults.dashboard(f"sim set q {_csv(AWAY_Q)}")  # a new handover would move home from here
+        time.sleep(0.3)
+        m["estop before kill"] = faults.publish_estop(run.bus, True, "arm test: ESTOP, then a restart") * 1e-6
+        time.sleep(0.5)
+        k = run.kill("executive")
+        run.wait_back(k, 60)
+        m["executive back in estop"] = k.back_utime * 1e-6
+        time.sleep(5.0)  # longer than its start, the ESTOP re-arm wait (3 s) and a handover's first move
+        m["release after restart"] = faults.publish_estop(run.bus, False, "arm test: release") * 1e-6
+        moving_home(30)
+        m["moved after release"] = now_utime() * 1e-6
     finally:
         run.stop()
     sc.view = LogView.load(run.log)
@@ -191,3 +205,17 @@ def test_executive_kill_the_watchdog_stops_the_arm(arm: ArmScenario) -> None:
     report("executive-kill-arm", arm_moving_after_kill_s=round(stop_s, 3), watchdog_hz=WATCHDOG_HZ,
            executive_down_s=round(m["executive back"] - m["executive killed"], 3))
     assert stop_s < 1.0 / WATCHDOG_HZ + 0.5, f"the arm kept moving {stop_s:.2f} s without its executive"
+
+
+def test_executive_restarted_during_an_estop_does_not_move(arm: ArmScenario) -> None:
+    """An ESTOP is sent once. The supervisor repeats it while engaged, so an executive that restarts
+    during it learns it (gentlegrasp.estop) and starts nothing until the release."""
+    m, v = arm.marks, arm.view
+    w = LogView.window(v.sim_arm, m["estop before kill"] + 0.3, m["release after restart"])
+    assert len(w) and w[:, 1].max() < 1e-3, "the arm moved while the ESTOP was engaged (restarted executive)"
+    seen = [t for t, e in v.estops_logged if e.engaged and abs(e.utime * 1e-6 - m["estop before kill"]) < 1e-3]
+    repeats_after_restart = [t for t in seen if t > m["executive back in estop"]]
+    assert len(repeats_after_restart) >= 3, "the supervisor did not repeat the engaged ESTOP"
+    assert m["moved after release"] > m["release after restart"]
+    report("estop-restart", repeats=len(seen), repeats_after_restart=len(repeats_after_restart),
+           executive_down_s=round(m["executive back in estop"] - m["estop before kill"] - 0.5, 3))

@@ -276,3 +276,40 @@ print('POLICIES', os.sched_getscheduler(0) & 0xff, seen['child'], os.sched_getsc
     assert main == os.SCHED_FIFO, r.stdout
     assert child == os.SCHED_OTHER, "a thread started after thread_fifo() inherited SCHED_FIFO"
     assert before == os.SCHED_OTHER, "a thread started before thread_fifo() became real-time"
+
+
+def test_supervisor_repeats_an_engaged_estop_until_released(tmp_path: Path, lcm_url: str) -> None:
+    """An ESTOP is sent once; a process that starts during it must still learn it: launch.py repeats
+    the engaged ESTOP unchanged (gentlegrasp.estop), and stops repeating at the release."""
+    prof = tmp_path / "p.toml"
+    prof.write_text(PROFILE.split("[[process]]")[0] + '[[process]]\nname = "steady"\n'
+                    'cmd = ["tests/procs/dummy.py", "--name", "steady"]\n')
+    watch = TableWatch(lcm_url)
+    heard: list[tuple[float, msgs.estop_t]] = []
+    watch.bus.subscribe(ESTOP, msgs.estop_t, lambda m, c, t: heard.append((time.monotonic(), m)), queue=1000)
+    launch = subprocess.Popen(
+        [sys.executable, "launch.py", "--profile", str(prof), "--no-colour"], cwd=ROOT,
+        env=dict(os.environ, LCM_DEFAULT_URL=lcm_url), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    try:
+        assert watch.wait_for(lambda: watch.table.get("steady") and watch.table["steady"].state == "running", 10)
+        e = msgs.estop_t()
+        e.utime, e.engaged, e.source, e.reason = 1_700_000_000_000_000, True, "test", "once"
+        watch.bus.publish(ESTOP, e)
+        t0 = time.monotonic()
+        watch.wait_for(lambda: False, 1.5)
+        repeats = [m for t, m in heard if t > t0 + 0.05]
+        assert len(repeats) >= 4, f"{len(repeats)} repeats in 1.5 s"
+        assert all(m.engaged and m.utime == e.utime and m.source == "test" for m in repeats)  # unchanged
+        r = msgs.estop_t()
+        r.utime, r.engaged, r.source, r.reason = e.utime + 1, False, "test", "release"
+        watch.bus.publish(ESTOP, r)
+        watch.wait_for(lambda: False, 0.3)  # a repeat may cross the release
+        t1 = time.monotonic()
+        watch.wait_for(lambda: False, 1.0)
+        assert not [m for t, m in heard if t > t1 and m.engaged], "still repeating after the release"
+    finally:
+        os.killpg(launch.pid, signal.SIGINT)
+        out, _ = launch.communicate(timeout=20)
+    assert "ESTOP engaged by 'test'" in out.decode() and "ESTOP released by 'test'" in out.decode()

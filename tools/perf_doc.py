@@ -28,7 +28,8 @@ owner of that area in `docs/perf-<area>.md`; this file is assembled from them by
 | UR emulator, ArUco | `tools/netns.sh python tools/bench_ur_emulator.py --sim-arm`, `python tools/bench_aruco.py` |
 | logger, replay | `tools/netns.sh python tools/bench_logger.py all --seconds 10 --both` |
 | experiments (batch speed) | `python tools/experiment.py exp1 --trials 5 --mode batch --jobs 2 --out out/exp1` |
-| the whole simulated system; real-time scheduling | `tools/netns.sh python tools/bench_system.py --seconds 40`, `python tools/rt_probe.py` |
+| the whole simulated system | `tools/netns.sh python tools/bench_system.py --seconds 40` |
+| real-time scheduling (RT throttling) | `python tools/rt_probe.py --seconds 60` |
 
 """
 

@@ -1394,6 +1394,7 @@ def main(argv: list[str] | None = None) -> int:
         import gentlegrasp_msgs as msgs
         from gentlegrasp.bus import Bus, BusError
         from gentlegrasp.channels import ESTOP, SIM_ARM
+        from gentlegrasp.estop import EstopLatch
         from gentlegrasp.runtime import Heartbeat
 
         try:
@@ -1402,8 +1403,11 @@ def main(argv: list[str] | None = None) -> int:
             log.error("%s", exc)
             return 2
 
+        latch = EstopLatch()
+
         def on_estop(msg: Any, _ch: str, _recv: int) -> None:
-            ctl.emergency_stop(bool(msg.engaged), f"ESTOP from {msg.source or '?'}: {msg.reason}")
+            if latch.update(msg):  # news, not the supervisor's repeat of an engagement
+                ctl.emergency_stop(latch.engaged, f"ESTOP from {msg.source or '?'}: {msg.reason}")
 
         if not args.ignore_estop:
             bus.subscribe(ESTOP, msgs.estop_t, on_estop)
