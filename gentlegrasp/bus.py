@@ -222,14 +222,20 @@ class Bus:
         this first subscription, inherits the helper's scheduling (and no other thread is touched)."""
         out: dict[str, Any] = {}
 
+        def tids() -> set[str]:
+            try:
+                return set(os.listdir("/proc/self/task"))
+            except OSError:  # not Linux: the thread cannot be named (nor, here, made real-time)
+                return set()
+
         def run() -> None:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.safety_priority))
-            except (PermissionError, OSError) as exc:
-                out["error"] = exc.strerror or str(exc)
-            before = set(os.listdir("/proc/self/task"))
+            except (PermissionError, OSError, AttributeError) as exc:
+                out["error"] = getattr(exc, "strerror", None) or str(exc)
+            before = tids()
             out["sub"] = lc.subscribe(channel, handler)
-            out["tids"] = sorted(int(t) for t in set(os.listdir("/proc/self/task")) - before)
+            out["tids"] = sorted(int(t) for t in tids() - before)
 
         t = threading.Thread(target=run, name="safety-subscribe")
         t.start()
@@ -239,7 +245,7 @@ class Bus:
             try:
                 if os.sched_getscheduler(tid) == os.SCHED_FIFO:
                     fifo.append(tid)
-            except OSError:
+            except (OSError, AttributeError):
                 pass
         if fifo:
             self.safety_note = f"safety receive thread (tid {fifo[0]}) SCHED_FIFO {self.safety_priority}"

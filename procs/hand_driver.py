@@ -26,8 +26,12 @@ import select
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import serial
+
+if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp import qbproto as qb

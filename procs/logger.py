@@ -22,6 +22,9 @@ import threading
 import time
 from pathlib import Path
 
+if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
 import gentlegrasp_msgs as msgs
 from gentlegrasp import mcaplog
 from gentlegrasp.bus import Bus, BusError, resolve_url, with_recv_buffer

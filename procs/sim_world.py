@@ -14,8 +14,12 @@ import logging
 import select
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.bus import Bus, BusError, now_utime

@@ -313,3 +313,14 @@ def test_supervisor_repeats_an_engaged_estop_until_released(tmp_path: Path, lcm_
         os.killpg(launch.pid, signal.SIGINT)
         out, _ = launch.communicate(timeout=20)
     assert "ESTOP engaged by 'test'" in out.decode() and "ESTOP released by 'test'" in out.decode()
+
+
+def test_every_script_imports_its_own_checkout() -> None:
+    """A process or tool run as a script must import the gentlegrasp of the checkout it is in, not an
+    installed one (an editable install of another checkout mixed two versions' code in one run)."""
+    missing = []
+    for script in sorted([*(ROOT / "procs").glob("*.py"), *(ROOT / "tools").glob("*.py"), ROOT / "launch.py"]):
+        text = script.read_text()
+        if ("import gentlegrasp" in text or "from gentlegrasp" in text) and "sys.path.insert(0" not in text:
+            missing.append(script.name)
+    assert not missing, f"scripts that would import an installed gentlegrasp: {missing}"

@@ -37,6 +37,9 @@ import time
 from collections import Counter
 from pathlib import Path
 
+if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
 

@@ -27,6 +27,9 @@ from pathlib import Path
 import numpy as np
 import serial
 
+if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
 import gentlegrasp_msgs as msgs
 from gentlegrasp import qbproto as qb
 from gentlegrasp.bus import Bus, now_utime
