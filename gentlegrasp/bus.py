@@ -139,7 +139,7 @@ class Bus:
         self._by_url: dict[str, Any] = {}
         self._by_channel: dict[str, Any] = {}
         self._active: list[tuple[int, Any]] = []  # (GROUPS rank, instance) with a subscription, safety first
-        self.lc = self._instance(MAIN)
+        self._instance(MAIN)  # opened now: a URL LCM cannot open fails here, not at the first publish
         self.stats: dict[str, ChannelStats] = {}
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -153,10 +153,6 @@ class Bus:
             except RuntimeError as exc:
                 raise BusError(MULTICAST_HELP.format(url=url)) from exc
         return lc
-
-    def group_urls(self) -> dict[str, str]:
-        """Each group's URL (for docs, logs and external LCM tools such as lcm-spy)."""
-        return {g: group_url(self.url, g) for g in GROUPS}
 
     # -- publishing -------------------------------------------------------------------------
     def _publisher(self, channel: str) -> Any:

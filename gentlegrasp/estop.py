@@ -64,10 +64,13 @@ class EstopRepeater:
     latch: EstopLatch = field(default_factory=EstopLatch)
     _next: float = 0.0
 
-    def on_message(self, msg: Any, now: float) -> None:
-        """Every ESTOP message heard (the supervisor's own repeats included: they change nothing)."""
-        if self.latch.update(msg) and self.latch.engaged:
+    def on_message(self, msg: Any, now: float) -> bool:
+        """Every ESTOP message heard (the supervisor's own repeats included: they change nothing);
+        True if the state changed."""
+        changed = self.latch.update(msg)
+        if changed and self.latch.engaged:
             self._next = now + REPEAT_S
+        return changed
 
     def due(self, now: float) -> Any:
         """The engagement to repeat now, or None (released, never engaged, or not yet time)."""

@@ -172,10 +172,10 @@ def realtime_setup(priority: int = 0, cpu: int | None = None) -> str:
     gc.disable()
     notes.append("gc off")
     if priority > 0:
-        # The calling thread only. LCM's receive thread (started at the first subscribe, before this)
-        # stays on normal scheduling: raising it too delivered the controller's ESTOP within 4.7 ms
-        # (was up to 203 ms) but cost ~10 % of a core, and on 2 cores the soak then aborted 3 of 26
-        # handovers ("grasp controller silent"; docs/reliability.md).
+        # The calling thread only. LCM's receive threads for the main and hand_loop groups (started at
+        # the first subscribe, before this) stay on normal scheduling: they wake for every datagram, and
+        # raising them cost ~10 % of a core (docs/reliability.md). The ESTOP's own group has a real-time
+        # receive thread of its own (Bus(safety_priority=...)).
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             notes.append(f"SCHED_FIFO {priority}")
@@ -192,10 +192,10 @@ def realtime_setup(priority: int = 0, cpu: int | None = None) -> str:
 
 def thread_fifo(priority: int) -> str:
     """SCHED_FIFO for the calling thread only, with SCHED_RESET_ON_FORK (threads it starts later begin
-    on normal scheduling). For the executive: its main thread answers the ESTOP, while LCM's receive
-    thread and ur_rtde's polling threads stay normal. Raising LCM's thread too cut the
-    executive's ESTOP tail but doubled its CPU (~10 -> 19 % of a core: every datagram woke two
-    real-time threads at once), which starved the tracker on 2 cores (docs/reliability.md)."""
+    on normal scheduling). For the executive: its main thread answers the ESTOP, while ur_rtde's polling
+    threads and LCM's receive threads for the busy groups stay normal (raising the one LCM thread of
+    the time doubled its CPU and starved the tracker on 2 cores; docs/reliability.md). The ESTOP
+    arrives through the safety group's receive thread, which Bus makes real-time itself."""
     if priority <= 0:
         return "normal scheduling"
     try:

@@ -259,9 +259,7 @@ class Supervisor:
                 _kill_group(mp.popen, signal.SIGKILL)
 
     def _on_estop(self, msg: msgs.estop_t, _ch: str, _recv: int) -> None:
-        was = self.estop.latch.engaged
-        self.estop.on_message(msg, time.monotonic())
-        if self.estop.latch.engaged != was:
+        if self.estop.on_message(msg, time.monotonic()):
             self.say(f"ESTOP {'engaged' if msg.engaged else 'released'} by {msg.source!r}: {msg.reason}"
                      + (f" (repeated every {REPEAT_S:g} s while engaged)" if msg.engaged else ""))
 

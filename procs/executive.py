@@ -2,8 +2,9 @@
 
 The same code drives the emulated controller in simulation (127.0.0.1) and a real UR5 (its address from
 the profile). ESTOP is handled in the main loop's bus wait, so the arm is stopped within one bus wakeup;
-with --priority that thread alone (not LCM's receive thread or ur_rtde's, which stay on normal scheduling)
-is real-time, so the wakeup does not wait behind the rest of the machine.
+with --priority that thread is real-time (ur_rtde's threads and LCM's for the busy groups stay on normal
+scheduling; the ESTOP's group has a real-time receive thread of its own), so the wakeup does not wait
+behind the rest of the machine.
 """
 
 from __future__ import annotations
@@ -80,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
                     "its receive threads poll the socket, and 1 ms lets the kernel coalesce those wake-ups")
     ap.add_argument("--priority", type=int, default=0,
                     help="SCHED_FIFO priority for the main thread (the ESTOP, the state machine, the RTDE "
-                    "commands) alone: LCM's receive thread and ur_rtde's threads stay on normal scheduling; "
+                    "commands) alone: ur_rtde's threads and LCM's main and hand_loop threads stay on normal "
+                    "scheduling; "
                     "0 = normal scheduling")
     args = ap.parse_args(argv)
     setup_logging(args.log_level, args.name)
@@ -96,15 +98,14 @@ def main(argv: list[str] | None = None) -> int:
     latest = Latest(bus)
     latest.track(HANDOVER_TARGET, msgs.handover_target_t).track(GRASP_STATE, msgs.grasp_state_t)
     latest.track(HAND_STATE, msgs.hand_state_t)
-    estop = {"engaged": False, "released": time.monotonic()}  # released: when it was last released
     latch = EstopLatch()
+    released = [time.monotonic()]  # when the ESTOP was last released (the next handover waits after it)
     arm: dict = {"ctl": None}  # the RTDE control interface, once connected
 
     def on_estop(m: msgs.estop_t, _c: str, recv: int) -> None:
         if not latch.update(m):
             return  # the supervisor's repeat of what this process knows
         if latch.engaged:
-            estop["engaged"] = True
             if arm["ctl"] is None:
                 log.warning("ESTOP from %s: %s (engaged before the arm was connected)", m.source, m.reason)
                 return
@@ -114,8 +115,7 @@ def main(argv: list[str] | None = None) -> int:
                         "ran at %.1f ms; stopL returned after %.1f ms more)", m.source, m.reason,
                         (sent - m.utime) / 1e3, (recv - m.utime) / 1e3, (now_utime() - sent) / 1e3)
         else:
-            estop["engaged"] = False
-            estop["released"] = time.monotonic()
+            released[0] = time.monotonic()
             log.warning("ESTOP released by %s; the next handover waits %.1f s", m.source, args.estop_rearm_s)
 
     # Before connecting: an ESTOP engaged while this process was down is repeated by the supervisor,
@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         hs, _ = latest.get(HAND_STATE)
         if hs is not None:
             x.hand_position, x.current_ma = float(hs.position[0]), int(hs.current_ma[0])
-        x.estop = estop["engaged"]
+        x.estop = latch.engaged
         actions = exe.step(x)
         while actions:
             act = actions.pop(0)
@@ -206,12 +206,12 @@ def main(argv: list[str] | None = None) -> int:
             last_phase = exe.phase
             next_status = now + 100_000
             bus.publish(HANDOVER_STATUS, exe.status(now))
-        clear_s = time.monotonic() - estop["released"]
+        clear_s = time.monotonic() - released[0]
         if exe.phase in (msgs.handover_status_t.DONE, msgs.handover_status_t.ABORTED):
             ended_at = ended_at or time.monotonic()
         else:
             ended_at = 0.0
-        if next_trial_due(exe.phase, trial, args.trials, estop["engaged"], x.arm_fault,
+        if next_trial_due(exe.phase, trial, args.trials, latch.engaged, x.arm_fault,
                           clear_s=clear_s, rearm_s=args.estop_rearm_s,
                           since_end_s=time.monotonic() - ended_at, gap_s=args.trial_gap_s):
             trial += 1

@@ -77,7 +77,6 @@ class InputCache:
         self.mode = OPEN  # the default once --request-wait-s has passed without a request
         self.requested = False  # a valid GRASP_REQUEST has arrived
         self.setpoint: float | None = None
-        self.estop = False
         self.estop_latch = EstopLatch()
         self.counters = {"tactile_frames": 0, "hand_states": 0, "requests": 0, "rejected": 0}
         self._last_reject_log = -1e9
@@ -154,7 +153,10 @@ class InputCache:
         if self.estop_latch.update(msg):  # news, not the supervisor's repeat of what it knows
             what = "engaged" if msg.engaged else "released"
             log.warning("ESTOP %s by %r: %s", what, msg.source, msg.reason)
-        self.estop = self.estop_latch.engaged
+
+    @property
+    def estop(self) -> bool:
+        return self.estop_latch.engaged
 
     def inputs(self, now: int) -> ControlInputs:
         utimes = tuple(0 if i in self.rereferenced else u for i, u in enumerate(self.tactile_utimes))

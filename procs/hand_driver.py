@@ -217,7 +217,6 @@ class HandDriver:
         self.timeout_s = args.reply_timeout_ms / 1000.0
         self.command: msgs.hand_command_t | None = None
         self.command_rx = 0.0  # monotonic receive time of self.command
-        self.estop = False
         self.estop_latch = EstopLatch()
         self.active = False
         self.want_active = True
@@ -244,9 +243,12 @@ class HandDriver:
             return  # the supervisor's repeat of what this process knows
         log.warning("ESTOP %s by %s: %s (handled %.1f ms after its utime)", "engaged" if msg.engaged else
                     "released", msg.source, msg.reason, (recv - msg.utime) / 1e3)
-        self.estop = self.estop_latch.engaged
         if self.estop:
             self._stop_now()
+
+    @property
+    def estop(self) -> bool:
+        return self.estop_latch.engaged
 
     def _stop_now(self) -> None:
         """Write the stop reference at once, from the newest measurement, instead of after the reply in

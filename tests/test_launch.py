@@ -93,15 +93,20 @@ def _descendants(pid: int) -> set[int]:
     return found
 
 
+def start_launch(profile: Path, lcm_url: str) -> subprocess.Popen:
+    """launch.py with a profile on the test's bus, its output captured, in its own process group."""
+    return subprocess.Popen(
+        [sys.executable, "launch.py", "--profile", str(profile), "--no-colour"], cwd=ROOT,
+        env=dict(os.environ, LCM_DEFAULT_URL=lcm_url), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+
+
 def test_supervisor_restart_crashloop_and_clean_stop(tmp_path: Path, lcm_url: str) -> None:
     prof = tmp_path / "p.toml"
     prof.write_text(PROFILE)
     watch = TableWatch(lcm_url)
-    launch = subprocess.Popen(
-        [sys.executable, "launch.py", "--profile", str(prof), "--no-colour"], cwd=ROOT,
-        env=dict(os.environ, LCM_DEFAULT_URL=lcm_url), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
+    launch = start_launch(prof, lcm_url)
     try:
         assert watch.wait_for(lambda: watch.table.get("steady") and watch.table["steady"].state == "running", 10)
         # A crash-looping process is marked failed after its limit.
@@ -287,11 +292,7 @@ def test_supervisor_repeats_an_engaged_estop_until_released(tmp_path: Path, lcm_
     watch = TableWatch(lcm_url)
     heard: list[tuple[float, msgs.estop_t]] = []
     watch.bus.subscribe(ESTOP, msgs.estop_t, lambda m, c, t: heard.append((time.monotonic(), m)), queue=1000)
-    launch = subprocess.Popen(
-        [sys.executable, "launch.py", "--profile", str(prof), "--no-colour"], cwd=ROOT,
-        env=dict(os.environ, LCM_DEFAULT_URL=lcm_url), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
+    launch = start_launch(prof, lcm_url)
     try:
         assert watch.wait_for(lambda: watch.table.get("steady") and watch.table["steady"].state == "running", 10)
         e = msgs.estop_t()
