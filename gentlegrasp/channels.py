@@ -6,7 +6,7 @@ channel is named in exactly one place. `python -m gentlegrasp.channels` prints t
 Groups: the channels travel in three LCM multicast groups (same address, consecutive UDP ports; see
 gentlegrasp.bus.group_url). LCM has no receive-side filter: every process subscribed to a group
 receives, in its LCM thread, every datagram of the group. The 1 kHz hand loop (HAND_STATE,
-HAND_COMMAND, GRASP_STATE: ~2,200 of the system's ~2,900 messages/s in tools/bench_system.py) has its
+HAND_COMMAND, GRASP_STATE: ~2,200-2,400 of the ~3,000-3,200 messages/s in tools/bench_system.py) has its
 own group, so that the sensors, the tracker and the simulated world (on a LAN: their computers) never
 wake for it; ESTOP has its own, so that an actuator's receive thread for it wakes only for ESTOPs and
 can run at real-time priority for almost nothing.
