@@ -34,7 +34,6 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp.camera import Preprocess, SimulatedCamera, sim_preprocess_config
 from gentlegrasp.comms.channels import N_FINGERS
 from gentlegrasp.control import GRASP, OPEN, ControlInputs, ControllerConfig, ControlOutput, GraspController
 from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
@@ -42,12 +41,13 @@ from gentlegrasp.hand.safety import HandSafety, HandSafetyConfig
 from gentlegrasp.sim.objects import ObjectSpec
 from gentlegrasp.sim.scene import PLACED, Operator, SceneConfig
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, FALLING, STATE_NAMES, HandMotion, World
-from gentlegrasp.tactile import TactileSensor
+from gentlegrasp.tactile.ssim import TactileSensor
 from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 from gentlegrasp.ur5 import HOME_Q, CartesianTrajectory, JointTrajectory, matrix_to_pose, pose_to_matrix
 from gentlegrasp.ur5 import fk as ur5_fk
 from gentlegrasp.ur5 import ik as ur5_ik
 from gentlegrasp.ur5 import jacobian as ur5_jacobian
+from gentlegrasp.vision.camera import Preprocess, SimulatedCamera, sim_preprocess_config
 
 EPOCH_US = 1_000_000_000  # simulated utime of t = 0 (utime 0 means "never" to the controller)
 PH = msgs.handover_status_t

@@ -18,7 +18,7 @@ Physics, kept cheap and monotonic (docs/tactile.md):
 The frame: pins drawn as anti-aliased discs at sub-pixel positions on the native camera frame, an
 optical blur, LED lighting fall-off towards the rim with a small per-frame flicker, then camera noise
 (read noise plus shot noise) and 8-bit quantisation. The same preprocessing as the real camera
-(gentlegrasp.camera.Preprocess) turns it into the sensor image.
+(gentlegrasp.vision.camera.Preprocess) turns it into the sensor image.
 
 :meth:`TacTipRenderer.render` is a function of (contact, rng) only: the same contact and the same
 Generator state give the same frame. A renderer reuses work buffers, so use one per thread.

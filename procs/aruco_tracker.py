@@ -36,10 +36,10 @@ import gentlegrasp_msgs as msgs  # noqa: E402
 from gentlegrasp import ConfigError  # noqa: E402
 from gentlegrasp import handover as ho  # noqa: E402
 from gentlegrasp.aruco_render import CameraModel, MarkerRenderer, make_detector  # noqa: E402
-from gentlegrasp.camera import CameraConfigError  # noqa: E402
 from gentlegrasp.comms.bus import Bus, BusError, now_utime  # noqa: E402
 from gentlegrasp.comms.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET, SIM_MARKERS  # noqa: E402
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging  # noqa: E402
+from gentlegrasp.vision.camera import CameraConfigError  # noqa: E402
 
 log = logging.getLogger("aruco_tracker")
 HB = msgs.heartbeat_t
@@ -294,8 +294,8 @@ class SimSource:
 
 
 def realsense_camera_class() -> type:
-    """A gentlegrasp.camera.FrameSource for an Intel RealSense colour stream (pyrealsense2)."""
-    from gentlegrasp.camera import CameraError, FrameSource, opencv_distortion
+    """A gentlegrasp.vision.camera.FrameSource for an Intel RealSense colour stream (pyrealsense2)."""
+    from gentlegrasp.vision.camera import CameraError, FrameSource, opencv_distortion
 
     class RealSenseCamera(FrameSource):
         name = "realsense"
@@ -462,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
             return fail(f"bad configuration: {exc}")
         sim = SimSource(bus, renderer, tracker.ids, args.marker_length, args.rate)
     elif args.source == "opencv":
-        from gentlegrasp.camera import OpenCVCamera, OpenCVConfig
+        from gentlegrasp.vision.camera import OpenCVCamera, OpenCVConfig
 
         cam = OpenCVCamera(OpenCVConfig(device=args.device, width=args.width, height=args.height, fps=args.rate,
                                         mjpg=False), preprocess=_Grey())  # type: ignore[arg-type]

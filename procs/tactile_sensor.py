@@ -3,7 +3,7 @@
 One instance per finger. A capture thread keeps only the newest frame (OpenCV camera or the simulated
 mini-TacTip); the main loop takes each new frame once, checks it (frozen, dark), computes Delta against
 the reference frame and publishes tactile_state_t with the frame's capture utime. The reference is the
-mean of the first few good frames (gentlegrasp.tactile.TactileSensor says why), retaken on a
+mean of the first few good frames (gentlegrasp.tactile.ssim.TactileSensor says why), retaken on a
 TACTILE_REREFERENCE request for this finger (or -1, all). A lost, frozen or dark camera is a FAULT in
 the heartbeat with the reason, and nothing is published until good frames come back.
 
@@ -32,7 +32,20 @@ import numpy as np
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp import ConfigError
-from gentlegrasp.camera import (
+from gentlegrasp.comms import channels
+from gentlegrasp.comms.bus import Bus, BusError, now_utime
+from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
+from gentlegrasp.tactile.ssim import (
+    HEALTH_DEGRADED,
+    HEALTH_FAULT,
+    HEALTH_OK,
+    HEALTH_STARTING,
+    SensorConfig,
+    TactileSensor,
+    default_backend,
+)
+from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
+from gentlegrasp.vision.camera import (
     FAULTS,
     CameraError,
     FrameSource,
@@ -44,19 +57,6 @@ from gentlegrasp.camera import (
     sim_preprocess_config,
     sim_sensor_config,
 )
-from gentlegrasp.comms import channels
-from gentlegrasp.comms.bus import Bus, BusError, now_utime
-from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
-from gentlegrasp.tactile import (
-    HEALTH_DEGRADED,
-    HEALTH_FAULT,
-    HEALTH_OK,
-    HEALTH_STARTING,
-    SensorConfig,
-    TactileSensor,
-    default_backend,
-)
-from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 
 log = logging.getLogger("tactile_sensor")
 HB_STATE = {HEALTH_STARTING: msgs.heartbeat_t.STARTING, HEALTH_OK: msgs.heartbeat_t.OK,

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp.camera import CameraError, OpenCVCamera, OpenCVConfig, Preprocess, PreprocessConfig
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus
 from gentlegrasp.tactip import Contact, TacTipRenderer
+from gentlegrasp.vision.camera import CameraError, OpenCVCamera, OpenCVConfig, Preprocess, PreprocessConfig
 
 
 @pytest.fixture(scope="module")
@@ -230,7 +230,7 @@ def test_the_arm_camera_may_stay_automatic(fake_v4l2) -> None:
 
 
 def test_realsense_distortion_models_opencv_understands() -> None:
-    from gentlegrasp.camera import opencv_distortion
+    from gentlegrasp.vision.camera import opencv_distortion
 
     k = [0.1, -0.2, 0.001, 0.002, 0.05]
     assert opencv_distortion("distortion.brown_conrady", k).tolist() == k

@@ -12,10 +12,9 @@ import numpy as np
 import pytest
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp.camera import Preprocess, sim_preprocess_config
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
-from gentlegrasp.tactile import (
+from gentlegrasp.tactile.ssim import (
     HEALTH_DEGRADED,
     HEALTH_FAULT,
     HEALTH_OK,
@@ -24,6 +23,7 @@ from gentlegrasp.tactile import (
     TactileSensor,
 )
 from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipRenderer
+from gentlegrasp.vision.camera import Preprocess, sim_preprocess_config
 
 SCRIPT = "procs/tactile_sensor.py"
 ROOT = Path(__file__).resolve().parent.parent

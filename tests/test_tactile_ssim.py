@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from skimage.metrics import structural_similarity
 
-from gentlegrasp.tactile import BACKENDS, Deformation, available_backends, default_backend, deformation, ssim
+from gentlegrasp.tactile.ssim import BACKENDS, Deformation, available_backends, default_backend, deformation, ssim
 
 TOL = 1e-6
 backends = pytest.mark.parametrize("backend", available_backends())
@@ -145,8 +145,8 @@ def test_backend_choice(monkeypatch) -> None:
 
 def test_rendered_tactip_frames() -> None:
     """The frames the sensor really sees: rendered and preprocessed mini-TacTip images."""
-    from gentlegrasp.camera import Preprocess, sim_preprocess_config
     from gentlegrasp.tactip import Contact, TacTipRenderer
+    from gentlegrasp.vision.camera import Preprocess, sim_preprocess_config
 
     r = TacTipRenderer()
     pp = Preprocess(sim_preprocess_config(r.config, size=128))

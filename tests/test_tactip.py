@@ -11,15 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp.camera import (
-    Preprocess,
-    PreprocessConfig,
-    SimulatedCamera,
-    circular_mask,
-    sim_preprocess_config,
-    sim_sensor_config,
-)
-from gentlegrasp.tactile import CONTACT_THRESHOLD, Deformation
+from gentlegrasp.tactile.ssim import CONTACT_THRESHOLD, Deformation
 from gentlegrasp.tactip import (
     CURVE_DEFORMATION,
     CURVE_INDENTATION_MM,
@@ -33,6 +25,14 @@ from gentlegrasp.tactip import (
     pin_layout,
     skin_force_n,
     skin_indentation_mm,
+)
+from gentlegrasp.vision.camera import (
+    Preprocess,
+    PreprocessConfig,
+    SimulatedCamera,
+    circular_mask,
+    sim_preprocess_config,
+    sim_sensor_config,
 )
 
 R = TacTipRenderer()

@@ -27,10 +27,10 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from gentlegrasp.camera import Preprocess, PreprocessConfig, sim_preprocess_config, sim_sensor_config  # noqa: E402
 from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
-from gentlegrasp.tactile import Deformation, ssim  # noqa: E402
+from gentlegrasp.tactile.ssim import Deformation, ssim  # noqa: E402
 from gentlegrasp.tactip import Contact, TacTipConfig, TacTipRenderer  # noqa: E402
+from gentlegrasp.vision.camera import Preprocess, PreprocessConfig, sim_preprocess_config, sim_sensor_config  # noqa: E402
 
 SIZES = ((256, 256), (640, 480), (1920, 1080))
 
@@ -79,7 +79,7 @@ def bench_ssim() -> list[dict]:
     """Interleaved: each round times skimage once and every backend three times, so all see the same load."""
     from skimage.metrics import structural_similarity
 
-    from gentlegrasp.tactile import available_backends
+    from gentlegrasp.tactile.ssim import available_backends
 
     rows = []
     for w, h in SIZES:

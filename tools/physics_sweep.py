@@ -40,9 +40,9 @@ _TABLE: np.ndarray | None = None
 
 def delta_table(frames: int = 2, seed: int = 1) -> np.ndarray:
     """Delta of the simulated sensor over (indentation, shear), central contact, as the process computes it."""
-    from gentlegrasp.camera import Preprocess, sim_preprocess_config
-    from gentlegrasp.tactile import Deformation
+    from gentlegrasp.tactile.ssim import Deformation
     from gentlegrasp.tactip import Contact, TacTipConfig, TacTipRenderer
+    from gentlegrasp.vision.camera import Preprocess, sim_preprocess_config
 
     tip = TacTipConfig()
     r = TacTipRenderer(tip)

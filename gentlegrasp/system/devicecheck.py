@@ -266,7 +266,7 @@ def rate_check(fps_measured: float, fps_asked: float) -> bool:
 def check_camera(name: str, cfg, where: Where, seconds: float = 1.5, dev_option: str = "--device",
                  exposure_hint: bool = True) -> list[Check]:
     """Open as the process would, count frames for `seconds`, read the controls back."""
-    from gentlegrasp.camera import CameraError, OpenCVCamera, Preprocess, PreprocessConfig, is_camera_device
+    from gentlegrasp.vision.camera import CameraError, OpenCVCamera, Preprocess, PreprocessConfig, is_camera_device
 
     dev = str(cfg.device)
     key = where.key(dev_option)
@@ -321,7 +321,7 @@ def check_camera(name: str, cfg, where: Where, seconds: float = 1.5, dev_option:
 
 
 def check_realsense(name: str, args: argparse.Namespace, where: Where) -> list[Check]:
-    from gentlegrasp.camera import CameraError, opencv_distortion
+    from gentlegrasp.vision.camera import CameraError, opencv_distortion
 
     try:
         import pyrealsense2 as rs
@@ -621,7 +621,7 @@ def run_check(profile: Profile, sets: list[str], lcm_url: str | None = None,
 
 
 def _check_tactile(name: str, script: str, argv: list[str], where: Where) -> list[Check]:
-    from gentlegrasp.camera import OpenCVConfig
+    from gentlegrasp.vision.camera import OpenCVConfig
 
     ns = _parse(script, argv[1:])
     if ns.source != "opencv":
@@ -636,7 +636,7 @@ def _check_tactile(name: str, script: str, argv: list[str], where: Where) -> lis
 
 
 def _check_tracker(name: str, script: str, argv: list[str], where: Where) -> list[Check]:
-    from gentlegrasp.camera import OpenCVConfig
+    from gentlegrasp.vision.camera import OpenCVConfig
 
     ns = _parse(script, argv[1:])
     out: list[Check] = []

@@ -32,7 +32,7 @@ import numpy as np
 from gentlegrasp.comms.bus import now_utime
 from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 
-log = logging.getLogger("gentlegrasp.camera")
+log = logging.getLogger("gentlegrasp.vision.camera")
 
 
 # -- preprocessing -------------------------------------------------------------------------------

@@ -54,7 +54,7 @@ _C2N = C2 * N * (N - 1)  # C2 in units of variance numerators
 _KSIZE = (WIN, WIN)
 STRIP_ROWS = 64  # rows of SSIM map per strip for large frames (working set ~ 70 x width x 30 bytes)
 SINGLE_STRIP_PIXELS = 320 * 320  # frames up to this size are measured in one go
-log = logging.getLogger("gentlegrasp.tactile")
+log = logging.getLogger("gentlegrasp.tactile.ssim")
 
 
 def _check_frame(image: np.ndarray, what: str = "image") -> np.ndarray:

@@ -1,0 +1,1 @@
+"""TacTip sensing: the SSIM deformation and the sensor logic."""
