@@ -32,7 +32,7 @@ PALM_DOWN = (np.pi * np.sqrt(0.5), np.pi * np.sqrt(0.5), 0.0)
 
 def at_pose(pose: np.ndarray, target: tuple[float, ...], tol_m: float = 0.01, tol_rad: float = 0.05) -> bool:
     """Within tol of a TCP pose (position, and orientation by the angle between the two rotations)."""
-    from gentlegrasp.ur5 import rotation_angle, rotvec_to_matrix
+    from gentlegrasp.arm.ur5 import rotation_angle, rotvec_to_matrix
 
     if np.linalg.norm(np.asarray(pose[:3]) - np.asarray(target[:3])) > tol_m:
         return False

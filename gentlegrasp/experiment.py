@@ -2,9 +2,9 @@
 
 Everything that decides a trial's outcome is the project's own model, reused as is: the world
 (`gentlegrasp.sim.world`: plant + contact + load model), the grasp controller
-(`gentlegrasp.control`), the hand driver's safety rule (`gentlegrasp.hand.safety`), the TacTip
+(`gentlegrasp.grasp.control`), the hand driver's safety rule (`gentlegrasp.hand.safety`), the TacTip
 renderer + preprocessing + SSIM sensor logic (`gentlegrasp.tactip`, `camera`, `tactile`), the
-handover executive (`gentlegrasp.executive`), the UR5 Cartesian motion profile (`gentlegrasp.ur5`)
+handover executive (`gentlegrasp.executive`), the UR5 Cartesian motion profile (`gentlegrasp.arm.ur5`)
 and the operator (`gentlegrasp.sim.scene`). This module only wires them in lockstep, with the
 rates and delays of the live system (docs/experiments.md):
 
@@ -34,19 +34,19 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp.arm.ur5 import HOME_Q, CartesianTrajectory, JointTrajectory, matrix_to_pose, pose_to_matrix
+from gentlegrasp.arm.ur5 import fk as ur5_fk
+from gentlegrasp.arm.ur5 import ik as ur5_ik
+from gentlegrasp.arm.ur5 import jacobian as ur5_jacobian
 from gentlegrasp.comms.channels import N_FINGERS
-from gentlegrasp.control import GRASP, OPEN, ControlInputs, ControllerConfig, ControlOutput, GraspController
 from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
+from gentlegrasp.grasp.control import GRASP, OPEN, ControlInputs, ControllerConfig, ControlOutput, GraspController
 from gentlegrasp.hand.safety import HandSafety, HandSafetyConfig
 from gentlegrasp.sim.objects import ObjectSpec
 from gentlegrasp.sim.scene import PLACED, Operator, SceneConfig
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, FALLING, STATE_NAMES, HandMotion, World
 from gentlegrasp.tactile.ssim import TactileSensor
 from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
-from gentlegrasp.ur5 import HOME_Q, CartesianTrajectory, JointTrajectory, matrix_to_pose, pose_to_matrix
-from gentlegrasp.ur5 import fk as ur5_fk
-from gentlegrasp.ur5 import ik as ur5_ik
-from gentlegrasp.ur5 import jacobian as ur5_jacobian
 from gentlegrasp.vision.camera import Preprocess, SimulatedCamera, sim_preprocess_config
 
 EPOCH_US = 1_000_000_000  # simulated utime of t = 0 (utime 0 means "never" to the controller)

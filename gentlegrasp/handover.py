@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from gentlegrasp.ur5 import inv_transform, is_rotation, pose_to_matrix, rotation_angle
+from gentlegrasp.arm.ur5 import inv_transform, is_rotation, pose_to_matrix, rotation_angle
 
 Array = np.ndarray
 

@@ -36,12 +36,12 @@ import numpy as np
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp import handover as ho
+from gentlegrasp.arm.ur5 import pose_to_matrix
 from gentlegrasp.comms import channels as ch
-from gentlegrasp.control import MODE_NAMES, REF_MAX_TICKS, SAFETY_NAMES
 from gentlegrasp.executive import ExecutiveConfig
+from gentlegrasp.grasp.control import MODE_NAMES, REF_MAX_TICKS, SAFETY_NAMES
 from gentlegrasp.hand.safety import HandSafetyConfig
 from gentlegrasp.node.runtime import STATE_NAMES
-from gentlegrasp.ur5 import pose_to_matrix
 
 # -- topics ------------------------------------------------------------------------------------
 TF = "/viz/tf"

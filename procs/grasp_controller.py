@@ -1,7 +1,7 @@
 """Grasp controller process: the switching tactile controller at a fixed rate (default 1 kHz).
 
 Each cycle: drain the bus (never block), take the newest sample of every input (five tactile
-fingers, hand state, grasp request, e-stop), step gentlegrasp.control.GraspController, publish
+fingers, hand state, grasp request, e-stop), step gentlegrasp.grasp.control.GraspController, publish
 HAND_COMMAND (once the first hand state has set the command) and GRASP_STATE (the cycle's complete
 inputs and outputs, for replay). The loop rate is independent of the 30 Hz tactile frames.
 
@@ -32,7 +32,7 @@ from gentlegrasp.comms.bus import SAFETY_RX_PRIORITY, Bus, BusError, now_utime
 from gentlegrasp.comms.channels import N_FINGERS
 from gentlegrasp.comms.estop import EstopLatch
 from gentlegrasp.comms.fastcodec import FixedCodec
-from gentlegrasp.control import (
+from gentlegrasp.grasp.control import (
     GRASP,
     HOLD,
     MODE_NAMES,

@@ -23,6 +23,7 @@ if __package__ in (None, ""):  # run as a script: this checkout, not whatever ge
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp.arm.ur5 import pose_to_matrix
 from gentlegrasp.comms.bus import Bus, BusError, now_utime
 from gentlegrasp.comms.channels import HANDOVER_STATUS, SIM_ARM, SIM_CONTACT, SIM_EVENT, SIM_MARKERS, SIM_OBJECT
 from gentlegrasp.node.runtime import DutyCap, Heartbeat, StopFlag, base_parser, setup_logging
@@ -31,7 +32,6 @@ from gentlegrasp.sim.scene import NextOffer, Operator, SceneConfig, markers_in_c
 from gentlegrasp.sim.softhand_emulator import PtyServer, add_firmware_args, firmware_from_args
 from gentlegrasp.sim.truth import sim_contact_msg, sim_event_msg, sim_object_msg
 from gentlegrasp.sim.world import HandMotion, World
-from gentlegrasp.ur5 import pose_to_matrix
 
 log = logging.getLogger("sim_world")
 HB = msgs.heartbeat_t

@@ -10,7 +10,7 @@ import pytest
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp import ConfigError, tactip
-from gentlegrasp.control import (
+from gentlegrasp.grasp.control import (
     GRASP,
     HOLD,
     OPEN,

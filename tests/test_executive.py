@@ -157,7 +157,7 @@ def test_grasps_on_contact_or_after_the_grace_time() -> None:
 def _carry_faults(palm_down: tuple[float, ...], starts: list[tuple[float, float, float]],
                   first: bool = False) -> list[str]:
     """Run home -> handover pose -> bin through the emulated UR's motion checks; the faults met."""
-    from gentlegrasp import ur5
+    from gentlegrasp.arm import ur5
     from gentlegrasp.sim.ur.arm import Arm
 
     DT = 0.002  # an e-Series control cycle: the finest stepping of the motion checks

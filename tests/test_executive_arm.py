@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp import ur5
+from gentlegrasp.arm import ur5
 from gentlegrasp.comms.bus import Bus
 from gentlegrasp.comms.channels import HANDOVER_STATUS
 from gentlegrasp.executive import ExecutiveConfig

@@ -104,7 +104,7 @@ def test_arm_follows_the_moveL_profile_to_rest():
 
 def test_arm_moveJ_reaches_the_pose_with_the_jacobian_speed():
     """The carry and home are joint moves (as on the UR): the batch arm runs them in joint space."""
-    from gentlegrasp import ur5
+    from gentlegrasp.arm import ur5
 
     arm = ex.Arm((0.40, -0.25, 0.35, 0.0, 0.0, 0.0))
     goal = (0.25, -0.50, 0.30, math.pi, 0.0, 0.0)

@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms.fastcodec import FixedCodec
-from gentlegrasp.control import (
+from gentlegrasp.grasp.control import (
     GRASP,
     ControlInputs,
     GraspController,

@@ -28,9 +28,9 @@ from conftest import fresh_lcm_url
 from faultlib import HARD_CURRENT_MA, LOGGER_RAW, LogView, SystemRun, faults, report
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp.arm.ur5 import ik, pose_to_matrix
 from gentlegrasp.comms import channels as C
 from gentlegrasp.comms.bus import now_utime
-from gentlegrasp.ur5 import ik, pose_to_matrix
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(900)]  # the shared scenario runs in the first test
 

@@ -323,7 +323,7 @@ def test_controller_cache_holds_a_finger_re_referenced_during_the_grasp() -> Non
     x = c.inputs(now_utime())
     assert x.tactile_utimes[1] == 0 and x.deformation[1] == 0.5  # missing: the controller holds
     assert c.counters["rereferenced_in_grasp"] == 1
-    from gentlegrasp.control import SAFE_MISSING_SENSOR, GraspController
+    from gentlegrasp.grasp.control import SAFE_MISSING_SENSOR, GraspController
 
     assert GraspController().step(x).safety == SAFE_MISSING_SENSOR
     r.mode = msgs.grasp_request_t.OPEN  # the grasp is over: the new reference is the one to use
@@ -335,7 +335,7 @@ def test_controller_cache_holds_a_finger_re_referenced_during_the_grasp() -> Non
 def test_controller_restarts_from_the_hand_after_a_lost_hand_state() -> None:
     """Killing the simulated world (or power-cycling the hand) brings the hand back open while the controller
     held its grasp command: forwarding the held 11634 ticks to a hand at 0 slammed it shut at full speed."""
-    from gentlegrasp.control import GRASP, SAFE_STALE_HAND, ControlInputs, GraspController
+    from gentlegrasp.grasp.control import GRASP, SAFE_STALE_HAND, ControlInputs, GraspController
 
     t0 = 1_800_000_000_000_000
     ctl = GraspController()

@@ -27,10 +27,10 @@ import websockets
 import gentlegrasp_msgs as msgs
 from gentlegrasp import handover as ho
 from gentlegrasp import viz
+from gentlegrasp.arm.ur5 import pose_to_matrix
 from gentlegrasp.comms import channels as ch
 from gentlegrasp.comms.bus import Bus, decode
 from gentlegrasp.logs import LogWriter, iter_messages, read_metadata
-from gentlegrasp.ur5 import pose_to_matrix
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENE_LOG = ROOT / "tests" / "fixtures" / "handover_scene.mcap"

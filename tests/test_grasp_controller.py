@@ -15,7 +15,7 @@ import pytest
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
-from gentlegrasp.control import GRASP, HOLD, OPEN, SAFE_ESTOP, SAFE_OK, SAFE_STALE_TACTILE
+from gentlegrasp.grasp.control import GRASP, HOLD, OPEN, SAFE_ESTOP, SAFE_OK, SAFE_STALE_TACTILE
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = "procs/grasp_controller.py"
@@ -64,7 +64,7 @@ def test_cache_keeps_newest_and_rejects_bad_frames():
 def test_every_config_field_is_a_flag():
     import argparse
 
-    from gentlegrasp.control import add_config_flags, config_from_args
+    from gentlegrasp.grasp.control import add_config_flags, config_from_args
 
     ap = argparse.ArgumentParser()
     add_config_flags(ap)

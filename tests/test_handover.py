@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gentlegrasp import handover as ho
-from gentlegrasp import ur5
+from gentlegrasp.arm import ur5
 
 
 def _T(R: np.ndarray, t) -> np.ndarray:

@@ -11,9 +11,9 @@ import pytest
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
-from gentlegrasp.control import GRASP, OPEN, ControllerConfig
+from gentlegrasp.grasp.control import GRASP, OPEN, ControllerConfig
+from gentlegrasp.grasp.replaycheck import replay
 from gentlegrasp.logs import LogWriter, iter_messages
-from gentlegrasp.replaycheck import replay
 
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = sorted((ROOT / "tests" / "fixtures").glob("*.mcap"))

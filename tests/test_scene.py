@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from gentlegrasp import handover as hg
+from gentlegrasp.arm.ur5 import pose_to_matrix
 from gentlegrasp.sim import scene
-from gentlegrasp.ur5 import pose_to_matrix
 
 
 def test_markers_reproduce_bd_exactly_and_match_the_checked_helpers() -> None:

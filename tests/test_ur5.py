@@ -1,4 +1,4 @@
-"""UR5 kinematics and motion profiles (gentlegrasp.ur5)."""
+"""UR5 kinematics and motion profiles (gentlegrasp.arm.ur5)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from gentlegrasp import ur5
+from gentlegrasp.arm import ur5
 
 
 def _wrapped(d: np.ndarray) -> np.ndarray:

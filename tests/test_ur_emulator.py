@@ -21,7 +21,7 @@ import rtde_io
 import rtde_receive
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp import ur5
+from gentlegrasp.arm import ur5
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import ESTOP, SIM_ARM
 from gentlegrasp.sim import ur_emulator

@@ -42,7 +42,7 @@ import numpy as np
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
-from gentlegrasp.control import GRASP, ControlInputs, GraspController, state_message
+from gentlegrasp.grasp.control import GRASP, ControlInputs, GraspController, state_message
 from gentlegrasp.system.hostinfo import cpu_model
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -23,7 +23,7 @@ if __package__ in (None, ""):  # run as a script: this checkout, not whatever ge
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms.bus import Bus, BusError, now_utime
 from gentlegrasp.comms.channels import GRASP_REQUEST, GRASP_STATE
-from gentlegrasp.control import MODE_NAMES, SAFETY_NAMES
+from gentlegrasp.grasp.control import MODE_NAMES, SAFETY_NAMES
 
 MODES = {name: mode for mode, name in MODE_NAMES.items()}
 

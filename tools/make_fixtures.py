@@ -42,7 +42,7 @@ if __package__ in (None, ""):
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
-from gentlegrasp.control import (
+from gentlegrasp.grasp.control import (
     GRASP,
     HOLD,
     OPEN,

@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from gentlegrasp.control import GRASP, RELEASE, ControlInputs, GraspController  # noqa: E402
+from gentlegrasp.grasp.control import GRASP, RELEASE, ControlInputs, GraspController  # noqa: E402
 from gentlegrasp.sim.objects import load_objects  # noqa: E402
 from gentlegrasp.sim.world import DEPOSITED, STATE_NAMES, HandMotion, World  # noqa: E402
 

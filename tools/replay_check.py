@@ -23,9 +23,9 @@ if __package__ in (None, ""):
 
 from gentlegrasp import ConfigError
 from gentlegrasp.comms.channels import GRASP_STATE
-from gentlegrasp.control import ControllerConfig, add_config_flags, config_from_args
+from gentlegrasp.grasp.control import ControllerConfig, add_config_flags, config_from_args
+from gentlegrasp.grasp.replaycheck import ReplayResult, replay
 from gentlegrasp.logs import iter_messages, read_metadata
-from gentlegrasp.replaycheck import ReplayResult, replay
 
 META_CONFIG_KEY = "grasp_controller_config"
 

@@ -543,7 +543,7 @@ def _script(argv: list[str]) -> str:
 
 def _controller_ref_max(profile: Profile, variables: dict[str, str]) -> tuple[float, str, Where] | None:
     """The grasp controller's reference ceiling (--ref-max, else --close-target, else its default)."""
-    from gentlegrasp.control import ControllerConfig
+    from gentlegrasp.grasp.control import ControllerConfig
 
     for spec in profile.processes:
         argv = [expand(a, variables) for a in spec.cmd]

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from gentlegrasp import ur5
+from gentlegrasp.arm import ur5
 
 
 @dataclass

@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from gentlegrasp import ur5
+from gentlegrasp.arm import ur5
 from gentlegrasp.node.runtime import StopFlag, base_parser, setup_logging
 from gentlegrasp.sim.ur.controller import CONTROLLERS, Controller
 from gentlegrasp.sim.ur.server import RTDEConn, Server, check_bind_address

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from gentlegrasp import ur5
+from gentlegrasp.arm import ur5
 from gentlegrasp.sim.ur.arm import Arm
 from gentlegrasp.sim.ur.registers import (
     JOINT_RUNNING_MODE,

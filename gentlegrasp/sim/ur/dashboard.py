@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gentlegrasp import ur5
+from gentlegrasp.arm import ur5
 
 if TYPE_CHECKING:
     from gentlegrasp.sim.ur.controller import Controller

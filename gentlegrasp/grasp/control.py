@@ -1,7 +1,7 @@
 """The switching grasp controller of Ford et al. (Sec. III-C), pure and deterministic.
 
 No I/O and no clock: every step takes the cycle's complete inputs (including `now_utime`) and
-returns the command, so a recorded GRASP_STATE stream can be re-run exactly (gentlegrasp.replaycheck).
+returns the command, so a recorded GRASP_STATE stream can be re-run exactly (gentlegrasp.grasp.replaycheck).
 
 Control law (docs/controller.md has the full derivation and the paper's values beside ours):
 
@@ -379,7 +379,7 @@ class GraspController:
 # -- command-line flags (shared by the process shell and the replay tool) --------------------------
 def add_config_flags(ap: Any) -> None:
     """One argparse flag per ControllerConfig field (--kp-mu ...), default None = the config's value."""
-    g = ap.add_argument_group("controller settings (gentlegrasp.control.ControllerConfig)")
+    g = ap.add_argument_group("controller settings (gentlegrasp.grasp.control.ControllerConfig)")
     defaults = ControllerConfig()
     for f in fields(ControllerConfig):
         d = getattr(defaults, f.name)

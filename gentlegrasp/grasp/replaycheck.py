@@ -1,6 +1,6 @@
 """Regression by replay: re-run the grasp controller on recorded GRASP_STATE inputs and compare.
 
-Every grasp_state_t carries its cycle's complete inputs (gentlegrasp.control.inputs_from_state), and
+Every grasp_state_t carries its cycle's complete inputs (gentlegrasp.grasp.control.inputs_from_state), and
 the controller is deterministic, so a fresh GraspController fed the recorded inputs must reproduce
 the recorded outputs exactly. The first difference (cycle, field, recorded, recomputed) is a
 regression in the controller, or a recording made with other settings.
@@ -18,7 +18,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from gentlegrasp.control import ControllerConfig, ControlOutput, GraspController, inputs_from_state
+from gentlegrasp.grasp.control import ControllerConfig, ControlOutput, GraspController, inputs_from_state
 
 # recorded grasp_state_t field -> ControlOutput attribute
 COMPARED_FIELDS: tuple[tuple[str, str], ...] = (

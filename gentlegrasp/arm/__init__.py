@@ -1,0 +1,1 @@
+"""The UR5: kinematics and motion profiles."""

@@ -1,0 +1,1 @@
+"""The switching grasp controller and its replay check."""
