@@ -4,7 +4,7 @@ Everything that decides a trial's outcome is the project's own model, reused as 
 (`gentlegrasp.sim.world`: plant + contact + load model), the grasp controller
 (`gentlegrasp.grasp.control`), the hand driver's safety rule (`gentlegrasp.hand.safety`), the TacTip
 renderer + preprocessing + SSIM sensor logic (`gentlegrasp.tactip`, `camera`, `tactile`), the
-handover executive (`gentlegrasp.executive`), the UR5 Cartesian motion profile (`gentlegrasp.arm.ur5`)
+handover executive (`gentlegrasp.handover.executive`), the UR5 Cartesian motion profile (`gentlegrasp.arm.ur5`)
 and the operator (`gentlegrasp.sim.scene`). This module only wires them in lockstep, with the
 rates and delays of the live system (docs/experiments.md):
 
@@ -39,9 +39,9 @@ from gentlegrasp.arm.ur5 import fk as ur5_fk
 from gentlegrasp.arm.ur5 import ik as ur5_ik
 from gentlegrasp.arm.ur5 import jacobian as ur5_jacobian
 from gentlegrasp.comms.channels import N_FINGERS
-from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 from gentlegrasp.grasp.control import GRASP, OPEN, ControlInputs, ControllerConfig, ControlOutput, GraspController
 from gentlegrasp.hand.safety import HandSafety, HandSafetyConfig
+from gentlegrasp.handover.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 from gentlegrasp.sim.objects import ObjectSpec
 from gentlegrasp.sim.scene import PLACED, Operator, SceneConfig
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, FALLING, STATE_NAMES, HandMotion, World

@@ -35,12 +35,12 @@ from typing import Any
 import numpy as np
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp import handover as ho
 from gentlegrasp.arm.ur5 import pose_to_matrix
 from gentlegrasp.comms import channels as ch
-from gentlegrasp.executive import ExecutiveConfig
 from gentlegrasp.grasp.control import MODE_NAMES, REF_MAX_TICKS, SAFETY_NAMES
 from gentlegrasp.hand.safety import HandSafetyConfig
+from gentlegrasp.handover import geometry as ho
+from gentlegrasp.handover.executive import ExecutiveConfig
 from gentlegrasp.node.runtime import STATE_NAMES
 
 # -- topics ------------------------------------------------------------------------------------

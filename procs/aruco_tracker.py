@@ -6,7 +6,7 @@
 
 Every frame: detect markers (cv2.aruco.ArucoDetector, sub-pixel corners), estimate each pose
 (solvePnP IPPE_SQUARE), publish ARUCO_MARKERS (utime = capture time), then the paper's
-BD = CD - AB (gentlegrasp.handover) through a plausibility filter (both markers seen, range,
+BD = CD - AB (gentlegrasp.handover.geometry) through a plausibility filter (both markers seen, range,
 reprojection error, no jumps faster than --max-speed, frame not stale, the wrist point B where
 ARM_STATE says the TCP was at the capture time: --arm-check) and publish
 HANDOVER_TARGET (valid, bd in the camera frame, bd_base in the robot base frame, quality, reason,
@@ -34,10 +34,10 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
 
 import gentlegrasp_msgs as msgs  # noqa: E402
 from gentlegrasp import ConfigError  # noqa: E402
-from gentlegrasp import handover as ho  # noqa: E402
 from gentlegrasp.aruco_render import CameraModel, MarkerRenderer, make_detector  # noqa: E402
 from gentlegrasp.comms.bus import Bus, BusError, now_utime  # noqa: E402
 from gentlegrasp.comms.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET, SIM_MARKERS  # noqa: E402
+from gentlegrasp.handover import geometry as ho  # noqa: E402
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging  # noqa: E402
 from gentlegrasp.vision.camera import CameraConfigError  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""UR5 executive: runs the handover state machine (gentlegrasp.executive) against a UR controller with ur_rtde.
+"""UR5 executive: runs the handover state machine (gentlegrasp.handover.executive) against a UR controller with ur_rtde.
 
 The same code drives the emulated controller in simulation (127.0.0.1) and a real UR5 or UR5e (its address
 from the profile). ESTOP is handled in the main loop's bus wait, so the arm is stopped within one bus wakeup;
@@ -7,7 +7,7 @@ scheduling; the ESTOP's group has a real-time receive thread of its own), so the
 behind the rest of the machine.
 
 Against the controller as it is: an async move counts as done only once seen started and then ended
-(gentlegrasp.executive.AsyncMotion); the control program and the safety mode are checked every tick; the
+(gentlegrasp.handover.executive.AsyncMotion); the control program and the safety mode are checked every tick; the
 TCP is set from --tcp and home is solved by the controller's own inverse kinematics; the RTDE watchdog
 (on by default) stops the arm when this process dies or hangs, which nothing else on the controller does.
 """
@@ -37,7 +37,7 @@ from gentlegrasp.comms.channels import (
     HANDOVER_TARGET,
 )
 from gentlegrasp.comms.estop import EstopLatch
-from gentlegrasp.executive import AsyncMotion, Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
+from gentlegrasp.handover.executive import AsyncMotion, Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, set_timer_slack, setup_logging, thread_fifo
 
 log = logging.getLogger("executive")

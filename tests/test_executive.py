@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp.executive import PALM_DOWN, Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
+from gentlegrasp.handover.executive import PALM_DOWN, Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 
 S = msgs.handover_status_t
 R = msgs.grasp_request_t
@@ -252,7 +252,7 @@ def test_a_home_move_that_ends_away_from_home_aborts() -> None:
 
 
 def test_async_motion_is_done_only_after_it_was_seen_started() -> None:
-    from gentlegrasp.executive import AsyncMotion
+    from gentlegrasp.handover.executive import AsyncMotion
 
     m = AsyncMotion(op_before=4, running_before=False)
     m.update(4, False)  # right after the call: the register still shows the last operation

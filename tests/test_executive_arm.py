@@ -20,7 +20,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp.arm import ur5
 from gentlegrasp.comms.bus import Bus
 from gentlegrasp.comms.channels import HANDOVER_STATUS
-from gentlegrasp.executive import ExecutiveConfig
+from gentlegrasp.handover.executive import ExecutiveConfig
 
 pytest.importorskip("rtde_control")
 

@@ -22,7 +22,7 @@ from faultlib import LOGGER_RAW, LogView, S, SystemRun, faults, realtime, report
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels as C
 from gentlegrasp.comms.bus import now_utime
-from gentlegrasp.executive import PHASE_NAMES, ExecutiveConfig
+from gentlegrasp.handover.executive import PHASE_NAMES, ExecutiveConfig
 from gentlegrasp.sim.scene import SceneConfig
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(900)]  # the shared scenario runs in the first test
@@ -158,7 +158,7 @@ def _run(tmp: Path) -> HandoverScenario:
 
 def _world_palm_track(log: Path, own: set[int]) -> np.ndarray:
     """(utime s, D x y z in the base frame) from the world's own SIM_MARKERS (not the test's floods)."""
-    from gentlegrasp import handover as hg
+    from gentlegrasp.handover import geometry as hg
     from gentlegrasp.logs import iter_messages, series_paths
 
     rows = []

@@ -388,7 +388,7 @@ def test_restarted_executive_with_an_object_in_the_hand_carries_it_to_the_bin() 
     'grasped' it again. With the controller grasping and a fingertip in contact it now deposits it first."""
     import numpy as np
 
-    from gentlegrasp.executive import Executive, Grasp, Inputs, Move
+    from gentlegrasp.handover.executive import Executive, Grasp, Inputs, Move
 
     S_ = msgs.handover_status_t
     R = msgs.grasp_request_t

@@ -25,11 +25,11 @@ import pytest
 import websockets
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp import handover as ho
 from gentlegrasp import viz
 from gentlegrasp.arm.ur5 import pose_to_matrix
 from gentlegrasp.comms import channels as ch
 from gentlegrasp.comms.bus import Bus, decode
+from gentlegrasp.handover import geometry as ho
 from gentlegrasp.logs import LogWriter, iter_messages, read_metadata
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from gentlegrasp import handover as ho
 from gentlegrasp.arm import ur5
+from gentlegrasp.handover import geometry as ho
 
 
 def _T(R: np.ndarray, t) -> np.ndarray:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gentlegrasp import handover as hg
 from gentlegrasp.arm.ur5 import pose_to_matrix
+from gentlegrasp.handover import geometry as hg
 from gentlegrasp.sim import scene
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from gentlegrasp.executive import PHASE_NAMES  # noqa: E402
+from gentlegrasp.handover.executive import PHASE_NAMES  # noqa: E402
 from gentlegrasp.logs import iter_messages  # noqa: E402
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gentlegrasp import handover as hg
+from gentlegrasp.handover import geometry as hg
 
 # Marker axes in the base frame when facing the camera: x along +x, y (printed top) up, z towards -y.
 R_FACING = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])

@@ -1,0 +1,1 @@
+"""The handover: marker geometry and plausibility, the executive's state machine."""
