@@ -297,7 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "the supervisor turns it on in simulation)")
     ap.add_argument("--foxglove", action=argparse.BooleanOptionalAction, default=False,
                     help="also write the Foxglove views (/viz/*: scene, transforms, fingertip images, plots, "
-                         "health; gentlegrasp/viz.py, docs/foxglove.md), so that Foxglove shows the cell "
+                         "health; gentlegrasp/viz/views.py, docs/foxglove.md), so that Foxglove shows the cell "
                          "from the log alone (default off; the profiles turn it on)")
     ap.add_argument("--json-exclude", default=None, metavar="REGEX",
                     help="channels recorded raw only, without a JSON copy (e.g. 'TACTILE_PREVIEW_.*')")

@@ -25,12 +25,12 @@ import pytest
 import websockets
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp import viz
 from gentlegrasp.arm.ur5 import pose_to_matrix
 from gentlegrasp.comms import channels as ch
 from gentlegrasp.comms.bus import Bus, decode
 from gentlegrasp.handover import geometry as ho
 from gentlegrasp.logs import LogWriter, iter_messages, read_metadata
+from gentlegrasp.viz import views as viz
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENE_LOG = ROOT / "tests" / "fixtures" / "handover_scene.mcap"

@@ -33,11 +33,11 @@ if __package__ in (None, ""):  # run as a script: this checkout, not whatever ge
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp import viz
 from gentlegrasp.comms.bus import Bus, BusError, decode, resolve_url
 from gentlegrasp.comms.channels import type_for_data
 from gentlegrasp.logs import JSON_SUFFIX, embedded_utime, json_schema, to_json, type_name
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
+from gentlegrasp.viz import views as viz
 
 log = logging.getLogger("foxglove_bridge")
 

@@ -4,7 +4,7 @@
     python tools/render_scene.py LOG [--at S] [--out docs/figures/scene.png]
 
 LOG is any MCAP log with the raw channels (a recorded run, or tests/fixtures/handover_scene.mcap).
-The log's messages go through gentlegrasp.viz.Views exactly as in the bridge and the logger; the
+The log's messages go through gentlegrasp.viz.views.Views exactly as in the bridge and the logger; the
 scene and transforms at --at seconds after the first message (default: the last) are drawn with
 matplotlib, with the five fingertip previews and their Δ, and μ / setpoint / command / position and
 the motor current against its 350 mA line over the whole log. Prints the scene's entity ids.
@@ -23,9 +23,9 @@ if __package__ in (None, ""):  # run as a script: this checkout, not whatever ge
 
 import numpy as np
 
-from gentlegrasp import viz
 from gentlegrasp.comms import channels as ch
 from gentlegrasp.logs import iter_messages
+from gentlegrasp.viz import views as viz
 
 
 def quat_matrix(q: dict) -> np.ndarray:

@@ -166,7 +166,7 @@ class LogWriter:
         self.json = json
         self.views = None  # Foxglove views (gentlegrasp.viz), derived while recording
         if views:
-            from gentlegrasp import viz  # only a writer with views needs the geometry behind them
+            from gentlegrasp.viz import views as viz  # only a writer with views needs the geometry behind them
 
             self.views = viz.Views()
         self.chunk_size = max(1024, int(chunk_kb * 1024))
@@ -396,7 +396,7 @@ class LogWriter:
             self.view_messages += 1
 
     def _view_channel(self, topic: str) -> int:
-        from gentlegrasp import viz
+        from gentlegrasp.viz import views as viz
 
         w = self._w
         assert w is not None
