@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     truth: list[str] = []
 
     def on_truth(m: msgs.sim_event_t, _c: str, _t: int) -> None:
-        # As the paper scores it (and gentlegrasp.experiment.score_handover): a slip counts when the object
+        # As the paper scores it (and gentlegrasp.sim.experiment.score_handover): a slip counts when the object
         # slips out of the grasp, before the hand opens over the bin.
         if m.kind in ("deposited", "dropped") or (m.kind == "slip" and watch.phase < msgs.handover_status_t.RELEASE):
             truth.append(m.kind)

@@ -34,11 +34,11 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
 
 import gentlegrasp_msgs as msgs  # noqa: E402
 from gentlegrasp import ConfigError  # noqa: E402
-from gentlegrasp.aruco_render import CameraModel, MarkerRenderer, make_detector  # noqa: E402
 from gentlegrasp.comms.bus import Bus, BusError, now_utime  # noqa: E402
 from gentlegrasp.comms.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET, SIM_MARKERS  # noqa: E402
 from gentlegrasp.handover import geometry as ho  # noqa: E402
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging  # noqa: E402
+from gentlegrasp.sim.aruco_render import CameraModel, MarkerRenderer, make_detector  # noqa: E402
 from gentlegrasp.vision.camera import CameraConfigError  # noqa: E402
 
 log = logging.getLogger("aruco_tracker")

@@ -35,6 +35,7 @@ from gentlegrasp import ConfigError
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, BusError, now_utime
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
+from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 from gentlegrasp.tactile.ssim import (
     HEALTH_DEGRADED,
     HEALTH_FAULT,
@@ -44,7 +45,6 @@ from gentlegrasp.tactile.ssim import (
     TactileSensor,
     default_backend,
 )
-from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 from gentlegrasp.vision.camera import (
     FAULTS,
     CameraError,

@@ -15,10 +15,10 @@ import pytest
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.arm import ur5
-from gentlegrasp.aruco_render import CameraModel, MarkerRenderer, make_detector
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET, HEARTBEAT, SIM_MARKERS
 from gentlegrasp.handover import geometry as ho
+from gentlegrasp.sim.aruco_render import CameraModel, MarkerRenderer, make_detector
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = "procs/aruco_tracker.py"

@@ -7,10 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gentlegrasp import tactip
-from gentlegrasp.plant import ContactModel, SoftHandParams, SoftHandPlant, solve_link_equilibrium
+from gentlegrasp.sim import tactip
 from gentlegrasp.sim.contact import HandGeometry, ObjectContact, Placement, SeriesSpring, finger_geometry
 from gentlegrasp.sim.objects import ObjectSpec, load_objects, object_by_id
+from gentlegrasp.sim.plant import ContactModel, SoftHandParams, SoftHandPlant, solve_link_equilibrium
 
 P = SoftHandParams()
 

@@ -9,7 +9,7 @@ from dataclasses import replace
 import pytest
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp import ConfigError, tactip
+from gentlegrasp import ConfigError
 from gentlegrasp.grasp.control import (
     GRASP,
     HOLD,
@@ -28,7 +28,8 @@ from gentlegrasp.grasp.control import (
     inputs_from_state,
     state_message,
 )
-from gentlegrasp.plant import ScriptedObject, SoftHandPlant
+from gentlegrasp.sim import tactip
+from gentlegrasp.sim.plant import ScriptedObject, SoftHandPlant
 
 T0 = 1_700_000_000_000_000
 DT_US = 1000  # 1 kHz

@@ -1,4 +1,4 @@
-"""gentlegrasp.experiment (batch trials of the paper's experiments) and tools/experiment.py (CSV, JSON,
+"""gentlegrasp.sim.experiment (batch trials of the paper's experiments) and tools/experiment.py (CSV, JSON,
 figures, live scoring). The batch subset is a few objects, one trial each, with a short hold."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gentlegrasp import experiment as ex
+from gentlegrasp.sim import experiment as ex
 from gentlegrasp.sim.objects import object_by_id
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, World
 

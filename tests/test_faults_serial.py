@@ -20,7 +20,7 @@ from faultlib import report
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import HAND_COMMAND, HAND_STATE, HEARTBEAT
-from gentlegrasp.plant import SoftHandPlant
+from gentlegrasp.sim.plant import SoftHandPlant
 from gentlegrasp.sim.softhand_emulator import Firmware, PtyServer, SetInputsRecord, make_contact
 
 COMMAND = 9000

@@ -17,7 +17,7 @@ from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import ESTOP, HAND_COMMAND, HAND_STATE, HEARTBEAT
 from gentlegrasp.hand.qbproto import Cmd
 from gentlegrasp.hand.safety import HandSafety, HandSafetyConfig, current_level
-from gentlegrasp.plant import SoftHandPlant
+from gentlegrasp.sim.plant import SoftHandPlant
 from gentlegrasp.sim.softhand_emulator import Firmware, PtyServer, SetInputsRecord, make_contact, run_realtime
 
 CFG = HandSafetyConfig()

@@ -402,7 +402,7 @@ class PtyHand:
     def __init__(self, link: Path, firmware=None, **kw) -> None:  # noqa: ANN001
         import threading
 
-        from gentlegrasp.plant import SoftHandPlant
+        from gentlegrasp.sim.plant import SoftHandPlant
         from gentlegrasp.sim.softhand_emulator import Firmware, PtyServer, run_realtime
 
         self.link = link

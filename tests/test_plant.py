@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gentlegrasp.plant import (
+from gentlegrasp.sim.plant import (
     ContactModel,
     NoObject,
     ScriptedObject,

@@ -12,7 +12,7 @@ import serial
 
 from gentlegrasp.hand import qbproto as qb
 from gentlegrasp.hand.qbproto import Cmd, Frame, FrameParser
-from gentlegrasp.plant import SoftHandPlant
+from gentlegrasp.sim.plant import SoftHandPlant
 from gentlegrasp.sim.softhand_emulator import Firmware, PtyServer, make_contact
 
 

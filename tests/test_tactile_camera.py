@@ -13,7 +13,7 @@ import pytest
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus
-from gentlegrasp.tactip import Contact, TacTipRenderer
+from gentlegrasp.sim.tactip import Contact, TacTipRenderer
 from gentlegrasp.vision.camera import CameraError, OpenCVCamera, OpenCVConfig, Preprocess, PreprocessConfig
 
 

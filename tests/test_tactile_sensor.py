@@ -14,6 +14,7 @@ import pytest
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
+from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipRenderer
 from gentlegrasp.tactile.ssim import (
     HEALTH_DEGRADED,
     HEALTH_FAULT,
@@ -22,7 +23,6 @@ from gentlegrasp.tactile.ssim import (
     SensorConfig,
     TactileSensor,
 )
-from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipRenderer
 from gentlegrasp.vision.camera import Preprocess, sim_preprocess_config
 
 SCRIPT = "procs/tactile_sensor.py"

@@ -145,7 +145,7 @@ def test_backend_choice(monkeypatch) -> None:
 
 def test_rendered_tactip_frames() -> None:
     """The frames the sensor really sees: rendered and preprocessed mini-TacTip images."""
-    from gentlegrasp.tactip import Contact, TacTipRenderer
+    from gentlegrasp.sim.tactip import Contact, TacTipRenderer
     from gentlegrasp.vision.camera import Preprocess, sim_preprocess_config
 
     r = TacTipRenderer()

@@ -11,8 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp.tactile.ssim import CONTACT_THRESHOLD, Deformation
-from gentlegrasp.tactip import (
+from gentlegrasp.sim.tactip import (
     CURVE_DEFORMATION,
     CURVE_INDENTATION_MM,
     NO_CONTACT,
@@ -26,6 +25,7 @@ from gentlegrasp.tactip import (
     skin_force_n,
     skin_indentation_mm,
 )
+from gentlegrasp.tactile.ssim import CONTACT_THRESHOLD, Deformation
 from gentlegrasp.vision.camera import (
     Preprocess,
     PreprocessConfig,
@@ -291,7 +291,7 @@ def test_simulated_camera_thread_keeps_newest_frame() -> None:
 
 def test_the_pin_canvas_cache_never_shows_an_old_contact() -> None:
     """An untouched tip reuses its drawn pins; any other contact redraws them, never a stale picture."""
-    from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipRenderer
+    from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipRenderer
 
     cached, fresh = TacTipRenderer(), TacTipRenderer()
     press = Contact(1.5, 0.2, -0.1, 0.3, 0.0)

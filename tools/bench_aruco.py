@@ -23,8 +23,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from gentlegrasp.arm import ur5  # noqa: E402
-from gentlegrasp.aruco_render import CameraModel, MarkerRenderer  # noqa: E402
 from gentlegrasp.handover import geometry as ho  # noqa: E402
+from gentlegrasp.sim.aruco_render import CameraModel, MarkerRenderer  # noqa: E402
 from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
 
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from gentlegrasp.plant import ScriptedObject, SoftHandPlant  # noqa: E402
 from gentlegrasp.sim.objects import object_by_id  # noqa: E402
+from gentlegrasp.sim.plant import ScriptedObject, SoftHandPlant  # noqa: E402
 from gentlegrasp.sim.world import HandMotion, World  # noqa: E402
 from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
 

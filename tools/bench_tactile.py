@@ -27,9 +27,9 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
+from gentlegrasp.sim.tactip import Contact, TacTipConfig, TacTipRenderer  # noqa: E402
 from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
 from gentlegrasp.tactile.ssim import Deformation, ssim  # noqa: E402
-from gentlegrasp.tactip import Contact, TacTipConfig, TacTipRenderer  # noqa: E402
 from gentlegrasp.vision.camera import Preprocess, PreprocessConfig, sim_preprocess_config, sim_sensor_config  # noqa: E402
 
 SIZES = ((256, 256), (640, 480), (1920, 1080))
@@ -270,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calibrate", action="store_true", help="print the Delta-indentation table and exit")
     args = ap.parse_args(argv)
     if args.calibrate:
-        from gentlegrasp.tactip import skin_force_n
+        from gentlegrasp.sim.tactip import skin_force_n
 
         print("| indentation (mm) | force (N) | Delta mean | Delta sd |\n|---|---|---|---|")
         for p, m, s in calibration_table():

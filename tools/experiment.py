@@ -5,13 +5,13 @@
     python tools/experiment.py exp2 --objects 1,9,43 --trials 2 --out /tmp/e2
     tools/netns.sh python tools/experiment.py exp2 --objects 20 --trials 1 --mode live --out /tmp/e2live
 
-batch: gentlegrasp.experiment on a simulated clock (no processes, no bus), --jobs worker processes.
+batch: gentlegrasp.sim.experiment on a simulated clock (no processes, no bus), --jobs worker processes.
 live:  one `python launch.py --set object=N --set seed=S` per trial (profiles/sim.toml, the whole process
        system inside the private network namespace of tools/netns.sh), scored from its MCAP log: SIM_EVENT
        (placed / slip / deposited / dropped), HANDOVER_STATUS (phases), GRASP_STATE (mu, epsilon), HAND_STATE
        (motor current). The live system always runs a handover, so live exp1 is the grasp phase of it.
 
-The same (object, trial seed) is the same placement in both modes (gentlegrasp.experiment.world_seed).
+The same (object, trial seed) is the same placement in both modes (gentlegrasp.sim.experiment.world_seed).
 """
 
 from __future__ import annotations
@@ -35,9 +35,9 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from gentlegrasp import experiment as ex  # noqa: E402
 from gentlegrasp.comms.channels import FINGERS  # noqa: E402
 from gentlegrasp.node.runtime import die_with_parent  # noqa: E402
+from gentlegrasp.sim import experiment as ex  # noqa: E402
 from gentlegrasp.sim.objects import CATEGORIES, ObjectSpec, load_objects, object_by_id  # noqa: E402
 from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
 
@@ -228,7 +228,7 @@ def live_health(d: dict, t0: float, t1: float, object_rate_hz: float = 50.0) -> 
 
 
 def score_live_log(path: Path, spec: ObjectSpec, k: int, seed: int, experiment: str) -> ex.TrialResult:
-    """A TrialResult from one live handover log, with the batch definitions (gentlegrasp.experiment)."""
+    """A TrialResult from one live handover log, with the batch definitions (gentlegrasp.sim.experiment)."""
     d = read_live_log(path)
     gs, hs, events, phases = d["gs"], d["hs"], d["events"], d["phases"]
     P = ex.PH

@@ -53,7 +53,7 @@ from gentlegrasp.grasp.control import (
     state_message,
 )
 from gentlegrasp.logs import LogWriter
-from gentlegrasp.plant import ScriptedObject, SoftHandPlant
+from gentlegrasp.sim.plant import ScriptedObject, SoftHandPlant
 
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = ROOT / "tests" / "fixtures"

@@ -2,7 +2,7 @@
 
 No bus, no processes: World (plant + contact + load model) and GraspController stepped in lockstep on a
 simulated clock. The tactile sensors are replaced by a Delta(indentation, shear) table rendered once at
-start-up with the real TacTip renderer + preprocessing + SSIM (gentlegrasp.tactip / camera / tactile),
+start-up with the real TacTip renderer + preprocessing + SSIM (gentlegrasp.sim.tactip / camera / tactile),
 sampled at 30 Hz with a 35 ms capture-to-controller latency. Per trial (the paper's Experiment 1 then 2):
 place the object (seeded placement), grasp palm-up for 4 s at the operator, then carry to the bin while
 turning palm-down (--turn-s), hold, release above the bin. Score: 1 deposited with no slip, 0.5 deposited after a
@@ -40,8 +40,8 @@ _TABLE: np.ndarray | None = None
 
 def delta_table(frames: int = 2, seed: int = 1) -> np.ndarray:
     """Delta of the simulated sensor over (indentation, shear), central contact, as the process computes it."""
+    from gentlegrasp.sim.tactip import Contact, TacTipConfig, TacTipRenderer
     from gentlegrasp.tactile.ssim import Deformation
-    from gentlegrasp.tactip import Contact, TacTipConfig, TacTipRenderer
     from gentlegrasp.vision.camera import Preprocess, sim_preprocess_config
 
     tip = TacTipConfig()

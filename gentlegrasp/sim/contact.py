@@ -1,6 +1,6 @@
 """Contact between the SoftHand's fingertips and an object placed in the hand.
 
-A ContactModel (gentlegrasp.plant) built from an ObjectSpec and a placement:
+A ContactModel (gentlegrasp.sim.plant) built from an ObjectSpec and a placement:
 
 - Geometry -> which fingers touch and at what closure. Each finger sweeps an "aperture": the size of
   the object its tip reaches at closure q, A(q) = A1 + (A0 - A1) (1 - q)^gamma (A0 open, A1 closed).
@@ -8,7 +8,7 @@ A ContactModel (gentlegrasp.plant) built from an ObjectSpec and a placement:
   offset and yaw) gives the closure c_i at which that tip touches. A finger that misses the object
   curls on until its tip meets the palm (palm_contact_closure), which the TacTip also feels.
 - After touching, the penetration p_i = (q_i - c_i) x travel + (object pushed towards the tip) is
-  shared by two springs in series: the fingertip skin (skin law from gentlegrasp.tactip) and the
+  shared by two springs in series: the fingertip skin (skin law from gentlegrasp.sim.tactip) and the
   object's surface (stiffness_n_per_mm). Soft objects take most of it, rigid ones none.
 - The object can move away from the palm by delta (mm; the world sets it from the load balance).
   That pushes into finger i by its "support" s_i (how much of its contact normal faces the palm: high
@@ -28,13 +28,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from gentlegrasp.comms.channels import N_FINGERS
-from gentlegrasp.plant import FINGERTIP_TRAVEL_MM
+from gentlegrasp.sim.plant import FINGERTIP_TRAVEL_MM
 
 from .objects import ObjectSpec
 
 
 # -- the skin law ------------------------------------------------------------------------------
-# The tactile engineer owns the skin's force-indentation law (gentlegrasp.tactip). Until that module
+# The tactile engineer owns the skin's force-indentation law (gentlegrasp.sim.tactip). Until that module
 # exists this falls back to a Hertz-like F = k d^1.5 with the same role; the fallback is used only if
 # the import fails.
 def _fallback_skin_force_n(indentation_mm: float | np.ndarray) -> float | np.ndarray:
@@ -43,9 +43,9 @@ def _fallback_skin_force_n(indentation_mm: float | np.ndarray) -> float | np.nda
 
 
 def default_skin_force() -> Callable[[float], float]:
-    """The skin law F(d) (N from mm) from gentlegrasp.tactip, or the fallback."""
+    """The skin law F(d) (N from mm) from gentlegrasp.sim.tactip, or the fallback."""
     try:
-        from gentlegrasp.tactip import skin_force_n  # type: ignore[attr-defined]
+        from gentlegrasp.sim.tactip import skin_force_n  # type: ignore[attr-defined]
     except ImportError:
         return _fallback_skin_force_n  # type: ignore[return-value]
     return skin_force_n
@@ -290,7 +290,7 @@ def finger_geometry(spec: ObjectSpec, placement: Placement, hand: HandGeometry) 
 
 
 class ObjectContact:
-    """ContactModel for an object in the hand (gentlegrasp.plant.ContactModel).
+    """ContactModel for an object in the hand (gentlegrasp.sim.plant.ContactModel).
 
     State the world updates: delta_mm (object displacement away from the palm, + = out) and present
     (False once the object has left the hand: no forces at all, the tips then meet the palm).
@@ -373,7 +373,7 @@ class ObjectContact:
 
     def solve_links(self, free: np.ndarray, link_stiffness_n: float, guess: np.ndarray | None,
                     tol_n: float) -> tuple[np.ndarray, np.ndarray]:
-        """gentlegrasp.plant.solve_link_equilibrium for this model, finger by finger in scalars: the same
+        """gentlegrasp.sim.plant.solve_link_equilibrium for this model, finger by finger in scalars: the same
         safeguarded Newton iteration, the same numbers (each finger's root depends on its own closure
         only, so solving them one at a time changes nothing), without numpy's per-call cost."""
         on = (self.geometry.on_object & self.present).tolist()

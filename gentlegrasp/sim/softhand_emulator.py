@@ -49,7 +49,7 @@ from dataclasses import dataclass, replace
 from gentlegrasp.hand import qbproto as qb
 from gentlegrasp.hand.model import DEFAULT_MODEL, MODELS, HandModel
 from gentlegrasp.hand.qbproto import Cmd
-from gentlegrasp.plant import NoObject, ScriptedObject, SoftHandPlant
+from gentlegrasp.sim.plant import NoObject, ScriptedObject, SoftHandPlant
 
 log = logging.getLogger("gentlegrasp.softhand_emulator")
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gentlegrasp.comms.channels import N_FINGERS
-from gentlegrasp.plant import SoftHandParams, SoftHandPlant
+from gentlegrasp.sim.plant import SoftHandParams, SoftHandPlant
 
 from .contact import HandGeometry, ObjectContact, Placement
 from .objects import ObjectSpec

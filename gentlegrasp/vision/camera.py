@@ -10,7 +10,7 @@ got; ``status()`` says whether the camera is delivering.
   tests use), sets frame size, frame rate, MJPG and manual exposure / white balance in V4L2's units,
   reads them back (and can refuse to deliver while they are automatic), discards the first frames, and
   reopens the device when it disappears.
-* :class:`SimulatedCamera` renders mini-TacTip frames (gentlegrasp.tactip) for the contact state
+* :class:`SimulatedCamera` renders mini-TacTip frames (gentlegrasp.sim.tactip) for the contact state
   given by a callable (the process feeds it from SIM_CONTACT), and can simulate camera faults
   (frozen frame, dark frame, camera gone) for fault tests. ``capture(contact, utime)`` is the same
   thing synchronously, for batch runs on a simulated clock.
@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from gentlegrasp.comms.bus import now_utime
-from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
+from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 
 log = logging.getLogger("gentlegrasp.vision.camera")
 

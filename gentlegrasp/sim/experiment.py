@@ -3,7 +3,7 @@
 Everything that decides a trial's outcome is the project's own model, reused as is: the world
 (`gentlegrasp.sim.world`: plant + contact + load model), the grasp controller
 (`gentlegrasp.grasp.control`), the hand driver's safety rule (`gentlegrasp.hand.safety`), the TacTip
-renderer + preprocessing + SSIM sensor logic (`gentlegrasp.tactip`, `camera`, `tactile`), the
+renderer + preprocessing + SSIM sensor logic (`gentlegrasp.sim.tactip`, `camera`, `tactile`), the
 handover executive (`gentlegrasp.handover.executive`), the UR5 Cartesian motion profile (`gentlegrasp.arm.ur5`)
 and the operator (`gentlegrasp.sim.scene`). This module only wires them in lockstep, with the
 rates and delays of the live system (docs/experiments.md):
@@ -44,9 +44,9 @@ from gentlegrasp.hand.safety import HandSafety, HandSafetyConfig
 from gentlegrasp.handover.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 from gentlegrasp.sim.objects import ObjectSpec
 from gentlegrasp.sim.scene import PLACED, Operator, SceneConfig
+from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, FALLING, STATE_NAMES, HandMotion, World
 from gentlegrasp.tactile.ssim import TactileSensor
-from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 from gentlegrasp.vision.camera import Preprocess, SimulatedCamera, sim_preprocess_config
 
 EPOCH_US = 1_000_000_000  # simulated utime of t = 0 (utime 0 means "never" to the controller)
