@@ -26,7 +26,7 @@ if __package__ in (None, ""):  # run as a script: this checkout, not whatever ge
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp import mcaplog
+from gentlegrasp import logs
 from gentlegrasp.comms.bus import Bus, BusError, resolve_url, with_recv_buffer
 from gentlegrasp.comms.channels import type_for_data
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
@@ -41,7 +41,7 @@ class Recorder:
     """Receive thread (LCM handle -> deque) and writer thread (deque -> LogWriter)."""
 
     def __init__(
-        self, bus: Bus, writer: mcaplog.LogWriter, *, channels: str, exclude: str | None,
+        self, bus: Bus, writer: logs.LogWriter, *, channels: str, exclude: str | None,
         flush_s: float, max_queue_bytes: int, retry_s: float, json_exclude: str | None = None,
         max_unknown_types: int = 16, json_max_hz: float = 0.0,
     ) -> None:
@@ -177,7 +177,7 @@ class Recorder:
             try:
                 w.write(channel, data, t, sequence=seq, json=want_json, views=self._views_wanted())
                 self.written += 1
-            except mcaplog.LogWriteError as exc:
+            except logs.LogWriteError as exc:
                 self.lost_to_errors += 1
                 self._on_error(exc)
                 retry_at = time.monotonic() + self.retry_s
@@ -231,10 +231,10 @@ class Recorder:
             return
         try:
             self.writer.flush()
-        except mcaplog.LogWriteError as exc:
+        except logs.LogWriteError as exc:
             self._on_error(exc)
 
-    def _on_error(self, exc: mcaplog.LogWriteError) -> None:
+    def _on_error(self, exc: logs.LogWriteError) -> None:
         self.error_count += 1
         self.error = str(exc)
         log.error("%s; what was written so far is kept; retrying in a new file every %g s", exc, self.retry_s)
@@ -242,7 +242,7 @@ class Recorder:
     def _retry(self, now: float) -> float:
         try:
             path = self.writer.recover()
-        except mcaplog.LogWriteError as exc:
+        except logs.LogWriteError as exc:
             self.error = str(exc)
             return now + self.retry_s
         log.warning("recording resumed in %s (%d messages lost while the log was unwritable)",
@@ -345,11 +345,11 @@ def main(argv: list[str] | None = None) -> int:
     hb = Heartbeat(bus, args.name)
     info = {"logger": args.name, "lcm_url": url, "channels": args.channels, "exclude": args.exclude or ""}
     try:
-        writer = mcaplog.LogWriter(
+        writer = logs.LogWriter(
             args.out, json=args.json, views=args.foxglove, chunk_kb=args.chunk_kb, compression=args.compression,
             rotate_mb=args.rotate_mb, rotate_s=args.rotate_s, fsync=args.fsync, info=info,
         )
-    except mcaplog.LogWriteError as exc:
+    except logs.LogWriteError as exc:
         print(f"{args.name}: error: {exc}", file=sys.stderr)
         hb.set(msgs.heartbeat_t.FAULT, str(exc))
         time.sleep(0.3)  # a second heartbeat, so a monitor that missed the first still sees the fault
@@ -395,7 +395,7 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         writer.close()
-    except mcaplog.LogWriteError as exc:
+    except logs.LogWriteError as exc:
         print(f"{args.name}: error: {exc}", file=sys.stderr)
         code = 1
     c = rec.counters()
