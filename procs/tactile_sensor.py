@@ -36,15 +36,15 @@ from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, BusError, now_utime
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
 from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
-from gentlegrasp.tactile.ssim import (
+from gentlegrasp.tactile.sensor import (
     HEALTH_DEGRADED,
     HEALTH_FAULT,
     HEALTH_OK,
     HEALTH_STARTING,
     SensorConfig,
     TactileSensor,
-    default_backend,
 )
+from gentlegrasp.tactile.ssim import default_backend
 from gentlegrasp.vision.camera import (
     FAULTS,
     CameraError,

@@ -15,7 +15,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipRenderer
-from gentlegrasp.tactile.ssim import (
+from gentlegrasp.tactile.sensor import (
     HEALTH_DEGRADED,
     HEALTH_FAULT,
     HEALTH_OK,

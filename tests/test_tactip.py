@@ -25,7 +25,8 @@ from gentlegrasp.sim.tactip import (
     skin_force_n,
     skin_indentation_mm,
 )
-from gentlegrasp.tactile.ssim import CONTACT_THRESHOLD, Deformation
+from gentlegrasp.tactile.sensor import CONTACT_THRESHOLD
+from gentlegrasp.tactile.ssim import Deformation
 from gentlegrasp.vision.camera import (
     Preprocess,
     PreprocessConfig,

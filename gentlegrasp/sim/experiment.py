@@ -46,7 +46,7 @@ from gentlegrasp.sim.objects import ObjectSpec
 from gentlegrasp.sim.scene import PLACED, Operator, SceneConfig
 from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, FALLING, STATE_NAMES, HandMotion, World
-from gentlegrasp.tactile.ssim import TactileSensor
+from gentlegrasp.tactile.sensor import TactileSensor
 from gentlegrasp.vision.camera import Preprocess, SimulatedCamera, sim_preprocess_config
 
 EPOCH_US = 1_000_000_000  # simulated utime of t = 0 (utime 0 means "never" to the controller)
