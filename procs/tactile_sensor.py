@@ -35,6 +35,7 @@ from gentlegrasp import ConfigError
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, BusError, now_utime
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
+from gentlegrasp.sim.camera import FAULTS, SimulatedCamera, sim_preprocess_config, sim_sensor_config
 from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 from gentlegrasp.tactile.sensor import (
     HEALTH_DEGRADED,
@@ -45,18 +46,7 @@ from gentlegrasp.tactile.sensor import (
     TactileSensor,
 )
 from gentlegrasp.tactile.ssim import default_backend
-from gentlegrasp.vision.camera import (
-    FAULTS,
-    CameraError,
-    FrameSource,
-    OpenCVCamera,
-    OpenCVConfig,
-    Preprocess,
-    PreprocessConfig,
-    SimulatedCamera,
-    sim_preprocess_config,
-    sim_sensor_config,
-)
+from gentlegrasp.vision.camera import CameraError, FrameSource, OpenCVCamera, OpenCVConfig, Preprocess, PreprocessConfig
 
 log = logging.getLogger("tactile_sensor")
 HB_STATE = {HEALTH_STARTING: msgs.heartbeat_t.STARTING, HEALTH_OK: msgs.heartbeat_t.OK,

@@ -14,6 +14,7 @@ import pytest
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
+from gentlegrasp.sim.camera import sim_preprocess_config
 from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipRenderer
 from gentlegrasp.tactile.sensor import (
     HEALTH_DEGRADED,
@@ -23,7 +24,7 @@ from gentlegrasp.tactile.sensor import (
     SensorConfig,
     TactileSensor,
 )
-from gentlegrasp.vision.camera import Preprocess, sim_preprocess_config
+from gentlegrasp.vision.camera import Preprocess
 
 SCRIPT = "procs/tactile_sensor.py"
 ROOT = Path(__file__).resolve().parent.parent

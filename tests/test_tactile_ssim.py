@@ -145,8 +145,9 @@ def test_backend_choice(monkeypatch) -> None:
 
 def test_rendered_tactip_frames() -> None:
     """The frames the sensor really sees: rendered and preprocessed mini-TacTip images."""
+    from gentlegrasp.sim.camera import sim_preprocess_config
     from gentlegrasp.sim.tactip import Contact, TacTipRenderer
-    from gentlegrasp.vision.camera import Preprocess, sim_preprocess_config
+    from gentlegrasp.vision.camera import Preprocess
 
     r = TacTipRenderer()
     pp = Preprocess(sim_preprocess_config(r.config, size=128))

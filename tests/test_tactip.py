@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp.sim.camera import SimulatedCamera, sim_preprocess_config, sim_sensor_config
 from gentlegrasp.sim.tactip import (
     CURVE_DEFORMATION,
     CURVE_INDENTATION_MM,
@@ -27,14 +28,7 @@ from gentlegrasp.sim.tactip import (
 )
 from gentlegrasp.tactile.sensor import CONTACT_THRESHOLD
 from gentlegrasp.tactile.ssim import Deformation
-from gentlegrasp.vision.camera import (
-    Preprocess,
-    PreprocessConfig,
-    SimulatedCamera,
-    circular_mask,
-    sim_preprocess_config,
-    sim_sensor_config,
-)
+from gentlegrasp.vision.camera import Preprocess, PreprocessConfig, circular_mask
 
 R = TacTipRenderer()
 PP = Preprocess(sim_preprocess_config(R.config))

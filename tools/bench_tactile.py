@@ -27,10 +27,11 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
+from gentlegrasp.sim.camera import sim_preprocess_config, sim_sensor_config  # noqa: E402
 from gentlegrasp.sim.tactip import Contact, TacTipConfig, TacTipRenderer  # noqa: E402
 from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
 from gentlegrasp.tactile.ssim import Deformation, ssim  # noqa: E402
-from gentlegrasp.vision.camera import Preprocess, PreprocessConfig, sim_preprocess_config, sim_sensor_config  # noqa: E402
+from gentlegrasp.vision.camera import Preprocess, PreprocessConfig  # noqa: E402
 
 SIZES = ((256, 256), (640, 480), (1920, 1080))
 

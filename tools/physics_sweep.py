@@ -40,9 +40,10 @@ _TABLE: np.ndarray | None = None
 
 def delta_table(frames: int = 2, seed: int = 1) -> np.ndarray:
     """Delta of the simulated sensor over (indentation, shear), central contact, as the process computes it."""
+    from gentlegrasp.sim.camera import sim_preprocess_config
     from gentlegrasp.sim.tactip import Contact, TacTipConfig, TacTipRenderer
     from gentlegrasp.tactile.ssim import Deformation
-    from gentlegrasp.vision.camera import Preprocess, sim_preprocess_config
+    from gentlegrasp.vision.camera import Preprocess
 
     tip = TacTipConfig()
     r = TacTipRenderer(tip)

@@ -42,12 +42,13 @@ from gentlegrasp.comms.channels import N_FINGERS
 from gentlegrasp.grasp.control import GRASP, OPEN, ControlInputs, ControllerConfig, ControlOutput, GraspController
 from gentlegrasp.hand.safety import HandSafety, HandSafetyConfig
 from gentlegrasp.handover.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
+from gentlegrasp.sim.camera import SimulatedCamera, sim_preprocess_config
 from gentlegrasp.sim.objects import ObjectSpec
 from gentlegrasp.sim.scene import PLACED, Operator, SceneConfig
 from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, FALLING, STATE_NAMES, HandMotion, World
 from gentlegrasp.tactile.sensor import TactileSensor
-from gentlegrasp.vision.camera import Preprocess, SimulatedCamera, sim_preprocess_config
+from gentlegrasp.vision.camera import Preprocess
 
 EPOCH_US = 1_000_000_000  # simulated utime of t = 0 (utime 0 means "never" to the controller)
 PH = msgs.handover_status_t
