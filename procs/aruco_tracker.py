@@ -38,7 +38,8 @@ from gentlegrasp.comms.bus import Bus, BusError, now_utime  # noqa: E402
 from gentlegrasp.comms.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET, SIM_MARKERS  # noqa: E402
 from gentlegrasp.handover import geometry as ho  # noqa: E402
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging  # noqa: E402
-from gentlegrasp.sim.aruco_render import CameraModel, MarkerRenderer, make_detector  # noqa: E402
+from gentlegrasp.sim.aruco_render import MarkerRenderer  # noqa: E402
+from gentlegrasp.vision.aruco import CameraModel, make_detector  # noqa: E402
 from gentlegrasp.vision.camera import CameraConfigError  # noqa: E402
 
 log = logging.getLogger("aruco_tracker")

@@ -18,7 +18,8 @@ from gentlegrasp.arm import ur5
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET, HEARTBEAT, SIM_MARKERS
 from gentlegrasp.handover import geometry as ho
-from gentlegrasp.sim.aruco_render import CameraModel, MarkerRenderer, make_detector
+from gentlegrasp.sim.aruco_render import MarkerRenderer
+from gentlegrasp.vision.aruco import CameraModel, make_detector
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = "procs/aruco_tracker.py"

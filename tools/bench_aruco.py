@@ -24,8 +24,9 @@ sys.path.insert(0, str(ROOT))
 
 from gentlegrasp.arm import ur5  # noqa: E402
 from gentlegrasp.handover import geometry as ho  # noqa: E402
-from gentlegrasp.sim.aruco_render import CameraModel, MarkerRenderer  # noqa: E402
+from gentlegrasp.sim.aruco_render import MarkerRenderer  # noqa: E402
 from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
+from gentlegrasp.vision.aruco import CameraModel  # noqa: E402
 
 
 def _tracker_module():
