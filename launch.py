@@ -18,14 +18,13 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent
-sys.path.insert(0, str(ROOT))
+import gentlegrasp_msgs as msgs
+from gentlegrasp.comms.bus import Bus, BusError
+from gentlegrasp.comms.channels import HANDOVER_STATUS, SIM_EVENT
+from gentlegrasp.system.profile import ProfileError, load_profile, restrict_after
+from gentlegrasp.system.supervisor import Supervisor
 
-import gentlegrasp_msgs as msgs  # noqa: E402
-from gentlegrasp.comms.bus import Bus, BusError  # noqa: E402
-from gentlegrasp.comms.channels import HANDOVER_STATUS, SIM_EVENT  # noqa: E402
-from gentlegrasp.system.profile import ProfileError, load_profile, restrict_after  # noqa: E402
-from gentlegrasp.system.supervisor import Supervisor  # noqa: E402
+ROOT = Path(__file__).resolve().parent
 
 DEFAULT_PROFILE = ROOT / "profiles" / "sim.toml"
 

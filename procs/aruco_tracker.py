@@ -1,8 +1,8 @@
 """ArUco tracker: wrist marker A and glove marker C -> ARUCO_MARKERS and HANDOVER_TARGET.
 
-    python procs/aruco_tracker.py --source sim                     # renders SIM_MARKERS at 30 Hz
-    python procs/aruco_tracker.py --source opencv --device 0 --calibration cam.yaml
-    python procs/aruco_tracker.py --source realsense               # needs pyrealsense2
+    python -m procs.aruco_tracker --source sim                     # renders SIM_MARKERS at 30 Hz
+    python -m procs.aruco_tracker --source opencv --device 0 --calibration cam.yaml
+    python -m procs.aruco_tracker --source realsense               # needs pyrealsense2
 
 Every frame: detect markers (cv2.aruco.ArucoDetector, sub-pixel corners), estimate each pose
 (solvePnP IPPE_SQUARE), publish ARUCO_MARKERS (utime = capture time), then the paper's
@@ -28,19 +28,17 @@ from typing import Any
 import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:  # run as a script from anywhere
-    sys.path.insert(0, str(ROOT))
+import gentlegrasp_msgs as msgs
+from gentlegrasp import ConfigError
+from gentlegrasp.comms.bus import Bus, BusError, now_utime
+from gentlegrasp.comms.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET, SIM_MARKERS
+from gentlegrasp.handover import geometry as ho
+from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
+from gentlegrasp.sim.aruco_render import MarkerRenderer
+from gentlegrasp.vision.aruco import CameraModel, make_detector
+from gentlegrasp.vision.camera import CameraConfigError
 
-import gentlegrasp_msgs as msgs  # noqa: E402
-from gentlegrasp import ConfigError  # noqa: E402
-from gentlegrasp.comms.bus import Bus, BusError, now_utime  # noqa: E402
-from gentlegrasp.comms.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET, SIM_MARKERS  # noqa: E402
-from gentlegrasp.handover import geometry as ho  # noqa: E402
-from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging  # noqa: E402
-from gentlegrasp.sim.aruco_render import MarkerRenderer  # noqa: E402
-from gentlegrasp.vision.aruco import CameraModel, make_detector  # noqa: E402
-from gentlegrasp.vision.camera import CameraConfigError  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 log = logging.getLogger("aruco_tracker")
 HB = msgs.heartbeat_t

@@ -18,12 +18,8 @@ import logging
 import select
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms.bus import SAFETY_RX_PRIORITY, Bus, BusError, Latest, now_utime

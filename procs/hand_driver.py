@@ -38,12 +38,8 @@ import select
 import sys
 import time
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import serial
-
-if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms.bus import SAFETY_RX_PRIORITY, Bus, BusError, now_utime

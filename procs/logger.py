@@ -1,6 +1,6 @@
 """MCAP logger: records every LCM channel (raw bytes, receive time, sender utime) to a rotating MCAP series.
 
-    python procs/logger.py --out logs/run.mcap [--json] [--foxglove] [--rotate-mb N] [--rotate-s S] [--chunk-kb K]
+    python -m procs.logger --out logs/run.mcap [--json] [--foxglove] [--rotate-mb N] [--rotate-s S] [--chunk-kb K]
                            [--flush-s S] [--channels REGEX] [--exclude REGEX]
 
 Receive thread -> in-memory queue -> writer thread: the receive path never waits on the disk; if the
@@ -21,9 +21,6 @@ import sys
 import threading
 import time
 from pathlib import Path
-
-if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp import logs

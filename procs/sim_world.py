@@ -15,12 +15,8 @@ import math
 import select
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.arm.ur5 import pose_to_matrix

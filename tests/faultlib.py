@@ -9,7 +9,6 @@ can be injected at a chosen phase; a LogView turns the recorded channels into ar
 from __future__ import annotations
 
 import collections
-import importlib.util
 import os
 import signal
 import subprocess
@@ -29,14 +28,11 @@ from gentlegrasp.comms import channels as C
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.logs import iter_messages, log_gaps, series_paths
 from gentlegrasp.node.runtime import die_with_parent, thread_fifo
+from tools import faults
 
 ROOT = Path(__file__).resolve().parent.parent
 S = msgs.handover_status_t
 
-_spec = importlib.util.spec_from_file_location("gg_faults", ROOT / "tools" / "faults.py")
-faults = importlib.util.module_from_spec(_spec)  # type: ignore[arg-type]
-sys.modules.setdefault("gg_faults", faults)
-_spec.loader.exec_module(faults)  # type: ignore[union-attr]
 
 HARD_CURRENT_MA = 500  # hand driver --hard-current-ma (profiles/sim.toml leaves the default)
 # The fault runs record raw LCM only (no JSON copies, no Foxglove views): on a loaded 2-core machine the

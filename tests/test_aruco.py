@@ -6,7 +6,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -20,20 +19,12 @@ from gentlegrasp.comms.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET
 from gentlegrasp.handover import geometry as ho
 from gentlegrasp.sim.aruco_render import MarkerRenderer
 from gentlegrasp.vision.aruco import CameraModel, make_detector
+from procs import aruco_tracker as at
 
 ROOT = Path(__file__).resolve().parent.parent
-SCRIPT = "procs/aruco_tracker.py"
+SCRIPT = ("-m", "procs.aruco_tracker")
 
 
-def _load_tracker_module():
-    spec = importlib.util.spec_from_file_location("aruco_tracker_proc", ROOT / SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["aruco_tracker_proc"] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-at = _load_tracker_module()
 
 
 def _facing_pose(rng: np.random.Generator, z: float, tilt_deg: float) -> np.ndarray:
@@ -225,7 +216,7 @@ def test_tracker_process_sim_source(procs, lcm_url):
     markers: list = []
     bus.subscribe(HANDOVER_TARGET, msgs.handover_target_t, lambda m, ch, t: targets.append(m))
     bus.subscribe(ARUCO_MARKERS, msgs.aruco_markers_t, lambda m, ch, t: markers.append(m))
-    p = procs.start(SCRIPT, "--source", "sim", "--name", "tracker_test")
+    p = procs.start(*SCRIPT, "--source", "sim", "--name", "tracker_test")
     rng = np.random.default_rng(6)
     p_B, p_D = np.array([-0.15, 0.02, 0.6]), np.array([0.15, -0.02, 0.7])
     T_a, T_c = _scene(rng, p_B, p_D)
@@ -259,16 +250,16 @@ def test_tracker_process_missing_camera_is_a_fault_not_a_crash(procs, lcm_url, t
     cal = tmp_path / "cam.json"
     cal.write_text(json.dumps({"K": [[600, 0, 320], [0, 600, 240], [0, 0, 1]], "dist": [0, 0, 0, 0, 0]}))
     bus = Bus(lcm_url)
-    p1 = procs.start(SCRIPT, "--source", "opencv", "--device", "/dev/video-none", "--calibration", str(cal),
+    p1 = procs.start(*SCRIPT, "--source", "opencv", "--device", "/dev/video-none", "--calibration", str(cal),
                      "--name", "tracker_cam")
-    p2 = procs.start(SCRIPT, "--source", "realsense", "--name", "tracker_rs")
+    p2 = procs.start(*SCRIPT, "--source", "realsense", "--name", "tracker_rs")
     hb1 = _heartbeats(bus, "tracker_cam", 6.0, until=lambda m: m.state == msgs.heartbeat_t.FAULT)
     hb2 = _heartbeats(bus, "tracker_rs", 3.0, until=lambda m: m.state == msgs.heartbeat_t.FAULT)
     assert hb1 and hb1[-1].state == msgs.heartbeat_t.FAULT and "/dev/video-none" in hb1[-1].detail
     if importlib.util.find_spec("pyrealsense2") is None:
         assert hb2 and hb2[-1].state == msgs.heartbeat_t.FAULT and "pyrealsense2" in hb2[-1].detail
     assert p1.poll() is None and p2.poll() is None  # still alive, retrying
-    p3 = procs.start(SCRIPT, "--source", "opencv", "--name", "tracker_nocal")  # bad config: exit 2, no traceback
+    p3 = procs.start(*SCRIPT, "--source", "opencv", "--name", "tracker_nocal")  # bad config: exit 2, no traceback
     out, _ = p3.communicate(timeout=10)
     assert p3.returncode == 2
     assert b"needs --calibration" in out and b"Traceback" not in out

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import importlib
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tools"))
+from tools import gen_lcm
 
-import gen_lcm  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_committed_bindings_match_fresh_generation(tmp_path: Path) -> None:

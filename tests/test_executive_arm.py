@@ -75,7 +75,7 @@ class Cell:
 
     def executive(self, *extra: str) -> subprocess.Popen:
         log = open(self.tmp / "executive.log", "w")  # noqa: SIM115
-        self.exe = self.procs.start("procs/executive.py", "--robot-host", self.host, "--trials", "1",
+        self.exe = self.procs.start("-m", "procs.executive", "--robot-host", self.host, "--trials", "1",
                                     "--rate", "100", *extra, stdout=log, stderr=subprocess.STDOUT)
         return self.exe
 

@@ -4,7 +4,6 @@ figures, live scoring). The batch subset is a few objects, one trial each, with 
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import math
 from dataclasses import replace
@@ -16,18 +15,11 @@ import pytest
 from gentlegrasp.sim import experiment as ex
 from gentlegrasp.sim.objects import object_by_id
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, World
+from tools import experiment as tool
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _tool():
-    spec = importlib.util.spec_from_file_location("experiment_tool", ROOT / "tools" / "experiment.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-tool = _tool()
 FAST = ex.TrialConfig(hold_s=1.0)
 
 

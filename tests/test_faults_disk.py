@@ -24,7 +24,7 @@ SCRIPT = """
 set -e
 mount -t tmpfs -o size=2m tmpfs "$DISK"
 dd if=/dev/zero of="$DISK/filler" bs=1k count=1700 2>/dev/null
-"$PY" procs/logger.py --out "$DISK/run.mcap" --retry-s 0.3 --chunk-kb 16 --flush-s 0.1 &
+"$PY" -m procs.logger --out "$DISK/run.mcap" --retry-s 0.3 --chunk-kb 16 --flush-s 0.1 &
 LP=$!
 while [ ! -e "$CTRL/free" ]; do sleep 0.05; done
 rm -f "$DISK/filler"

@@ -135,7 +135,7 @@ def test_driver_under_corruption_and_unplug(tmp_path: Path, lcm_url: str, procs)
     link = tmp_path / "softhand"
     rig = Rig(link, lcm_url)
     try:
-        drv = procs.start("procs/hand_driver.py", "--port", str(link), "--retry-s", "0.1", "--log-level", "WARNING")
+        drv = procs.start("-m", "procs.hand_driver", "--port", str(link), "--retry-s", "0.1", "--log-level", "WARNING")
         end = time.monotonic() + 60
         while not (rig.states and abs(rig.states[-1][1].position[0] - COMMAND) < 100):
             assert time.monotonic() < end and drv.poll() is None, "the driver never closed the hand to 9000"

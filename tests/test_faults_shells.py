@@ -5,7 +5,6 @@ Small: one or two real processes on a private bus, no full system.
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -36,7 +35,7 @@ def test_sim_world_keeps_publishing_truth_after_offering_the_next_object(tmp_pat
     for ch, t in ((C.SIM_MARKERS, msgs.sim_markers_t), (C.SIM_CONTACT, msgs.sim_contact_t),
                   (C.SIM_OBJECT, msgs.sim_object_t)):
         bus.subscribe(ch, t, lambda m, c, r: arrivals[c].append(time.monotonic()), queue=1000)
-    p = procs.start("procs/sim_world.py", "--pty-link", str(tmp_path / "softhand"), "--next-trial-s", "0.2")
+    p = procs.start("-m", "procs.sim_world", "--pty-link", str(tmp_path / "softhand"), "--next-trial-s", "0.2")
     end = time.monotonic() + 60
     while len(arrivals[C.SIM_MARKERS]) < 200 and time.monotonic() < end:  # >= 3.3 s of world time at 60 Hz
         bus.handle(0.05)
@@ -96,7 +95,7 @@ def test_restarted_controller_holds_until_the_request_instead_of_opening(lcm_url
     """A controller (re)started while the hand holds an object at 8000 ticks must not open it before the
     executive's next repeated request (every 0.1 s): it holds where the hand is, then takes the request."""
     rig = HandRig(lcm_url, 8000)
-    procs.start("procs/grasp_controller.py", "--rate", "500", "--log-level", "WARNING")
+    procs.start("-m", "procs.grasp_controller", "--rate", "500", "--log-level", "WARNING")
     rig.wait_first_state()
     rig.pump(0.15)  # the executive's request comes within its 0.1 s repeat period
     rig.request(msgs.grasp_request_t.GRASP)
@@ -110,7 +109,7 @@ def test_restarted_controller_holds_until_the_request_instead_of_opening(lcm_url
 @pytest.mark.timeout(60)
 def test_controller_without_any_request_opens_after_the_wait(lcm_url: str, procs) -> None:
     rig = HandRig(lcm_url, 8000)
-    procs.start("procs/grasp_controller.py", "--rate", "500", "--request-wait-s", "0.3", "--log-level", "WARNING")
+    procs.start("-m", "procs.grasp_controller", "--rate", "500", "--request-wait-s", "0.3", "--log-level", "WARNING")
     rig.wait_first_state()
     end = time.monotonic() + 10
     while not (rig.states[-1].mode == msgs.grasp_request_t.OPEN and rig.states[-1].command == 0.0):
@@ -171,14 +170,9 @@ def test_ur_emulator_ignore_estop_leaves_stopping_to_the_client(tmp_path: Path, 
 
 
 def _load_proc(name: str):  # noqa: ANN202
-    import importlib.util
+    import importlib
 
-    spec = importlib.util.spec_from_file_location(f"proc_{name}", Path(__file__).resolve().parent.parent
-                                                  / "procs" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod
+    return importlib.import_module(f"procs.{name}")
 
 
 def test_executive_late_loop_still_takes_waiting_messages() -> None:
@@ -249,7 +243,7 @@ def test_logger_survives_garbage_of_unknown_types(tmp_path: Path, lcm_url: str, 
     from gentlegrasp.logs import iter_messages
 
     out = tmp_path / "g.mcap"
-    p = procs.start("procs/logger.py", "--out", str(out), "--flush-s", "0.1")
+    p = procs.start("-m", "procs.logger", "--out", str(out), "--flush-s", "0.1")
     bus = Bus(lcm_url)
     hb_seen = []
     bus.subscribe(C.HEARTBEAT, msgs.heartbeat_t, lambda m, c, r: hb_seen.append(m))

@@ -315,7 +315,7 @@ def test_log_writer_records_the_views_with_their_schemas(tmp_path):
 
 def test_logger_process_records_views(procs, tmp_path):
     out = tmp_path / "run.mcap"
-    p = procs.start("procs/logger.py", "--out", str(out), "--foxglove", "--name", "fxlogger")
+    p = procs.start("-m", "procs.logger", "--out", str(out), "--foxglove", "--name", "fxlogger")
     _wait_heartbeat(procs.url, "fxlogger")
     r = subprocess.run([sys.executable, "tools/replay.py", "--quiet", str(SCENE_LOG)], cwd=ROOT,
                        env=dict(os.environ, LCM_DEFAULT_URL=procs.url), timeout=60)

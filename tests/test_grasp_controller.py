@@ -3,7 +3,6 @@ stale-data hold, e-stop, heartbeat counters, clean exit."""
 
 from __future__ import annotations
 
-import importlib.util
 import signal
 import subprocess
 import sys
@@ -18,14 +17,13 @@ from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.grasp.control import GRASP, HOLD, OPEN, SAFE_ESTOP, SAFE_OK, SAFE_STALE_TACTILE
 
 ROOT = Path(__file__).resolve().parent.parent
-SCRIPT = "procs/grasp_controller.py"
+SCRIPT = ("-m", "procs.grasp_controller")
 
 
 def load_proc():
-    spec = importlib.util.spec_from_file_location("grasp_controller_proc", ROOT / SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from procs import grasp_controller
+
+    return grasp_controller
 
 
 def tactile(finger: int, utime: int, d: float) -> msgs.tactile_state_t:
@@ -73,7 +71,7 @@ def test_every_config_field_is_a_flag():
 
 
 def test_bad_config_is_a_clear_error(lcm_url):
-    r = subprocess.run([sys.executable, SCRIPT, "--tactile-stale-s", "-1"], cwd=ROOT, capture_output=True,
+    r = subprocess.run([sys.executable, *SCRIPT, "--tactile-stale-s", "-1"], cwd=ROOT, capture_output=True,
                        text=True, timeout=30)
     assert r.returncode == 2
     assert "tactile_stale_s must be a positive number" in r.stderr and "Traceback" not in r.stderr
@@ -137,7 +135,7 @@ class Rig:
 
 def test_process_runs_modes_safety_and_heartbeat(procs, lcm_url):
     rig = Rig(lcm_url)
-    p = procs.start(SCRIPT, "--rate", "500", "--tactile-stale-s", "0.1", "--log-level", "WARNING")
+    p = procs.start(*SCRIPT, "--rate", "500", "--tactile-stale-s", "0.1", "--log-level", "WARNING")
     # starts in OPEN: opens from where the hand is
     s = rig.wait_for(lambda s: s.safety == SAFE_OK and s.command == 0.0, timeout=10.0)
     assert s.mode == OPEN and rig.commands and rig.commands[0].reference <= 3000
@@ -180,7 +178,7 @@ def test_process_runs_modes_safety_and_heartbeat(procs, lcm_url):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT])
 def test_clean_exit_on_signal_without_inputs(procs, sig):
-    p = procs.start(SCRIPT, "--log-level", "INFO")
+    p = procs.start(*SCRIPT, "--log-level", "INFO")
     time.sleep(1.5)
     p.send_signal(sig)
     out, _ = p.communicate(timeout=5)

@@ -177,7 +177,7 @@ class Listener:
         return -1
 
 
-DRIVER = "procs/hand_driver.py"
+DRIVER = ("-m", "procs.hand_driver")
 
 
 def spin_until(lis: Listener, pred, timeout: float, what: str, command: int | None = None) -> None:
@@ -194,7 +194,7 @@ def test_driver_follows_commands_estop_stale_and_opens_on_shutdown(tmp_path: Pat
     emu = Emulator(link)
     try:
         lis = Listener(lcm_url)
-        drv = procs.start(DRIVER, "--port", str(link), "--on-estop", "open", "--on-shutdown", "open")
+        drv = procs.start(*DRIVER, "--port", str(link), "--on-estop", "open", "--on-shutdown", "open")
         lis.wait_states(50, 10)
         assert emu.plant.active and lis.states[-1].active
         spin_until(lis, lambda: abs(lis.states[-1].position[0] - 9000) < 50, 5, "closing to 9000", 9000)
@@ -234,7 +234,7 @@ def test_driver_hold_on_estop_and_shutdown(tmp_path: Path, procs, lcm_url: str) 
     emu = Emulator(link)
     try:
         lis = Listener(lcm_url)
-        drv = procs.start(DRIVER, "--port", str(link), "--on-estop", "hold", "--on-shutdown", "hold")
+        drv = procs.start(*DRIVER, "--port", str(link), "--on-estop", "hold", "--on-shutdown", "hold")
         lis.wait_states(20, 10)
         spin_until(lis, lambda: abs(emu.plant.motor_position - 9000) < 50, 5, "closing to 9000", 9000)
         lis.estop(True)
@@ -260,7 +260,7 @@ def test_driver_never_closes_beyond_position_above_hard_limit(tmp_path: Path, pr
     emu = Emulator(link, contact="rigid")
     try:
         lis = Listener(lcm_url)
-        procs.start(DRIVER, "--port", str(link), "--hard-current-ma", "500", "--max-rate-hz", "0")
+        procs.start(*DRIVER, "--port", str(link), "--hard-current-ma", "500", "--max-rate-hz", "0")
         lis.wait_states(20, 10)
 
         def over() -> list[SetInputsRecord]:
@@ -288,7 +288,7 @@ def test_driver_survives_emulator_restart(tmp_path: Path, procs, lcm_url: str) -
     emu_args = ("-m", "gentlegrasp.sim.softhand_emulator", "--pty-link", str(link))
     emu = procs.start(*emu_args)
     lis = Listener(lcm_url)
-    drv = procs.start(DRIVER, "--port", str(link), "--retry-s", "0.1")
+    drv = procs.start(*DRIVER, "--port", str(link), "--retry-s", "0.1")
     lis.wait_states(50, 10)
     os.killpg(emu.pid, signal.SIGKILL)  # no clean exit: the link stays behind, stale
     emu.wait()
@@ -305,7 +305,7 @@ def test_driver_survives_emulator_restart(tmp_path: Path, procs, lcm_url: str) -
 
 def test_driver_missing_port_keeps_retrying_then_gives_up(tmp_path: Path, procs, lcm_url: str) -> None:
     lis = Listener(lcm_url)
-    drv = procs.start(DRIVER, "--port", str(tmp_path / "nothing"), "--retry-s", "0.1", "--give-up-s", "1.0")
+    drv = procs.start(*DRIVER, "--port", str(tmp_path / "nothing"), "--retry-s", "0.1", "--give-up-s", "1.0")
     lis.spin(0.6)
     faults = [hb for hb in lis.beats if hb.name == "hand_driver" and hb.state == msgs.heartbeat_t.FAULT]
     assert faults and "cannot open" in faults[-1].detail
@@ -315,7 +315,7 @@ def test_driver_missing_port_keeps_retrying_then_gives_up(tmp_path: Path, procs,
 
 
 def test_driver_bad_config_clear_error(procs) -> None:
-    p = procs.start(DRIVER, "--port", "/dev/null", "--hand-model", "generic", "--hard-current-ma", "1600")
+    p = procs.start(*DRIVER, "--port", "/dev/null", "--hand-model", "generic", "--hard-current-ma", "1600")
     out, _ = p.communicate(timeout=10)
     assert p.returncode == 2
     assert b"firmware limit" in out and b"Traceback" not in out
@@ -327,7 +327,7 @@ def test_driver_refuses_a_hand_whose_current_limit_is_below_its_hard_limit(tmp_p
     link = tmp_path / "hand"
     emu = Emulator(link, current_limit_ma=400)
     try:
-        drv = procs.start(DRIVER, "--port", str(link))
+        drv = procs.start(*DRIVER, "--port", str(link))
         out, _ = drv.communicate(timeout=20)
         assert drv.returncode == 2 and not emu.plant.active
         assert b"firmware limit 400 mA" in out and b"not activated" in out and b"Traceback" not in out
@@ -345,7 +345,7 @@ def test_driver_takes_the_closure_range_from_a_softhand_pro(tmp_path: Path, proc
     emu = Emulator(link, model="softhand-pro", info_delay_s=0.18)
     try:
         lis = Listener(lcm_url)
-        drv = procs.start(DRIVER, "--port", str(link))
+        drv = procs.start(*DRIVER, "--port", str(link))
         lis.wait_states(20, 15)
         spin_until(lis, lambda: abs(lis.states[-1].position[0] - 16000) < 100, 8, "closing to the PRO's 16000", 19000)
         assert max(r.reference for r in emu.records) <= 16000  # the driver clipped, not only the firmware
@@ -364,7 +364,7 @@ def test_driver_caps_the_range_with_max_ticks(tmp_path: Path, procs, lcm_url: st
     emu = Emulator(link)
     try:
         lis = Listener(lcm_url)
-        procs.start(DRIVER, "--port", str(link), "--max-ticks", "12000")
+        procs.start(*DRIVER, "--port", str(link), "--max-ticks", "12000")
         lis.wait_states(20, 15)
         spin_until(lis, lambda: abs(lis.states[-1].position[0] - 12000) < 100, 8, "closing to 12000", 19000)
         assert max(r.reference for r in emu.records) <= 12000
@@ -378,7 +378,7 @@ def test_driver_connects_to_a_slow_legacy_firmware(tmp_path: Path, procs, lcm_ur
     emu = Emulator(link, reply_delay_s=0.12)
     try:
         lis = Listener(lcm_url)
-        drv = procs.start(DRIVER, "--port", str(link), "--retry-s", "0.1")
+        drv = procs.start(*DRIVER, "--port", str(link), "--retry-s", "0.1")
         lis.wait_states(5, 20)
         assert emu.plant.active and lis.states[-1].active
         assert drv.poll() is None
@@ -394,7 +394,7 @@ def test_driver_confirms_activation_despite_the_stale_first_reply(tmp_path: Path
     emu = Emulator(link, rate_hz=20.0)
     try:
         lis = Listener(lcm_url)
-        procs.start(DRIVER, "--port", str(link))
+        procs.start(*DRIVER, "--port", str(link))
         lis.wait_states(5, 20)
         assert emu.plant.active and lis.states[-1].active
         assert emu.fw.commands[Cmd.ACTIVATE] == 1, emu.fw.commands
@@ -414,7 +414,7 @@ def test_driver_refuses_to_run_a_hand_whose_limits_it_does_not_know(tmp_path: Pa
     emu = Emulator(link, firmware=SilentInfoFirmware)
     try:
         lis = Listener(lcm_url)
-        drv = procs.start(DRIVER, "--port", str(link))
+        drv = procs.start(*DRIVER, "--port", str(link))
         end = time.monotonic() + 15
         while drv.poll() is None and time.monotonic() < end:
             lis.spin(0.1, command=9000)
@@ -427,7 +427,7 @@ def test_driver_refuses_to_run_a_hand_whose_limits_it_does_not_know(tmp_path: Pa
     # with the model named, it runs
     emu = Emulator(link, firmware=SilentInfoFirmware)
     try:
-        procs.start(DRIVER, "--port", str(link), "--hand-model", "softhand-pro")
+        procs.start(*DRIVER, "--port", str(link), "--hand-model", "softhand-pro")
         lis.wait_states(5, 15)
         spin_until(lis, lambda: abs(lis.states[-1].position[0] - 16000) < 100, 8, "closing to 16000", 19000)
         assert max(r.reference for r in emu.records) <= 16000

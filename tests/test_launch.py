@@ -370,15 +370,29 @@ def test_supervisor_repeats_an_engaged_estop_until_released(tmp_path: Path, lcm_
     assert "ESTOP engaged by 'test'" in out.decode() and "ESTOP released by 'test'" in out.decode()
 
 
-def test_every_script_imports_its_own_checkout() -> None:
-    """A process or tool run as a script must import the gentlegrasp of the checkout it is in, not an
-    installed one (an editable install of another checkout mixed two versions' code in one run)."""
-    missing = []
-    for script in sorted([*(ROOT / "procs").glob("*.py"), *(ROOT / "tools").glob("*.py"), ROOT / "launch.py"]):
-        text = script.read_text()
-        if ("import gentlegrasp" in text or "from gentlegrasp" in text) and "sys.path.insert(0" not in text:
-            missing.append(script.name)
-    assert not missing, f"scripts that would import an installed gentlegrasp: {missing}"
+def test_every_script_imports_its_own_checkout(tmp_path: Path) -> None:
+    """A process must import the gentlegrasp of the checkout it runs from, not an installed one (an
+    editable install of another checkout mixed two versions' code in one run). The profiles run every
+    process as a module (`-m procs.NAME`) from the repository root, which comes first on the import path:
+    with a decoy gentlegrasp on PYTHONPATH each one still starts. No script edits sys.path to get there."""
+    decoy = tmp_path / "gentlegrasp"
+    decoy.mkdir()
+    (decoy / "__init__.py").write_text("raise ImportError('the decoy gentlegrasp was imported')\n")
+    modules = set()
+    for prof in sorted((ROOT / "profiles").glob("*.toml")):
+        for p in load_profile(prof).processes:
+            assert p.cmd[0] == "-m", f"{prof.name}: process {p.name} runs {p.cmd[0]}, not a module"
+            modules.add(p.cmd[1])
+    env = dict(os.environ, PYTHONPATH=str(tmp_path))
+    for mod in sorted(modules):
+        r = subprocess.run([sys.executable, "-m", mod, "--help"], cwd=ROOT, env=env, capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode == 0 and "decoy" not in r.stderr, f"{mod}: {r.stderr[-500:]}"
+    edits = [s.relative_to(ROOT).as_posix()
+             for s in sorted([*(ROOT / "procs").glob("*.py"), *(ROOT / "tools").glob("*.py"), ROOT / "launch.py",
+                              *(ROOT / "tests").rglob("*.py")])
+             if "sys.path.insert(" in s.read_text() and s.name != "test_launch.py"]
+    assert not edits, f"scripts that edit sys.path: {edits}"
 
 
 # -- launch.py --check: the device check before the first grasp -------------------------------------------
@@ -556,7 +570,7 @@ def test_check_cameras_size_rate_and_locked_exposure(monkeypatch: pytest.MonkeyP
 
 def test_grasp_tool_sends_the_request_and_shows_the_grasp(procs, lcm_url: str) -> None:
     """tools/grasp.py, the first grasp with the arm still (docs/hardware.md), against a real controller."""
-    procs.start("procs/grasp_controller.py", "--rate", "200")
+    procs.start("-m", "procs.grasp_controller", "--rate", "200")
     r = subprocess.run([sys.executable, "tools/grasp.py", "grasp", "--setpoint", "0.4", "--watch", "3"], cwd=ROOT,
                        env=dict(os.environ, LCM_DEFAULT_URL=lcm_url), capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr

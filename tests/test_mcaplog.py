@@ -106,14 +106,14 @@ def test_schema_text_compiles_to_the_same_fingerprints(tmp_path: Path, mode: str
         files.append(str(f))
     out = tmp_path / "py"
     subprocess.run([str(lcm_gen), "-p", "--ppath", str(out), *files], check=True, capture_output=True)
-    code = (
-        "import importlib, sys\n"
-        f"sys.path.insert(0, {str(out)!r})\n"
+    code = (  # the generated packages are importable from `out` (PYTHONPATH)
+        "import importlib\n"
         f"for short in {sorted(n.split('.')[1] for n in sc)!r}:\n"
         "    cls = getattr(importlib.import_module(f'chk_{short}.{short}'), short)\n"
         "    print(short, cls._get_packed_fingerprint().hex())\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                       env=dict(os.environ, PYTHONPATH=str(out)))
     got = dict(line.split() for line in r.stdout.splitlines())
     want = {n.split(".")[1]: c._get_packed_fingerprint().hex() for n, c in TYPES_BY_NAME.items()}
     assert got == want

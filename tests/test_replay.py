@@ -96,7 +96,7 @@ def wait_heartbeat_ok(url: str, name: str = "logger", timeout: float = 10) -> No
 
 def test_record_replay_record_again_is_byte_for_byte(procs, lcm_url, tmp_path):
     first, second = tmp_path / "first.mcap", tmp_path / "second.mcap"
-    rec = procs.start("procs/logger.py", "--out", str(first), "--exclude", HEARTBEAT)
+    rec = procs.start("-m", "procs.logger", "--out", str(first), "--exclude", HEARTBEAT)
     wait_heartbeat_ok(lcm_url)
     pub = Bus(lcm_url)
     for i in range(300):
@@ -111,7 +111,7 @@ def test_record_replay_record_again_is_byte_for_byte(procs, lcm_url, tmp_path):
     time.sleep(0.3)
     rec.send_signal(signal.SIGTERM)
     assert rec.wait(10) == 0
-    rec2 = procs.start("procs/logger.py", "--out", str(second), "--exclude", HEARTBEAT)
+    rec2 = procs.start("-m", "procs.logger", "--out", str(second), "--exclude", HEARTBEAT)
     wait_heartbeat_ok(lcm_url)
     code, out = finish(replay(procs, str(first)))
     assert code == 0, out

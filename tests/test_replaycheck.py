@@ -14,12 +14,10 @@ from gentlegrasp.comms import channels
 from gentlegrasp.grasp.control import GRASP, OPEN, ControllerConfig
 from gentlegrasp.grasp.replaycheck import replay
 from gentlegrasp.logs import LogWriter, iter_messages
+from tools import make_fixtures, replay_check
 
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = sorted((ROOT / "tests" / "fixtures").glob("*.mcap"))
-sys.path.insert(0, str(ROOT / "tools"))
-import make_fixtures  # noqa: E402
-import replay_check  # noqa: E402
 
 
 def states_of(path: Path) -> list:

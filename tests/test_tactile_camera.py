@@ -79,7 +79,7 @@ def test_sensor_process_on_a_video_file(procs, lcm_url, video: Path) -> None:
     got: list[msgs.tactile_state_t] = []
     bus = Bus(lcm_url)
     bus.subscribe(channels.tactile_channel("ring"), msgs.tactile_state_t, lambda m, c, r: got.append(m))
-    p = procs.start("procs/tactile_sensor.py", "--finger", "ring", "--source", "opencv", "--device", str(video),
+    p = procs.start("-m", "procs.tactile_sensor", "--finger", "ring", "--source", "opencv", "--device", str(video),
                     "--crop-size", "440", "--size", "128", "--mask", "0.98", "--discard", "0", "--log-level", "WARNING")
     try:
         deadline = time.monotonic() + 30  # generous: start-up on a loaded machine
@@ -277,7 +277,7 @@ def test_tracker_refuses_realsense_intrinsics_opencv_cannot_use(procs, tmp_path:
     pkg = tmp_path / "pyrealsense2"
     pkg.mkdir()
     (pkg / "__init__.py").write_text(FAKE_REALSENSE)
-    p = procs.start("procs/aruco_tracker.py", "--source", "realsense", env={"PYTHONPATH": str(tmp_path)})
+    p = procs.start("-m", "procs.aruco_tracker", "--source", "realsense", env={"PYTHONPATH": str(tmp_path)})
     out, _ = p.communicate(timeout=60)
     text = out.decode()
     assert p.returncode == 2, text

@@ -26,7 +26,7 @@ from gentlegrasp.tactile.sensor import (
 )
 from gentlegrasp.vision.camera import Preprocess
 
-SCRIPT = "procs/tactile_sensor.py"
+SCRIPT = ("-m", "procs.tactile_sensor")
 ROOT = Path(__file__).resolve().parent.parent
 
 # -- pure logic ----------------------------------------------------------------------------------------
@@ -231,7 +231,7 @@ def rig(lcm_url):
 
 
 def start_sensor(procs, *extra: str):
-    return procs.start(SCRIPT, "--finger", "index", "--seed", "3", "--log-level", "WARNING", *extra)
+    return procs.start(*SCRIPT, "--finger", "index", "--seed", "3", "--log-level", "WARNING", *extra)
 
 
 def test_process_rate_and_scripted_indentation(procs, rig) -> None:

@@ -9,7 +9,7 @@ No LCM, no processes: a few seconds.
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import importlib
 import math
 import os
 import statistics
@@ -19,21 +19,17 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from gentlegrasp.arm import ur5
+from gentlegrasp.handover import geometry as ho
+from gentlegrasp.sim.aruco_render import MarkerRenderer
+from gentlegrasp.system.hostinfo import cpu_model
+from gentlegrasp.vision.aruco import CameraModel
 
-from gentlegrasp.arm import ur5  # noqa: E402
-from gentlegrasp.handover import geometry as ho  # noqa: E402
-from gentlegrasp.sim.aruco_render import MarkerRenderer  # noqa: E402
-from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
-from gentlegrasp.vision.aruco import CameraModel  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def _tracker_module():
-    spec = importlib.util.spec_from_file_location("aruco_tracker_proc", ROOT / "procs/aruco_tracker.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return importlib.import_module("procs.aruco_tracker")
 
 
 def facing(rng: np.random.Generator, z: float, tilt_deg: float) -> np.ndarray:

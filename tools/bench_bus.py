@@ -24,10 +24,9 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from gentlegrasp.system.hostinfo import cpu_model
 
-from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 TICK = os.sysconf("SC_CLK_TCK")
 MODES = {

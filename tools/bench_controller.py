@@ -3,10 +3,10 @@
 
 Run inside the private network namespace (it opens LCM):
 
-    tools/netns.sh python tools/bench_controller.py                    # controller + BusRig (plant hand)
-    tools/netns.sh python tools/bench_controller.py --hand emulator    # + real hand driver and emulator pty
-    tools/netns.sh python tools/bench_controller.py --hand emulator --logger   # + the MCAP logger
-    tools/netns.sh python tools/launch.py ... & python tools/bench_controller.py --with-system
+    tools/netns.sh python -m tools.bench_controller                    # controller + BusRig (plant hand)
+    tools/netns.sh python -m tools.bench_controller --hand emulator    # + real hand driver and emulator pty
+    tools/netns.sh python -m tools.bench_controller --hand emulator --logger   # + the MCAP logger
+    tools/netns.sh python launch.py ... & python -m tools.bench_controller --with-system
                                         # measure an already running system (starts nothing)
 
 Figures:
@@ -32,10 +32,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np
 
@@ -184,18 +180,18 @@ def main(argv: list[str] | None = None) -> int:
                         break
                     time.sleep(0.05)
                 children.append(subprocess.Popen(
-                    [sys.executable, "procs/hand_driver.py", "--port", link, "--log-level", "WARNING"], **quiet))
+                    [sys.executable, "-m", "procs.hand_driver", "--port", link, "--log-level", "WARNING"], **quiet))
                 feeder = TactileOnly(bus)
             else:
-                import make_fixtures
+                from tools import make_fixtures
 
                 make_fixtures.CAPTURE_LATENCY_US = 0  # capture utime = publish time
                 feeder = make_fixtures.BusRig(bus)
             if args.logger:
                 children.append(subprocess.Popen(
-                    [sys.executable, "procs/logger.py", "--out", str(Path(tmp.name) / "bench.mcap"),
+                    [sys.executable, "-m", "procs.logger", "--out", str(Path(tmp.name) / "bench.mcap"),
                      "--log-level", "WARNING"], **quiet))
-            cmd = [sys.executable, "procs/grasp_controller.py", "--rate", str(args.rate), "--log-level", "WARNING"]
+            cmd = [sys.executable, "-m", "procs.grasp_controller", "--rate", str(args.rate), "--log-level", "WARNING"]
             if args.priority:
                 cmd += ["--priority", str(args.priority)]
             if args.nice:

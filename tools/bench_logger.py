@@ -45,9 +45,6 @@ import time
 from collections import Counter
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
 
@@ -125,7 +122,7 @@ def start_loggers(tmp: Path, tag: str, json_copy: bool, extra: list[str] | None 
     out = tmp / f"{tag}.mcap"
     lcmfile = tmp / f"{tag}.lcm"
     ours = subprocess.Popen(
-        [PY, str(ROOT / "procs/logger.py"), "--out", str(out), "--log-level", "WARNING",
+        [PY, "-m", "procs.logger", "--out", str(out), "--log-level", "WARNING",
          "--json" if json_copy else "--no-json", *(extra or [])],
         stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )
@@ -265,7 +262,7 @@ def bench_kill(trials: int, rate: float, tmp: Path, flush_s: float = 0.25) -> di
     for k in range(trials):
         out = tmp / f"kill{k}.mcap"
         ours = subprocess.Popen(
-            [PY, str(ROOT / "procs/logger.py"), "--out", str(out), "--log-level", "WARNING",
+            [PY, "-m", "procs.logger", "--out", str(out), "--log-level", "WARNING",
              "--flush-s", str(flush_s)], cwd=ROOT, stderr=subprocess.DEVNULL,
         )
         wait_ready(ours)

@@ -8,16 +8,12 @@ from __future__ import annotations
 import math
 import os
 import statistics
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from gentlegrasp.sim.objects import object_by_id  # noqa: E402
-from gentlegrasp.sim.plant import ScriptedObject, SoftHandPlant  # noqa: E402
-from gentlegrasp.sim.world import HandMotion, World  # noqa: E402
-from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
+from gentlegrasp.sim.objects import object_by_id
+from gentlegrasp.sim.plant import ScriptedObject, SoftHandPlant
+from gentlegrasp.sim.world import HandMotion, World
+from gentlegrasp.system.hostinfo import cpu_model
 
 
 def per_step_us(fn, steps: int = 2000, reps: int = 3) -> float:

@@ -27,9 +27,6 @@ from pathlib import Path
 import numpy as np
 import serial
 
-if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import HAND_COMMAND, HAND_STATE
@@ -111,7 +108,7 @@ def bench_driver(link: Path, seconds: float, emu_pid: int, max_rate: float, url:
     states: list[tuple[int, msgs.hand_state_t]] = []
     bus.subscribe(HAND_STATE, msgs.hand_state_t, lambda m, c, t: states.append((t, m)))
     drv = subprocess.Popen(
-        [sys.executable, "procs/hand_driver.py", "--port", str(link), "--max-rate-hz", str(max_rate),
+        [sys.executable, "-m", "procs.hand_driver", "--port", str(link), "--max-rate-hz", str(max_rate),
          "--log-level", "ERROR"],
         cwd=ROOT, start_new_session=True, env=dict(os.environ, LCM_DEFAULT_URL=url),
     )

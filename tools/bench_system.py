@@ -26,11 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from gentlegrasp.logs import iter_messages
+from gentlegrasp.system.hostinfo import cpu_model
 
-from gentlegrasp.logs import iter_messages  # noqa: E402
-from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 TICK = os.sysconf("SC_CLK_TCK")
 
@@ -63,8 +62,8 @@ class CpuSampler:
         self._t = threading.Thread(target=self._run, daemon=True)
 
     def _name(self, cmd: str) -> str | None:
-        if "procs/" in cmd:
-            m = re.search(r"procs/(\w+)\.py", cmd)
+        if "procs." in cmd or "procs/" in cmd:
+            m = re.search(r"procs[./](\w+)", cmd)
             name = m.group(1) if m else None
             if name == "tactile_sensor":
                 f = re.search(r"--finger (\w+)", cmd)
@@ -72,7 +71,7 @@ class CpuSampler:
             return name
         if "gentlegrasp.sim.ur_emulator" in cmd:
             return "ur_emulator"
-        m = re.search(r"tools/(\w+)\.py", cmd)  # a tool run as a process of the profile (foxglove_bridge)
+        m = re.search(r"tools[./](\w+)", cmd)  # a tool run as a process of the profile (foxglove_bridge)
         if m and "bench_system" not in m.group(1):
             return m.group(1)
         if cmd.endswith("launch.py") or "launch.py --" in cmd:

@@ -22,16 +22,15 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from gentlegrasp.sim.camera import sim_preprocess_config, sim_sensor_config
+from gentlegrasp.sim.tactip import Contact, TacTipConfig, TacTipRenderer
+from gentlegrasp.system.hostinfo import cpu_model
+from gentlegrasp.tactile.ssim import Deformation, ssim
+from gentlegrasp.vision.camera import Preprocess, PreprocessConfig
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-import numpy as np  # noqa: E402
-
-from gentlegrasp.sim.camera import sim_preprocess_config, sim_sensor_config  # noqa: E402
-from gentlegrasp.sim.tactip import Contact, TacTipConfig, TacTipRenderer  # noqa: E402
-from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
-from gentlegrasp.tactile.ssim import Deformation, ssim  # noqa: E402
-from gentlegrasp.vision.camera import Preprocess, PreprocessConfig  # noqa: E402
 
 SIZES = ((256, 256), (640, 480), (1920, 1080))
 
@@ -176,8 +175,8 @@ def bench_processes(fingers: list[str], warmup_s: float = 3.0, window_s: float =
 
     url = f"udpm://239.255.76.67:{21000 + os.getpid() % 5000}?ttl=0"
     env = dict(os.environ, LCM_DEFAULT_URL=url, PYTHONUNBUFFERED="1")
-    procs = {f: subprocess.Popen([sys.executable, str(ROOT / "procs/tactile_sensor.py"), "--finger", f,
-                                  "--seed", "1", "--log-level", "WARNING"], env=env,
+    procs = {f: subprocess.Popen([sys.executable, "-m", "procs.tactile_sensor", "--finger", f,
+                                  "--seed", "1", "--log-level", "WARNING"], env=env, cwd=ROOT,
                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
              for f in fingers}
     bus = Bus(url)

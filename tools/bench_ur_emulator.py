@@ -109,7 +109,6 @@ def main() -> int:
         print(f"blocking moveL 5 cm at 0.25 m/s, 1.2 m/s^2: returned after {1e3 * blocking:.0f} ms "
               f"(profile {1e3 * planned:.0f} ms)")
         if args.sim_arm:
-            sys.path.insert(0, str(ROOT))
             import gentlegrasp_msgs as msgs
             from gentlegrasp.comms.bus import Bus
             from gentlegrasp.comms.channels import SIM_ARM
@@ -127,7 +126,6 @@ def main() -> int:
         c.stopScript()
         c.disconnect()
         r.disconnect()
-        sys.path.insert(0, str(ROOT))
         from gentlegrasp.system.hostinfo import cpu_model
 
         print(f"machine: {cpu_model()}, {os.cpu_count()} cpus, "

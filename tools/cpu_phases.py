@@ -10,12 +10,9 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import defaultdict
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from gentlegrasp.handover.executive import PHASE_NAMES  # noqa: E402
-from gentlegrasp.logs import iter_messages  # noqa: E402
+from gentlegrasp.handover.executive import PHASE_NAMES
+from gentlegrasp.logs import iter_messages
 
 
 def main(argv: list[str] | None = None) -> int:

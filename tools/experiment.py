@@ -30,16 +30,15 @@ from collections import Counter, defaultdict
 from dataclasses import fields, replace
 from pathlib import Path
 
+import numpy as np
+
+from gentlegrasp.comms.channels import FINGERS
+from gentlegrasp.node.runtime import die_with_parent
+from gentlegrasp.sim import experiment as ex
+from gentlegrasp.sim.objects import CATEGORIES, ObjectSpec, load_objects, object_by_id
+from gentlegrasp.system.hostinfo import cpu_model
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-import numpy as np  # noqa: E402
-
-from gentlegrasp.comms.channels import FINGERS  # noqa: E402
-from gentlegrasp.node.runtime import die_with_parent  # noqa: E402
-from gentlegrasp.sim import experiment as ex  # noqa: E402
-from gentlegrasp.sim.objects import CATEGORIES, ObjectSpec, load_objects, object_by_id  # noqa: E402
-from gentlegrasp.system.hostinfo import cpu_model  # noqa: E402
 
 CATEGORY_LABELS = {"rigid": "rigid", "household": "household", "soft": "soft", "fruit_veg": "fruit & veg",
                    "irregular": "irregular & multi"}

@@ -26,13 +26,11 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+import gentlegrasp_msgs as msgs
+from gentlegrasp.comms import channels
+from gentlegrasp.comms.bus import Bus, now_utime
 
-import gentlegrasp_msgs as msgs  # noqa: E402
-from gentlegrasp.comms import channels  # noqa: E402
-from gentlegrasp.comms.bus import Bus, now_utime  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 SIM_PROFILE = ROOT / "profiles" / "sim.toml"
 CAMERA_FAULT_EVENT = "camera_fault"  # procs/tactile_sensor.py's run-time fault request (SIM_EVENT kind)

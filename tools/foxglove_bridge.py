@@ -26,11 +26,7 @@ import re
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Any
-
-if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms.bus import Bus, BusError, decode, resolve_url

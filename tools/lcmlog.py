@@ -18,9 +18,6 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 from gentlegrasp import logs
 
 SOURCE_KEY = "converted_from"

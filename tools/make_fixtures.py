@@ -36,9 +36,6 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
@@ -257,7 +254,7 @@ def record_process(path: Path, url: str | None, rate: float = 1000.0) -> dict[st
     bus = Bus(url)
     rec = Recorder(bus, path, info=config_meta(cfg))
     rig = BusRig(bus)
-    proc = subprocess.Popen([sys.executable, str(ROOT / "procs" / "grasp_controller.py"), "--rate", str(rate),
+    proc = subprocess.Popen([sys.executable, "-m", "procs.grasp_controller", "--rate", str(rate),
                              "--lcm-url", bus.url, "--log-level", "WARNING"], cwd=ROOT)
     try:
         deadline = time.monotonic() + 15

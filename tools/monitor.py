@@ -19,11 +19,7 @@ import shutil
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Any
-
-if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms.bus import Bus, BusError, now_utime

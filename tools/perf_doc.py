@@ -21,7 +21,7 @@ AREAS: list[tuple[str, str, str]] = [
     ("tactile", "SSIM, the TacTip renderer, sensor processes", "`tools/netns.sh python tools/bench_tactile.py`"),
     ("softhand", "the SoftHand serial link and driver", "`tools/netns.sh python tools/bench_serial.py`"),
     ("controller", "grasp controller loop rate, jitter, latency",
-     "`tools/netns.sh python tools/bench_controller.py --seconds 5 [--hand emulator]`"),
+     "`tools/netns.sh python -m tools.bench_controller --seconds 5 [--hand emulator]`"),
     ("physics", "plant and world step cost; the controller on all 43 objects",
      "`python tools/bench_physics.py`, `python tools/physics_sweep.py --trials 5`"),
     ("arm", "the emulated UR controller through ur_rtde; ArUco render and tracking",

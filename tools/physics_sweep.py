@@ -17,19 +17,17 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import numpy as np
+
+from gentlegrasp.grasp.control import GRASP, RELEASE, ControlInputs, GraspController
+from gentlegrasp.sim.objects import load_objects
+from gentlegrasp.sim.world import DEPOSITED, STATE_NAMES, HandMotion, World
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-import numpy as np  # noqa: E402
-
-from gentlegrasp.grasp.control import GRASP, RELEASE, ControlInputs, GraspController  # noqa: E402
-from gentlegrasp.sim.objects import load_objects  # noqa: E402
-from gentlegrasp.sim.world import DEPOSITED, STATE_NAMES, HandMotion, World  # noqa: E402
 
 HOME = np.array([0.55, 0.10, 0.22])  # where the hand takes the object: below the operator's palm
 BIN = np.array([0.25, -0.50, 0.30])

@@ -18,9 +18,6 @@ import io
 import sys
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 import numpy as np
 
 from gentlegrasp.comms import channels as ch

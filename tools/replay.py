@@ -26,9 +26,6 @@ import threading
 import time
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: this checkout, not whatever gentlegrasp is installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 from gentlegrasp import logs
 from gentlegrasp.comms.bus import Bus, BusError, resolve_url
 

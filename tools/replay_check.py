@@ -18,9 +18,6 @@ import json
 import sys
 from pathlib import Path
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 from gentlegrasp import ConfigError
 from gentlegrasp.comms.channels import GRASP_STATE
 from gentlegrasp.grasp.control import ControllerConfig, add_config_flags, config_from_args

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Soak: the whole simulated system for a long time, handover after handover; reports what wore out.
 
-    tools/netns.sh python tools/soak.py --minutes 30            # repeated handovers, default profile
-    tools/netns.sh python tools/soak.py --minutes 10 --kill-every 45   # plus a random SIGKILL every 45 s
-    tools/netns.sh python tools/soak.py --minutes 5 --json soak.json --keep-log
+    tools/netns.sh python -m tools.soak --minutes 30            # repeated handovers, default profile
+    tools/netns.sh python -m tools.soak --minutes 10 --kill-every 45   # plus a random SIGKILL every 45 s
+    tools/netns.sh python -m tools.soak --minutes 5 --json soak.json --keep-log
 
 Runs launch.py with a copy of the profile that keeps running (stop_when = "") and lets the executive
 repeat handovers (--trials); the simulated world offers the next object after each. Meanwhile it
@@ -30,15 +30,12 @@ import time
 from collections import Counter, defaultdict
 from pathlib import Path
 
+import gentlegrasp_msgs as msgs
+from gentlegrasp.comms import channels as C
+from gentlegrasp.comms.bus import Bus, resolve_url
+from tools import faults
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tools"))
-
-import faults  # noqa: E402
-
-import gentlegrasp_msgs as msgs  # noqa: E402
-from gentlegrasp.comms import channels as C  # noqa: E402
-from gentlegrasp.comms.bus import Bus, resolve_url  # noqa: E402
 
 S = msgs.handover_status_t
 OUTCOMES = {S.OUTCOME_NONE: "none", S.OUTCOME_SUCCESS: "success", S.OUTCOME_PARTIAL: "partial",

@@ -22,17 +22,15 @@ read-only dashboard queries and the RTDE version handshake (no program, no motio
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import importlib
 import os
 import shutil
 import socket
 import struct
-import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from types import ModuleType
 from urllib.parse import parse_qsl, urlsplit
 
 from gentlegrasp.comms.bus import group_url, resolve_url
@@ -91,25 +89,23 @@ def _single_var(value: str) -> str | None:
     return None
 
 
-def _load_parser(script: str) -> argparse.ArgumentParser | None:
-    """The build_parser() of a process script (procs/x.py), or None when it has none."""
-    path = Path(script) if Path(script).is_absolute() else ROOT / script
-    mod_name = f"_gentlegrasp_check_{path.stem}"
-    mod: ModuleType | None = sys.modules.get(mod_name)
-    if mod is None:
-        spec = importlib.util.spec_from_file_location(mod_name, path)
-        if spec is None or spec.loader is None:
-            return None
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[mod_name] = mod
-        spec.loader.exec_module(mod)
+def _load_parser(module: str) -> argparse.ArgumentParser | None:
+    """The build_parser() of the process module a profile runs (procs.x), or None when it has none.
+
+    Imported by the name the profile gives it, as the supervisor would run it."""
+    if not module:
+        return None
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as exc:
+        raise CheckError(f"{module}: cannot import it ({exc})") from None
     build = getattr(mod, "build_parser", None)
     return build() if build else None
 
 
-def _parse(script: str, argv: list[str], extra: Callable[[argparse.ArgumentParser], None] | None = None
+def _parse(module: str, argv: list[str], extra: Callable[[argparse.ArgumentParser], None] | None = None
            ) -> argparse.Namespace:
-    ap = _load_parser(script)
+    ap = _load_parser(module)
     if ap is None:
         ap = argparse.ArgumentParser(add_help=False)
         if extra:
@@ -118,7 +114,7 @@ def _parse(script: str, argv: list[str], extra: Callable[[argparse.ArgumentParse
     try:
         return ap.parse_args(argv)
     except SystemExit:
-        raise CheckError(f"{script}: its command line does not parse: {' '.join(argv)}") from None
+        raise CheckError(f"{module}: its command line does not parse: {' '.join(argv)}") from None
 
 
 class CheckError(ValueError):
@@ -535,10 +531,27 @@ def check_log_dir(name: str, log_path: str, where_key: str) -> list[Check]:
 # -- the profile ------------------------------------------------------------------------------------------
 
 
-def _script(argv: list[str]) -> str:
+def _module(argv: list[str]) -> str:
+    """The module a cmd runs: 'procs.x' for ["-m", "procs.x", ...] and for ["procs/x.py", ...]."""
     if argv and argv[0] == "-m" and len(argv) > 1:
         return argv[1]
-    return argv[0] if argv else ""
+    if argv and argv[0].endswith(".py"):
+        path = Path(argv[0]) if Path(argv[0]).is_absolute() else ROOT / argv[0]
+        try:
+            return ".".join(path.resolve().relative_to(ROOT).with_suffix("").parts)
+        except ValueError:
+            return ""
+    return ""
+
+
+def _kind(argv: list[str]) -> str:
+    """What the cmd runs, by its module's last name: 'hand_driver', 'ur_emulator', ..."""
+    return _module(argv).rpartition(".")[2]
+
+
+def _args(argv: list[str]) -> list[str]:
+    """The arguments after the script or the module."""
+    return argv[2:] if argv and argv[0] == "-m" else argv[1:]
 
 
 def _controller_ref_max(profile: Profile, variables: dict[str, str]) -> tuple[float, str, Where] | None:
@@ -547,11 +560,11 @@ def _controller_ref_max(profile: Profile, variables: dict[str, str]) -> tuple[fl
 
     for spec in profile.processes:
         argv = [expand(a, variables) for a in spec.cmd]
-        if _script(argv).endswith("grasp_controller.py"):
+        if _kind(argv) == "grasp_controller":
             ap = argparse.ArgumentParser(add_help=False)
             ap.add_argument("--ref-max", type=float, default=ControllerConfig().ref_max)
             ap.add_argument("--close-target", type=float, default=None)
-            ns = ap.parse_known_args(argv[1:])[0]
+            ns = ap.parse_known_args(_args(argv))[0]
             return max(ns.ref_max, ns.close_target or 0.0), spec.name, Where(profile.path, spec)
     return None
 
@@ -570,7 +583,7 @@ def run_check(profile: Profile, sets: list[str], lcm_url: str | None = None,
     variables.setdefault("log", log)
     checks: list[Check] = []
     names = [p.name for p in profile.processes]
-    simulated_robot = any(_script(p.cmd).endswith("ur_emulator") for p in profile.processes)
+    simulated_robot = any(_kind(p.cmd) == "ur_emulator" for p in profile.processes)
     width = max([len(n) for n in names] + [8]) + 1
     out(f"device check: profile {profile.name} ({profile.path}), {len(names)} processes; nothing will move")
 
@@ -584,25 +597,25 @@ def run_check(profile: Profile, sets: list[str], lcm_url: str | None = None,
     hand_limits: HandLimits | None = None
     for spec in profile.processes:
         argv = [expand(a, variables) for a in spec.cmd]
-        script = _script(argv)
+        module, kind, args = _module(argv), _kind(argv), _args(argv)
         where = Where(profile.path, spec)
         try:
-            if script.endswith("hand_driver.py"):
-                new, lim = check_hand(spec.name, _parse(script, argv[1:]), where)
+            if kind == "hand_driver":
+                new, lim = check_hand(spec.name, _parse(module, args), where)
                 hand_limits = lim or hand_limits
                 emit(new)
-            elif script.endswith("tactile_sensor.py"):
-                emit(_check_tactile(spec.name, script, argv, where))
-            elif script.endswith("aruco_tracker.py"):
-                emit(_check_tracker(spec.name, script, argv, where))
-            elif script.endswith("executive.py"):
-                ns = _parse(script, argv[1:], lambda ap: ap.add_argument("--robot-host", default="127.0.0.1"))
+            elif kind == "tactile_sensor":
+                emit(_check_tactile(spec.name, module, args, where))
+            elif kind == "aruco_tracker":
+                emit(_check_tracker(spec.name, module, args, where))
+            elif kind == "executive":
+                ns = _parse(module, args, lambda ap: ap.add_argument("--robot-host", default="127.0.0.1"))
                 if simulated_robot:
                     emit([Check(spec.name, SKIP, f"robot {ns.robot_host}: the profile runs the UR emulator")])
                 else:
                     emit(check_robot(spec.name, ns.robot_host, where))
-            elif script.endswith("logger.py"):
-                ns = _parse(script, argv[1:])
+            elif kind == "logger":
+                ns = _parse(module, args)
                 emit(check_log_dir(spec.name, ns.out, where.key("--out")))
         except CheckError as exc:
             emit([Check(spec.name, FAIL, str(exc), f"fix the cmd of process {spec.name!r} in {profile.path}")])
@@ -620,10 +633,10 @@ def run_check(profile: Profile, sets: list[str], lcm_url: str | None = None,
     return 1 if failed else 0
 
 
-def _check_tactile(name: str, script: str, argv: list[str], where: Where) -> list[Check]:
+def _check_tactile(name: str, module: str, args: list[str], where: Where) -> list[Check]:
     from gentlegrasp.vision.camera import OpenCVConfig
 
-    ns = _parse(script, argv[1:])
+    ns = _parse(module, args)
     if ns.source != "opencv":
         return [Check(name, SKIP, f"{ns.source} camera: nothing to check")]
     try:
@@ -635,17 +648,16 @@ def _check_tactile(name: str, script: str, argv: list[str], where: Where) -> lis
     return check_camera(name, cfg, where)
 
 
-def _check_tracker(name: str, script: str, argv: list[str], where: Where) -> list[Check]:
+def _check_tracker(name: str, module: str, args: list[str], where: Where) -> list[Check]:
     from gentlegrasp.vision.camera import OpenCVConfig
 
-    ns = _parse(script, argv[1:])
+    ns = _parse(module, args)
     out: list[Check] = []
     if ns.source == "sim":
         return [Check(name, SKIP, "simulated camera: nothing to check")]
     if ns.calibration:
-        mod = sys.modules.get(f"_gentlegrasp_check_{Path(script).stem}")
         try:
-            mod.load_calibration(ns.calibration)  # type: ignore[union-attr]
+            importlib.import_module(module).load_calibration(ns.calibration)
             out.append(Check(name, OK, f"calibration {ns.calibration} loads"))
         except (OSError, ValueError) as exc:
             return [Check(name, FAIL, f"calibration: {exc}", f"set {where.key('--calibration')}")]

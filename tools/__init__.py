@@ -1,0 +1,1 @@
+"""Command-line tools: monitor, replay, conversions, experiments, benchmarks (python -m tools.NAME)."""
