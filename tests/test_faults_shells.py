@@ -282,7 +282,9 @@ def _tac(finger: int, utime: int, d: float, ref: int = 0) -> msgs.tactile_state_
 
 def test_controller_cache_rejects_frames_from_the_future() -> None:
     """One frame from a host whose clock is 60 s ahead must not make the real frames 'older' (newest wins)."""
-    c = _load_proc("grasp_controller").InputCache(clock_tolerance_s=0.02)
+    from gentlegrasp.grasp.inputs import InputCache
+
+    c = InputCache(clock_tolerance_s=0.02)
     ch = C.TACTILE_CHANNELS[4]
     now = 1_800_000_000_000_000
     c.on_tactile(_tac(4, now - 5_000, 0.3), ch, now)
@@ -302,8 +304,9 @@ def test_controller_cache_holds_a_finger_re_referenced_during_the_grasp() -> Non
     """A sensor restarted mid-grasp retakes its reference on the deformed skin and then reads ~0; the PI
     would squeeze harder to make up the mean (the fault run saw the grip force double after the five
     sensor restarts). Such a finger counts as missing (hold) until the grasp ends."""
-    gc = _load_proc("grasp_controller")
-    c = gc.InputCache()
+    from gentlegrasp.grasp.inputs import InputCache
+
+    c = InputCache()
     ch = C.TACTILE_CHANNELS[1]
     ref0 = now_utime() - 60_000_000
     c.on_tactile(_tac(1, now_utime(), 0.0, ref0), ch, now_utime())

@@ -1,5 +1,5 @@
-"""procs/grasp_controller.py as a process: its input cache, config flags, start in OPEN, mode requests,
-stale-data hold, e-stop, heartbeat counters, clean exit."""
+"""The grasp controller node and process (procs/grasp_controller.py): its input cache, config flags, start in
+OPEN, mode requests, stale-data hold, e-stop, heartbeat counters, clean exit."""
 
 from __future__ import annotations
 
@@ -15,15 +15,10 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.grasp.control import GRASP, HOLD, OPEN, SAFE_ESTOP, SAFE_OK, SAFE_STALE_TACTILE
+from gentlegrasp.grasp.inputs import InputCache
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ("-m", "procs.grasp_controller")
-
-
-def load_proc():
-    from procs import grasp_controller
-
-    return grasp_controller
 
 
 def tactile(finger: int, utime: int, d: float) -> msgs.tactile_state_t:
@@ -34,8 +29,7 @@ def tactile(finger: int, utime: int, d: float) -> msgs.tactile_state_t:
 
 # -- the input cache (no bus) -----------------------------------------------------------------------
 def test_cache_keeps_newest_and_rejects_bad_frames():
-    mod = load_proc()
-    c = mod.InputCache()
+    c = InputCache()
     ch = channels.TACTILE_CHANNELS
     c.on_tactile(tactile(2, 2000, 0.3), ch[2], 0)
     c.on_tactile(tactile(2, 1000, 0.9), ch[2], 0)  # older, arriving late: ignored
