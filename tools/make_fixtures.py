@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Regenerate the grasp controller's replay fixtures (tests/fixtures/*.mcap, < 1 MB each).
 
-    tools/netns.sh python tools/make_fixtures.py                 # both fixtures below
+    tools/netns.sh python tools/make_fixtures.py                 # the three grasp fixtures below
+    tools/netns.sh python tools/make_fixtures.py --only node     # grasp_node.mcap alone
     python tools/make_fixtures.py --only offline                 # no bus needed
     tools/netns.sh python tools/make_fixtures.py --record-bus --seconds 5 --out tests/fixtures/grasp_system.mcap
     python tools/make_fixtures.py --scene-from logs/sim-RUN.mcap --start 8.5 --seconds 2
@@ -17,6 +18,11 @@ Fixtures:
   previews, plots and process health), every message byte for byte except the channels the
   Foxglove views do not read (HAND_COMMAND, SIM_CONTACT), for the Foxglove bridge's and views' tests
   and tools/render_scene.py.
+- grasp_node.mcap: the same process against BusRig with every input channel recorded too (TACTILE_*,
+  HAND_STATE, GRASP_REQUEST, ESTOP), through a scenario of bad inputs for the controller's input rules:
+  frames and a hand state from the future, an old frame arriving late, a frame claiming another finger, a
+  NaN deformation, an unknown mode and an out-of-range setpoint, a sensor re-referenced during the grasp,
+  an ESTOP; then a new grasp. tests/grasp/test_node_replay.py drives the controller node with it.
 - --record-bus: record GRASP_STATE (and HAND_COMMAND, GRASP_REQUEST, ESTOP) of a system that is
   already running (e.g. the full simulated system under launch.py), for N seconds. Start it before the
   grasp so the recording contains a cycle to resume from (an OPEN/RELEASE cycle).
@@ -70,6 +76,27 @@ SCENARIO: tuple[tuple[float, str, object], ...] = (
     (3.60, "mode", RELEASE),
 )
 DURATION_S = 4.2
+
+# The input rules' scenario (grasp_node.mcap): (seconds from start, action, argument)
+NODE_SCENARIO: tuple[tuple[float, str, object], ...] = (
+    (0.30, "mode", GRASP),  # inside the controller's request wait
+    (0.70, "future_frame", 4),  # a frame 60 s ahead (a host clock ahead): never stored
+    (0.80, "future_hand", 0),  # a hand state 5 s ahead
+    (0.90, "late_frame", 0),  # an older frame arriving after a newer one
+    (1.00, "wrong_finger", 2),  # on TACTILE_MIDDLE, claiming to be the index finger
+    (1.10, "nan_frame", 3),
+    (1.20, "bad_mode", 9),
+    (1.30, "bad_setpoint", 1.7),
+    (1.50, "rereference", 1),  # the index sensor retakes its reference mid-grasp: held as missing
+    (2.20, "estop", True),
+    (2.35, "estop", False),
+    (2.60, "mode", RELEASE),  # the grasp ends: the new reference counts again
+    (2.90, "mode", GRASP),
+)
+NODE_DURATION_S = 3.4
+NODE_RATE_HZ = 500.0
+NODE_RECORDED = (*channels.TACTILE_CHANNELS, channels.HAND_STATE, channels.GRASP_REQUEST, channels.ESTOP,
+                 channels.GRASP_STATE, channels.HAND_COMMAND)
 
 
 def default_object() -> ScriptedObject:
@@ -152,10 +179,12 @@ class BusRig:
         self.cmd_tactile_utime = 0
         self.seq = 0
         self.tactile_seq = [0] * 5
+        self.last_frame_utime = [0] * 5
         self.commands = 0
         self.states_seen: list = []
         self._last = time.perf_counter()
         start = now_utime()
+        self.reference_utime = [start] * 5  # each sensor took its reference when the rig started
         self._next_hand = start
         self._next_frame = [start + i * 6_000 for i in range(5)]
         bus.subscribe(channels.HAND_COMMAND, msgs.hand_command_t, self._on_command, queue=1000)
@@ -165,9 +194,10 @@ class BusRig:
         self.cmd_utime, self.cmd_tactile_utime = msg.utime, msg.tactile_utime
         self.commands += 1
 
-    def request(self, mode: int, source: str = "make_fixtures") -> None:
+    def request(self, mode: int, source: str = "make_fixtures", setpoint: float | None = None) -> None:
         r = msgs.grasp_request_t()
-        r.utime, r.mode, r.has_setpoint, r.setpoint, r.source = now_utime(), mode, False, 0.0, source
+        r.utime, r.mode, r.source = now_utime(), mode, source
+        r.has_setpoint, r.setpoint = setpoint is not None, setpoint if setpoint is not None else 0.0
         self.bus.publish(channels.GRASP_REQUEST, r)
 
     def estop(self, engaged: bool) -> None:
@@ -184,6 +214,24 @@ class BusRig:
             self.silent.add(int(arg))
         elif action == "restore_finger":
             self.silent.discard(int(arg))
+        elif action == "future_frame":
+            self._publish_tactile(int(arg), now_utime() + 60_000_000 + CAPTURE_LATENCY_US)
+        elif action == "future_hand":
+            h = self._hand_message(now_utime() + 5_000_000)
+            self.bus.publish(channels.HAND_STATE, h)
+        elif action == "late_frame":
+            i = int(arg)
+            self._publish_tactile(i, self.last_frame_utime[i] - 50_000 + CAPTURE_LATENCY_US, deformation=0.9)
+        elif action == "wrong_finger":  # stamped newer than any frame the rig still owes: taken, it would win
+            self._publish_tactile(int(arg), now_utime() + CAPTURE_LATENCY_US, claim=(int(arg) + 4) % 5)
+        elif action == "nan_frame":
+            self._publish_tactile(int(arg), now_utime() + CAPTURE_LATENCY_US, deformation=float("nan"))
+        elif action == "bad_mode":
+            self.request(int(arg))
+        elif action == "bad_setpoint":
+            self.request(GRASP, setpoint=float(arg))
+        elif action == "rereference":
+            self.reference_utime[int(arg)] = now_utime()
 
     def pump(self, seconds: float) -> None:
         """Run the rig for `seconds` of wall time."""
@@ -209,6 +257,9 @@ class BusRig:
                 self.bus.drain()  # everything waiting, so no backlog builds up behind one message per pass
 
     def _publish_hand(self, now: int) -> None:
+        self.bus.publish(channels.HAND_STATE, self._hand_message(now))
+
+    def _hand_message(self, now: int) -> msgs.hand_state_t:
         h = msgs.hand_state_t()
         enc, cur = self.plant.encoders(), self.plant.currents_ma()
         h.utime, h.seq = now, self.seq
@@ -217,15 +268,18 @@ class BusRig:
         h.command_utime, h.tactile_utime = self.cmd_utime, self.cmd_tactile_utime
         h.command_fresh = now - self.cmd_utime < 200_000
         self.seq += 1
-        self.bus.publish(channels.HAND_STATE, h)
+        return h
 
-    def _publish_tactile(self, i: int, now: int) -> None:
-        d = force_to_deformation(self.plant.finger_force[i])
+    def _publish_tactile(self, i: int, now: int, deformation: float | None = None, claim: int | None = None) -> None:
+        d = force_to_deformation(self.plant.finger_force[i]) if deformation is None else deformation
         m = msgs.tactile_state_t()
-        m.utime, m.seq, m.finger = now - CAPTURE_LATENCY_US, self.tactile_seq[i], i
+        m.utime, m.seq, m.finger = now - CAPTURE_LATENCY_US, self.tactile_seq[i], i if claim is None else claim
         m.deformation, m.ssim, m.contact = d, 1.0 - d, d > 0.05
         m.processing_us = CAPTURE_LATENCY_US
+        m.reference_utime = self.reference_utime[i]
         self.tactile_seq[i] += 1
+        if deformation is None and claim is None:
+            self.last_frame_utime[i] = m.utime
         self.bus.publish(channels.tactile_channel(i), m)
 
 
@@ -248,11 +302,12 @@ class Recorder:
         self.writer.close()
 
 
-def record_process(path: Path, url: str | None, rate: float = 1000.0) -> dict[str, int]:
+def record_process(path: Path, url: str | None, rate: float = 1000.0, scenario=SCENARIO,
+                   duration_s: float = DURATION_S, names=RECORDED) -> dict[str, int]:
     """Run procs/grasp_controller.py against BusRig through the scenario; record it to path."""
     cfg = ControllerConfig()
     bus = Bus(url)
-    rec = Recorder(bus, path, info=config_meta(cfg))
+    rec = Recorder(bus, path, names, info=config_meta(cfg))
     rig = BusRig(bus)
     proc = subprocess.Popen([sys.executable, "-m", "procs.grasp_controller", "--rate", str(rate),
                              "--lcm-url", bus.url, "--log-level", "WARNING"], cwd=ROOT)
@@ -263,10 +318,10 @@ def record_process(path: Path, url: str | None, rate: float = 1000.0) -> dict[st
                 raise RuntimeError("grasp_controller.py did not start")
             rig.pump(0.01)
         t0 = time.perf_counter()
-        for at, action, arg in SCENARIO:
+        for at, action, arg in scenario:
             rig.pump(max(0.0, at - (time.perf_counter() - t0)))
             rig.act(action, arg)
-        rig.pump(max(0.0, DURATION_S - (time.perf_counter() - t0)))
+        rig.pump(max(0.0, duration_s - (time.perf_counter() - t0)))
     finally:
         proc.terminate()
         proc.wait(timeout=5)
@@ -315,7 +370,7 @@ def cut_scene(src: Path, out: Path, start_s: float, seconds: float) -> dict[str,
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="Regenerate the grasp controller replay fixtures.")
-    ap.add_argument("--only", choices=("offline", "process"), default=None)
+    ap.add_argument("--only", choices=("offline", "process", "node"), default=None)
     ap.add_argument("--out-dir", type=Path, default=FIXTURES)
     ap.add_argument("--lcm-url", default=None)
     ap.add_argument("--record-bus", action="store_true", help="record a running system instead")
@@ -343,6 +398,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in (None, "process"):
         out = args.out_dir / "grasp_process.mcap"
         counts = record_process(out, args.lcm_url)
+        print(f"{out}: {out.stat().st_size / 1e3:.0f} kB {counts}")
+    if args.only in (None, "node"):
+        out = args.out_dir / "grasp_node.mcap"
+        counts = record_process(out, args.lcm_url, NODE_RATE_HZ, NODE_SCENARIO, NODE_DURATION_S, NODE_RECORDED)
         print(f"{out}: {out.stat().st_size / 1e3:.0f} kB {counts}")
     return 0
 
