@@ -467,9 +467,8 @@ def test_hand_driver_gives_up_at_once_on_a_corrupted_reply() -> None:
     import os
     import tty
 
+    from gentlegrasp.hand import driver_node as hd
     from gentlegrasp.hand import qbproto as qb
-
-    hd = _load_proc("hand_driver")
     master, slave = os.openpty()
     tty.setraw(slave)
     counters = {k: 0 for k in ("stale_replies", "unexpected_frames", "corrupt_replies", "timeouts")}
