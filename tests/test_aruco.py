@@ -13,13 +13,15 @@ import numpy as np
 import pytest
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp import ConfigError
 from gentlegrasp.arm import ur5
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET, HEARTBEAT, SIM_MARKERS
 from gentlegrasp.handover import geometry as ho
+from gentlegrasp.handover.tracker import Tracker
 from gentlegrasp.sim.aruco_render import MarkerRenderer
 from gentlegrasp.vision.aruco import CameraModel, make_detector
-from procs import aruco_tracker as at
+from gentlegrasp.vision.calibration import load_calibration
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ("-m", "procs.aruco_tracker")
@@ -81,7 +83,7 @@ def _scene(rng: np.random.Generator, p_B: np.ndarray, p_D: np.ndarray):
 def test_tracker_bd_end_to_end():
     r = MarkerRenderer(CameraModel(), supersample=3, noise_sigma=2.0, seed=2)
     L = 0.05  # this scene (markers 0.5-0.7 m away) was laid out for 5 cm markers
-    tr = at.Tracker(r.cam.K, r.cam.dist, marker_length_m=L)
+    tr = Tracker(r.cam.K, r.cam.dist, marker_length_m=L)
     rng = np.random.default_rng(4)
     u0 = now_utime()
     for k in range(10):
@@ -109,7 +111,7 @@ def test_tracker_bd_end_to_end():
 
 def test_tracker_rejects_a_jump_and_a_missing_marker():
     r = MarkerRenderer(CameraModel(), supersample=3, noise_sigma=2.0, seed=3)
-    tr = at.Tracker(r.cam.K, r.cam.dist, filter_config=ho.PlausibilityConfig(acquire_frames=1))
+    tr = Tracker(r.cam.K, r.cam.dist, filter_config=ho.PlausibilityConfig(acquire_frames=1))
     rng = np.random.default_rng(8)
     p_B = np.array([-0.1, 0.05, 0.55])
     T_a, _ = _scene(rng, p_B, p_B)
@@ -152,7 +154,7 @@ def test_tracker_rejects_a_frame_whose_wrist_marker_disagrees_with_the_arm():
     hand used to be: the arm's own state says the wrist is elsewhere, and the target is not valid."""
     r = MarkerRenderer(CameraModel(), supersample=3, noise_sigma=2.0, seed=5)
     arm = ho.ArmWitness(0.05)
-    tr = at.Tracker(r.cam.K, r.cam.dist, filter_config=ho.PlausibilityConfig(acquire_frames=1), arm=arm)
+    tr = Tracker(r.cam.K, r.cam.dist, filter_config=ho.PlausibilityConfig(acquire_frames=1), arm=arm)
     rng = np.random.default_rng(9)
     p_B, p_D = np.array([-0.1, 0.05, 0.55]), np.array([0.12, -0.03, 0.65])
     T_a, T_c = _scene(rng, p_B, p_D)
@@ -174,7 +176,7 @@ def test_calibration_files(tmp_path: Path):
     K = [[610.0, 0, 320.0], [0, 612.0, 241.0], [0, 0, 1]]
     j = tmp_path / "cam.json"
     j.write_text(json.dumps({"K": K, "dist": [0.1, -0.2, 0, 0, 0.05], "image_width": 640, "image_height": 480}))
-    K1, d1, size = at.load_calibration(j)
+    K1, d1, size = load_calibration(j)
     np.testing.assert_allclose(K1, K)
     np.testing.assert_allclose(d1, [0.1, -0.2, 0, 0, 0.05])
     assert size == (640, 480)
@@ -186,16 +188,16 @@ def test_calibration_files(tmp_path: Path):
         "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n"
         "   data: [ 0.1, -0.2, 0., 0., 0.05 ]\n"
     )
-    K2, d2, size2 = at.load_calibration(y)
+    K2, d2, size2 = load_calibration(y)
     np.testing.assert_allclose(K2, K)
     np.testing.assert_allclose(d2, d1)
     assert size2 == (640, 480)
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"dist": [0, 0, 0, 0]}))
-    with pytest.raises(at.ConfigError, match="no 'K'"):
-        at.load_calibration(bad)
-    with pytest.raises(at.ConfigError, match="does not exist"):
-        at.load_calibration(tmp_path / "missing.yaml")
+    with pytest.raises(ConfigError, match="no 'K'"):
+        load_calibration(bad)
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_calibration(tmp_path / "missing.yaml")
 
 
 def _heartbeats(bus: Bus, name: str, seconds: float, until=None) -> list:

@@ -9,7 +9,6 @@ No LCM, no processes: a few seconds.
 from __future__ import annotations
 
 import argparse
-import importlib
 import math
 import os
 import statistics
@@ -21,15 +20,12 @@ import numpy as np
 
 from gentlegrasp.arm import ur5
 from gentlegrasp.handover import geometry as ho
+from gentlegrasp.handover.tracker import Tracker
 from gentlegrasp.sim.aruco_render import MarkerRenderer
 from gentlegrasp.system.hostinfo import cpu_model
 from gentlegrasp.vision.aruco import CameraModel
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _tracker_module():
-    return importlib.import_module("procs.aruco_tracker")
 
 
 def facing(rng: np.random.Generator, z: float, tilt_deg: float) -> np.ndarray:
@@ -47,10 +43,9 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--supersample", type=int, default=3, help="the renderer's supersampling (the sim profile uses 2)")
     args = ap.parse_args()
-    at = _tracker_module()
     cam = CameraModel()
     r = MarkerRenderer(cam, supersample=args.supersample, noise_sigma=2.0, seed=0)
-    tr = at.Tracker(cam.K, cam.dist)
+    tr = Tracker(cam.K, cam.dist)
     side = tr.length  # markers as large as the tracker expects them
     rng = np.random.default_rng(0)
     render_ms, proc_ms = [], []

@@ -649,6 +649,7 @@ def _check_tactile(name: str, module: str, args: list[str], where: Where) -> lis
 
 
 def _check_tracker(name: str, module: str, args: list[str], where: Where) -> list[Check]:
+    from gentlegrasp.vision.calibration import load_calibration
     from gentlegrasp.vision.camera import OpenCVConfig
 
     ns = _parse(module, args)
@@ -657,7 +658,7 @@ def _check_tracker(name: str, module: str, args: list[str], where: Where) -> lis
         return [Check(name, SKIP, "simulated camera: nothing to check")]
     if ns.calibration:
         try:
-            importlib.import_module(module).load_calibration(ns.calibration)
+            load_calibration(ns.calibration)
             out.append(Check(name, OK, f"calibration {ns.calibration} loads"))
         except (OSError, ValueError) as exc:
             return [Check(name, FAIL, f"calibration: {exc}", f"set {where.key('--calibration')}")]

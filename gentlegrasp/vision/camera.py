@@ -106,6 +106,15 @@ def circular_mask(shape: tuple[int, int], fraction: float) -> np.ndarray:
     return m
 
 
+class Grey:
+    """Preprocessing that only turns BGR into grey (uint8): for sources whose frames need nothing else (the tracker)."""
+
+    def __call__(self, frame: np.ndarray) -> np.ndarray:
+        if frame.ndim == 3:
+            return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        return frame
+
+
 # -- the interface -------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
