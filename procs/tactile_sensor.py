@@ -1,91 +1,33 @@
 """Tactile sensor process: one TacTip fingertip camera -> Delta = 1 - SSIM on TACTILE_<FINGER> at the camera rate.
 
-One instance per finger. A capture thread keeps only the newest frame (OpenCV camera or the simulated
-mini-TacTip); the main loop takes each new frame once, checks it (frozen, dark), computes Delta against
-the reference frame and publishes tactile_state_t with the frame's capture utime. The reference is the
-mean of the first few good frames (gentlegrasp.tactile.ssim.TactileSensor says why), retaken on a
-TACTILE_REREFERENCE request for this finger (or -1, all). A lost, frozen or dark camera is a FAULT in
-the heartbeat with the reason, and nothing is published until good frames come back.
-
-The simulated source renders the finger's contact from SIM_CONTACT. Its camera faults can be scheduled
-(--sim-fault disconnected@3+2: from 3 s after start, for 2 s) or sent at run time on SIM_EVENT with kind
-'camera_fault' and detail '<finger|all> <none|frozen|dark|disconnected>'.
+One instance per finger: the sensor node (gentlegrasp.tactile.sensor_node) with an OpenCV camera or the
+simulated mini-TacTip (gentlegrasp.sim.tactile_source: contact from SIM_CONTACT; camera faults scheduled
+with --sim-fault disconnected@3+2, from 3 s after start for 2 s, or sent at run time on SIM_EVENT with
+kind 'camera_fault' and detail '<finger|all> <none|frozen|dark|disconnected>').
 """
 
 from __future__ import annotations
 
+import argparse
 import logging
 import math
-import re
 import sys
-import threading
-import time
-from collections import deque
-from dataclasses import dataclass
 
 import cv2
-import numpy as np
 
-import gentlegrasp_msgs as msgs
 from gentlegrasp import ConfigError
 from gentlegrasp.comms import channels
-from gentlegrasp.comms.bus import Bus, BusError, now_utime
+from gentlegrasp.comms.bus import Bus, BusError
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
-from gentlegrasp.sim.camera import FAULTS, SimulatedCamera, sim_preprocess_config, sim_sensor_config
-from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
-from gentlegrasp.tactile.sensor import (
-    HEALTH_DEGRADED,
-    HEALTH_FAULT,
-    HEALTH_OK,
-    HEALTH_STARTING,
-    SensorConfig,
-    TactileSensor,
-)
-from gentlegrasp.tactile.ssim import default_backend
-from gentlegrasp.vision.camera import CameraError, FrameSource, OpenCVCamera, OpenCVConfig, Preprocess, PreprocessConfig
+from gentlegrasp.sim.camera import FAULTS
+from gentlegrasp.sim.tactile_source import ScheduledFault, SimInputs, apply_faults, sim_source
+from gentlegrasp.tactile.sensor import SensorConfig, TactileSensor
+from gentlegrasp.tactile.sensor_node import SensorNode, opencv_source
 
 log = logging.getLogger("tactile_sensor")
-HB_STATE = {HEALTH_STARTING: msgs.heartbeat_t.STARTING, HEALTH_OK: msgs.heartbeat_t.OK,
-            HEALTH_DEGRADED: msgs.heartbeat_t.DEGRADED, HEALTH_FAULT: msgs.heartbeat_t.FAULT}
-FAULT_EVENT = "camera_fault"
 
 
-def _ints(text: str, n: int, what: str) -> tuple[int, ...]:
-    parts = re.split(r"[x,]", text.strip())
-    try:
-        vals = tuple(int(p) for p in parts)
-    except ValueError:
-        raise ConfigError(f"{what} must be {n} integers, got {text!r}") from None
-    if len(vals) != n:
-        raise ConfigError(f"{what} must be {n} integers, got {text!r}")
-    return vals
-
-
-def parse_size(text: str) -> tuple[int, int] | None:
-    """'256' -> (256, 256); '320x240' -> (320, 240); '0' -> None (keep the crop's size)."""
-    if text.strip() in ("0", "none", ""):
-        return None
-    if re.fullmatch(r"\d+", text.strip()):
-        return (int(text), int(text))
-    return _ints(text, 2, "--size")  # type: ignore[return-value]
-
-
-@dataclass(frozen=True)
-class ScheduledFault:
-    mode: str
-    start_s: float
-    duration_s: float  # inf = until the end
-
-    @classmethod
-    def parse(cls, text: str) -> ScheduledFault:
-        m = re.fullmatch(r"(\w+)@([\d.]+)(?:\+([\d.]+))?", text.strip())
-        if not m or m.group(1) not in FAULTS:
-            raise ConfigError(f"--sim-fault must be MODE@START[+DURATION] with MODE in {', '.join(FAULTS)}, "
-                              f"got {text!r}")
-        return cls(m.group(1), float(m.group(2)), float(m.group(3)) if m.group(3) else math.inf)
-
-
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     ap = base_parser(__doc__.splitlines()[0], "")
     ap.add_argument("--finger", required=True, choices=channels.FINGERS)
     ap.add_argument("--source", choices=("sim", "opencv"), default="sim")
@@ -135,76 +77,11 @@ def build_parser():
     return ap
 
 
-def make_source(args, contact_fn) -> FrameSource:
-    size = parse_size(args.size)
-    crop = _ints(args.crop, 4, "--crop") if args.crop else None
-    if args.source == "sim":
-        w, h = _ints(args.sim_native, 2, "--sim-native")
-        if args.sim_rings < 1 or w < 64 or h < 64:
-            raise ConfigError("--sim-rings must be >= 1 and --sim-native at least 64x64")
-        tip = TacTipConfig(rings=args.sim_rings).for_native(w, h)
-        mask = 0.98 if args.mask is None else args.mask
-        if args.sim_render == "sensor" and not crop and not args.crop_size and size and size[0] == size[1]:
-            tip, pp = sim_sensor_config(tip, size=size[0], mask=mask)
-        else:
-            base = sim_preprocess_config(tip, size=size[0] if size else 256)
-            pp = PreprocessConfig(crop=crop or (None if args.crop_size else base.crop), crop_size=args.crop_size,
-                                  size=size, mask=mask)
-        fi = channels.FINGERS.index(args.finger)
-        seed = args.seed if args.seed is not None else time.time_ns()
-        rng = np.random.default_rng([seed, fi])
-        return SimulatedCamera(TacTipRenderer(tip), Preprocess(pp), contact_fn, args.rate, rng,
-                               name=f"sim:{args.finger}")
-    pp = PreprocessConfig(crop=crop, crop_size=args.crop_size, size=size, mask=args.mask or 0.0)
-    cfg = OpenCVConfig(device=args.device, width=args.width, height=args.height, fps=args.rate,
-                       exposure=args.exposure, white_balance=args.white_balance, require_locked=True,
-                       mjpg=not args.no_mjpg, discard=max(0, args.discard))
-    return OpenCVCamera(cfg, Preprocess(pp))
-
-
-class SimInputs:
-    """This finger's contact from SIM_CONTACT, and camera faults from SIM_EVENT (bus thread)."""
-
-    def __init__(self, finger: str) -> None:
-        self.finger = finger
-        self.index = channels.FINGERS.index(finger)
-        self.contact: Contact = NO_CONTACT
-        self.fault: str | None = None  # a fault asked for on the bus, until taken
-        self.contacts = 0
-
-    def on_contact(self, msg, _ch: str, _recv: int) -> None:
-        self.contact = Contact.from_msg(msg.fingers[self.index])
-        self.contacts += 1
-
-    def on_event(self, msg, _ch: str, _recv: int) -> None:
-        if msg.kind != FAULT_EVENT:
-            return
-        parts = msg.detail.split()
-        if len(parts) == 2 and parts[0] in (self.finger, "all") and parts[1] in FAULTS:
-            self.fault = parts[1]
-        elif len(parts) != 2 or parts[1] not in FAULTS:
-            log.warning("ignored camera_fault event with detail %r", msg.detail)
-
-
-def preview_message(finger: int, image: np.ndarray, utime: int, side: int) -> msgs.tactile_preview_t:
-    small = cv2.resize(image, (side, side), interpolation=cv2.INTER_AREA) if image.shape[0] != side else image
-    ok, png = cv2.imencode(".png", small)
-    m = msgs.tactile_preview_t()
-    m.utime = utime
-    m.finger = finger
-    m.height, m.width = small.shape[:2]
-    m.data = png.tobytes() if ok else b""
-    m.size = len(m.data)
-    return m
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     args.name = args.name or f"tactile_{args.finger}"
     setup_logging(args.log_level, args.name)
-    finger = channels.FINGERS.index(args.finger)
-    channel = channels.tactile_channel(args.finger)
     try:
         if not (math.isfinite(args.rate) and 1.0 <= args.rate <= 240.0):
             raise ConfigError(f"--rate must be between 1 and 240 Hz, got {args.rate}")
@@ -216,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         if schedule and args.source != "sim":
             raise ConfigError("--sim-fault needs --source sim")
         sim = SimInputs(args.finger)
-        source = make_source(args, lambda: sim.contact)
+        source = sim_source(args, lambda: sim.contact) if args.source == "sim" else opencv_source(args)
     except (ConfigError, ValueError) as exc:
         log.error("bad configuration: %s", exc)
         return 2
@@ -230,109 +107,12 @@ def main(argv: list[str] | None = None) -> int:
     stop = StopFlag().install()
     hb = Heartbeat(bus, args.name)
     hb.target_hz = args.rate
-    sensor = TactileSensor(scfg)
-    reref = threading.Event()
-
-    def on_reref(msg, _ch: str, _recv: int) -> None:
-        if msg.finger in (-1, finger):
-            reref.set()
-
-    bus.subscribe(channels.TACTILE_REREFERENCE, msgs.tactile_rereference_t, on_reref)
+    node = SensorNode(bus, source, TactileSensor(scfg), args.finger, hb, stop, rate=args.rate,
+                      preview_hz=args.preview_hz, preview_size=args.preview_size)
     if args.source == "sim":
-        bus.subscribe(channels.SIM_CONTACT, msgs.sim_contact_t, sim.on_contact, queue=200)
-        bus.subscribe(channels.SIM_EVENT, msgs.sim_event_t, sim.on_event)
-    hb.send()
-    try:
-        source.start()
-    except (CameraError, ValueError) as exc:
-        log.error("%s", exc)
-        hb.set(msgs.heartbeat_t.FAULT, str(exc))
-        bus.close()
-        return 2
-    # The bus is drained by this loop between frames (no bus thread): SIM_CONTACT and re-reference requests
-    # wait at most one frame wait (20 ms) in LCM's queue, and no third thread competes for the interpreter.
-    log.info("%s: %s at %g Hz -> %s (SSIM %s)", args.finger, source.name, args.rate, channel,
-             scfg.backend or default_backend())
-
-    counters = hb.counters
-    seq = 0
-    t0 = time.monotonic()
-    next_preview = 0.0
-    preview_period = 1.0 / args.preview_hz if args.preview_hz > 0 else math.inf
-    pub_times: deque[float] = deque()
-    try:
-        while not stop:
-            now_s = time.monotonic()
-            if isinstance(source, SimulatedCamera):
-                apply_faults(source, sim, schedule, now_s - t0)
-            if reref.is_set():
-                reref.clear()
-                sensor.request_reference()
-                log.info("re-reference requested")
-            bus.drain()
-            frame = source.wait(0.02)
-            now_s = time.monotonic()
-            if frame is None:
-                sensor.on_idle(now_s)
-            else:
-                reading = sensor.on_frame(frame.image, frame.utime, now_s)
-                if reading is not None:
-                    m = msgs.tactile_state_t()
-                    m.utime = reading.utime
-                    m.seq = seq
-                    m.finger = finger
-                    m.deformation = reading.deformation
-                    m.ssim = reading.ssim
-                    m.contact = reading.contact
-                    m.reference_utime = reading.reference_utime
-                    m.processing_us = max(0, min(2**31 - 1, now_utime() - reading.utime))
-                    bus.publish(channel, m)
-                    seq += 1
-                    hb.events = seq
-                    pub_times.append(now_s)
-                    counters["processing_us"] = m.processing_us
-                    if now_s >= next_preview:
-                        next_preview = now_s + preview_period
-                        bus.publish(channels.preview_channel(finger),
-                                    preview_message(finger, frame.image, frame.utime, args.preview_size))
-            connected, err = source.status()
-            if sensor.health == HEALTH_FAULT and err and err not in sensor.detail:
-                sensor.detail = f"{sensor.detail} ({err})"
-            while pub_times and pub_times[0] < now_s - 2.0:
-                pub_times.popleft()
-            counters.update(sensor.counters)
-            counters.update(published=seq, captured=source.captured, reconnects=source.reconnects,
-                            rate_mhz=int(len(pub_times) / 2.0 * 1000), connected=int(connected))
-            state = HB_STATE[sensor.health]
-            if state != hb.state or sensor.detail != hb.detail:
-                if state != hb.state:
-                    log.log(logging.WARNING if sensor.health == HEALTH_FAULT else logging.INFO,
-                            "%s %s", sensor.health, sensor.detail)
-                hb.set(state, sensor.detail)
-            hb.poll()
-    finally:
-        hb.set(msgs.heartbeat_t.STOPPING, "stopping")
-        source.stop()
-        bus.close()
-        log.info("stopped after %d readings", seq)
-    return 0
-
-
-def apply_faults(source: SimulatedCamera, sim: SimInputs, schedule: list[ScheduledFault], t: float) -> None:
-    """The fault in force: a bus request (latest wins) or the schedule."""
-    if sim.fault is not None:
-        mode, sim.fault = sim.fault, None
-        log.info("camera fault %s (SIM_EVENT)", mode)
-        source.fault = mode
-        return
-    for f in schedule:
-        active = f.start_s <= t < f.start_s + f.duration_s
-        if active and source.fault != f.mode:
-            log.info("camera fault %s (scheduled)", f.mode)
-            source.fault = f.mode
-        elif not active and source.fault == f.mode and t >= f.start_s + f.duration_s:
-            log.info("camera fault %s ended", f.mode)
-            source.fault = "none"
+        sim.subscribe(bus)
+        return node.run(lambda t: apply_faults(source, sim, schedule, t))
+    return node.run()
 
 
 if __name__ == "__main__":
