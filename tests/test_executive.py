@@ -252,7 +252,7 @@ def test_a_home_move_that_ends_away_from_home_aborts() -> None:
 
 
 def test_async_motion_is_done_only_after_it_was_seen_started() -> None:
-    from gentlegrasp.handover.executive import AsyncMotion
+    from gentlegrasp.arm.rtde_client import AsyncMotion
 
     m = AsyncMotion(op_before=4, running_before=False)
     m.update(4, False)  # right after the call: the register still shows the last operation

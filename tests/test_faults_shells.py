@@ -169,19 +169,13 @@ def test_ur_emulator_ignore_estop_leaves_stopping_to_the_client(tmp_path: Path, 
         r.disconnect()
 
 
-def _load_proc(name: str):  # noqa: ANN202
-    import importlib
-
-    return importlib.import_module(f"procs.{name}")
-
-
 def test_executive_late_loop_still_takes_waiting_messages() -> None:
     """After a stall longer than its period the executive must read what is waiting before it judges ages
     (it took the period as over, handled nothing, and aborted with 'grasp controller silent' while the
     controller ran at 1 kHz)."""
     from gentlegrasp.comms.bus import Latest
+    from gentlegrasp.handover import executive_node as exe
 
-    exe = _load_proc("executive")
     bus = Bus("memq://")  # in-process: no network
     latest = Latest(bus).track(C.GRASP_STATE, msgs.grasp_state_t)
     gs = msgs.grasp_state_t()
@@ -202,7 +196,8 @@ def test_executive_late_loop_still_takes_waiting_messages() -> None:
 
 
 def test_executive_starts_no_new_trial_while_the_estop_is_engaged() -> None:
-    exe = _load_proc("executive")
+    from gentlegrasp.handover import executive_node as exe
+
     assert exe.next_trial_due(S.ABORTED, 1, 3, estop_engaged=False)
     assert exe.next_trial_due(S.DONE, 2, 3, estop_engaged=False)
     assert not exe.next_trial_due(S.ABORTED, 1, 3, estop_engaged=True)
@@ -221,7 +216,8 @@ def test_executive_period_wait_does_not_spin() -> None:
     """The executive waits out each period on the bus; LCM's timeout is in whole ms, so a wait of less than
     1 ms returned at once and the loop spun for the rest of every period (50 % of a core at 100 Hz with
     2 ms of slack, and a starved machine if the executive runs SCHED_FIFO)."""
-    exe = _load_proc("executive")
+    from gentlegrasp.handover import executive_node as exe
+
     bus = Bus("memq://")
     t0, c0 = time.monotonic(), time.process_time()
     for _ in range(200):
@@ -426,7 +422,8 @@ def test_executive_restarts_the_control_script_and_survives_a_lost_controller(tm
     import numpy as np
     from faultlib import faults
 
-    exe = _load_proc("executive")
+    from gentlegrasp.arm import rtde_client as exe
+
     host = f"127.0.{10 + os.getpid() % 200}.251"
     emu = _start_emulator(procs, tmp_path, host, "--no-lcm")
     r, c = rtde_receive.RTDEReceiveInterface(host), rtde_control.RTDEControlInterface(host)

@@ -372,26 +372,3 @@ class Executive:
         m.peak_current_ma = self.peak_current_ma
         m.target_utime = self.target_utime_used
         return m
-
-
-@dataclass
-class AsyncMotion:
-    """One asynchronous ur_rtde move, judged from the control script's async progress register
-    (getAsyncOperationProgressEx: operation id, running bit).
-
-    The script hands the move to its move thread, which writes the register on its first line, after the
-    call has returned: right after the call the register still shows the previous operation, so "not
-    running" then does not mean "done". Started = a new operation id, or running where nothing ran before
-    the call; done = started, then not running (a move that started and ended between two looks counts
-    too: its operation id changed)."""
-
-    op_before: int  # operation id read just before the call
-    running_before: bool
-    started: bool = False
-    done: bool = False
-
-    def update(self, op_id: int, running: bool) -> None:
-        if not self.started and (op_id != self.op_before or (running and not self.running_before)):
-            self.started = True
-        if self.started and not running:
-            self.done = True
