@@ -92,16 +92,18 @@ def build_parser() -> Any:
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
+    """Run the node; bus: the bus to use (a recorded log's, a test's), else one on --lcm-url."""
     args = build_parser().parse_args(argv)
     cv2.setNumThreads(max(1, args.cv_threads))
     setup_logging(args.log_level, args.name)
     stop = StopFlag().install()
-    try:
-        bus = Bus(args.lcm_url, name=args.name)
-    except BusError as exc:
-        log.error("%s", exc)
-        return 2
+    if bus is None:
+        try:
+            bus = Bus(args.lcm_url, name=args.name)
+        except BusError as exc:
+            log.error("%s", exc)
+            return 2
     hb = Heartbeat(bus, args.name)
     hb.target_hz = args.rate
 

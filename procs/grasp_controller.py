@@ -44,7 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
+    """Run the node; bus: the bus to use (a recorded log's, a test's), else one on --lcm-url."""
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level, args.name)
     if not (math.isfinite(args.rate) and 1.0 <= args.rate <= 10000.0):
@@ -58,11 +59,12 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         log.error("bad controller setting: %s", exc)
         return 2
-    try:
-        bus = Bus(args.lcm_url, name=args.name, safety_priority=SAFETY_RX_PRIORITY)
-    except BusError as exc:
-        log.error("%s", exc)
-        return 1
+    if bus is None:
+        try:
+            bus = Bus(args.lcm_url, name=args.name, safety_priority=SAFETY_RX_PRIORITY)
+        except BusError as exc:
+            log.error("%s", exc)
+            return 1
 
     stop = StopFlag().install()
     hb = Heartbeat(bus, args.name)

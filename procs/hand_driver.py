@@ -58,7 +58,8 @@ def build_parser():
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
+    """Run the node; bus: the bus to use (a recorded log's, a test's), else one on --lcm-url."""
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level, args.name)
     problems = settings_problems(args)
@@ -67,11 +68,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{args.name}: {p}", file=sys.stderr)
         return 2
     stop = StopFlag().install()
-    try:
-        bus = Bus(args.lcm_url, name=args.name, safety_priority=SAFETY_RX_PRIORITY)
-    except BusError as exc:
-        print(f"{args.name}: {exc}", file=sys.stderr)
-        return 2
+    if bus is None:
+        try:
+            bus = Bus(args.lcm_url, name=args.name, safety_priority=SAFETY_RX_PRIORITY)
+        except BusError as exc:
+            print(f"{args.name}: {exc}", file=sys.stderr)
+            return 2
     hb = Heartbeat(bus, args.name)
     hb.set(HB.STARTING, f"opening {args.port}")
     driver = HandDriver(args, bus, hb, stop)

@@ -77,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
+    """Run the node; bus: the bus to use (a recorded log's, a test's), else one on --lcm-url."""
     ap = build_parser()
     args = ap.parse_args(argv)
     args.name = args.name or f"tactile_{args.finger}"
@@ -97,11 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as exc:
         log.error("bad configuration: %s", exc)
         return 2
-    try:
-        bus = Bus(args.lcm_url, name=args.name)
-    except BusError as exc:
-        log.error("%s", exc)
-        return 1
+    if bus is None:
+        try:
+            bus = Bus(args.lcm_url, name=args.name)
+        except BusError as exc:
+            log.error("%s", exc)
+            return 1
 
     cv2.setNumThreads(max(1, args.cv_threads))
     stop = StopFlag().install()
