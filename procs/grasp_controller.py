@@ -6,6 +6,11 @@ rate is independent of the 30 Hz tactile frames. Until the first GRASP_REQUEST i
 is, for at most --request-wait-s, then opens until a request says otherwise (a restarted controller
 resumes the executive's repeated request). Every ControllerConfig field is a flag, e.g. --kp-mu 1500
 --tactile-stale-s 0.1.
+
+Each fingertip may run on its own host (docs/multihost.md): its host's clock is judged from its frames
+(gentlegrasp.comms.clocksync). A clock ahead is corrected (its frames' times are taken on this host's
+clock: GRASP_STATE and HAND_COMMAND carry the corrected times), one behind or too far ahead is reported;
+either way in the heartbeat (counters clock_<finger>_us, and the detail) and the output.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import sys
 
 from gentlegrasp import ConfigError
 from gentlegrasp.comms.bus import SAFETY_RX_PRIORITY, Bus, BusError
+from gentlegrasp.comms.clocksync import ClockConfig
 from gentlegrasp.grasp.control import add_config_flags, config_from_args
 from gentlegrasp.grasp.controller_node import ControllerNode
 from gentlegrasp.node.runtime import Heartbeat, RateKeeper, StopFlag, base_parser, realtime_setup, setup_logging
@@ -40,6 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="hold where the hand is until the first GRASP_REQUEST, at most this long; then OPEN")
     ap.add_argument("--max-cycles", type=int, default=0,
                     help="stop after this many cycles (0 = run until signal)")
+    ap.add_argument("--clock-window-s", type=float, default=ClockConfig.window_s,
+                    help="a fingertip host's clock is judged from its frames over this window")
+    ap.add_argument("--clock-max-lead-s", type=float, default=ClockConfig.max_lead_s,
+                    help="a fingertip frame further in the future than this is refused; a lead below it is taken "
+                         "as the host's clock offset and corrected (docs/multihost.md)")
     add_config_flags(ap)
     return ap
 
@@ -56,7 +67,9 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
         return 2
     try:
         cfg = config_from_args(args)
-    except ConfigError as exc:
+        clock_cfg = ClockConfig(window_s=args.clock_window_s, max_lead_s=args.clock_max_lead_s,
+                                deadband_s=min(ClockConfig.deadband_s, args.clock_max_lead_s)).validate()
+    except (ConfigError, ValueError) as exc:
         log.error("bad controller setting: %s", exc)
         return 2
     if bus is None:
@@ -68,7 +81,7 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
 
     stop = StopFlag().install()
     hb = Heartbeat(bus, args.name)
-    node = ControllerNode(bus, cfg, hb, request_wait_s=args.request_wait_s)
+    node = ControllerNode(bus, cfg, hb, request_wait_s=args.request_wait_s, clock_cfg=clock_cfg)
     notes = f"{realtime_setup(args.priority, args.cpu)}, {bus.safety_note}"
     if args.nice:
         try:

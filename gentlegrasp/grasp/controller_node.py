@@ -24,6 +24,7 @@ from typing import Any
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import now_utime
+from gentlegrasp.comms.clocksync import ClockConfig
 from gentlegrasp.comms.fastcodec import FixedCodec
 from gentlegrasp.node.runtime import Heartbeat, RateKeeper, StopFlag
 
@@ -61,10 +62,11 @@ class ControllerNode:
     """One grasp controller on one bus: subscribes its inputs, steps once per call of step()."""
 
     def __init__(self, bus: Any, cfg: ControllerConfig, hb: Heartbeat, request_wait_s: float = 0.5,
-                 clock: Callable[[], int] = now_utime, mono: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], int] = now_utime, mono: Callable[[], float] = time.monotonic,
+                 clock_cfg: ClockConfig | None = None) -> None:
         self.bus, self.hb, self.clock = bus, hb, clock
         self.request_wait_s = request_wait_s
-        self.cache = InputCache(cfg.clock_tolerance_s, clock=clock)
+        self.cache = InputCache(cfg.clock_tolerance_s, clock=clock, clock_cfg=clock_cfg)
         for ch in channels.TACTILE_CHANNELS:
             bus.subscribe(ch, msgs.tactile_state_t, self.cache.on_tactile)
         bus.subscribe(channels.HAND_STATE, FixedCodec(msgs.hand_state_t), self.cache.on_hand, queue=100)
@@ -75,7 +77,8 @@ class ControllerNode:
         self.counters.update(cycles=0, lagging=0, commands=0, **{v: 0 for v in SAFETY_COUNTERS.values()})
         self.seq = 0
         self._prev_flags: frozenset[int] = frozenset()
-        self._prev_status: tuple[int, int, int] | None = None
+        self._prev_status: tuple[int, int, int, str] | None = None
+        self._clock_note = ""  # what the fingertip hosts' clocks look like ("": all agree)
         self._mono = mono
         self.default_at = mono() + max(0.0, request_wait_s)  # no request by then: OPEN
         self._default_logged = False
@@ -104,7 +107,9 @@ class ControllerNode:
             counters[SAFETY_COUNTERS[code]] += 1
         self._prev_flags = y.safety_flags
         hb.events = cycles
-        status = (int(y.initialized), x.mode, y.safety)
+        if now >= hb.due_utime:
+            self._clock_note = cache.clock_check(self._mono())
+        status = (int(y.initialized), x.mode, y.safety, self._clock_note)
         if status != self._prev_status or now >= hb.due_utime:  # the counters go out with each heartbeat
             counters["cycles"] = cycles
             counters["lagging"] = lagging
@@ -118,7 +123,7 @@ class ControllerNode:
             else:
                 state = msgs.heartbeat_t.DEGRADED
                 detail = f"mode {MODE_NAMES[x.mode]}: {SAFETY_NAMES[y.safety]}"
-            hb.set(state, detail)
+            hb.set(state, f"{detail}; {self._clock_note}" if self._clock_note else detail)
         if now >= hb.due_utime:
             hb.send(now)
         return x, y

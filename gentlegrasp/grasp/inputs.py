@@ -9,7 +9,8 @@ from collections.abc import Callable
 
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import now_utime
-from gentlegrasp.comms.channels import N_FINGERS
+from gentlegrasp.comms.channels import FINGERS, N_FINGERS
+from gentlegrasp.comms.clocksync import ClockConfig, ClockWatch
 from gentlegrasp.comms.estop import EstopLatch
 
 from .control import GRASP, HOLD, MODE_NAMES, OPEN, RELEASE, ControlInputs
@@ -25,9 +26,11 @@ class InputCache:
     finger re-referenced during a grasp counts as missing until the grasp ends, and a grasp request
     with an unknown mode or an implausible setpoint is rejected."""
 
-    def __init__(self, clock_tolerance_s: float = 0.02, clock: Callable[[], int] = now_utime) -> None:
+    def __init__(self, clock_tolerance_s: float = 0.02, clock: Callable[[], int] = now_utime,
+                 clock_cfg: ClockConfig | None = None) -> None:
         self.future_us = int(clock_tolerance_s * 1e6)  # a utime further ahead of its arrival is implausible
         self.clock = clock  # utime now (a replay gives the log's)
+        self.clocks = ClockWatch(FINGERS, clock_cfg)  # each fingertip's host clock
         self.deformation = [0.0] * N_FINGERS
         self.tactile_utimes = [0] * N_FINGERS
         self.position = 0.0
@@ -61,11 +64,16 @@ class InputCache:
             return self._reject(f"{channel} frame claiming finger {msg.finger}")
         if not math.isfinite(msg.deformation):
             return self._reject(f"{channel} frame with deformation {msg.deformation}")
-        if self._from_future(msg.utime, recv):
-            return self._reject(f"{channel} frame {(msg.utime - recv) * 1e-3:.0f} ms in the future (clock skew?)")
-        if msg.utime < self.tactile_utimes[i]:
+        clock = self.clocks[i]
+        if recv > 0 and not clock.observe(int(msg.utime) + max(0, int(msg.processing_us)), recv):
+            return self._reject(f"{channel} frame {(msg.utime - recv) * 1e-3:.0f} ms in the future (its host's clock "
+                                f"is further ahead than --clock-max-lead-s {clock.cfg.max_lead_s:g})")
+        utime = clock.correct(int(msg.utime))  # on this host's clock
+        if self._from_future(utime, recv):
+            return self._reject(f"{channel} frame {(utime - recv) * 1e-3:.0f} ms in the future (clock skew?)")
+        if utime < self.tactile_utimes[i]:
             return  # an older frame arriving late: keep the newest
-        if self.episode_start and msg.reference_utime > self.episode_start:
+        if self.episode_start and clock.correct(int(msg.reference_utime)) > self.episode_start:
             # The reference was retaken while the hand held the object (a restarted sensor, a
             # re-reference request): this finger's Delta now reads against a deformed reference, low, and
             # the PI would squeeze the object harder to make up for it. The finger counts as missing
@@ -77,8 +85,16 @@ class InputCache:
                             "(no closing) until the grasp ends", channel)
             return
         self.deformation[i] = float(msg.deformation)
-        self.tactile_utimes[i] = int(msg.utime)
+        self.tactile_utimes[i] = utime
         self.counters["tactile_frames"] += 1
+
+    def clock_check(self, mono_now: float) -> str:
+        """Each fingertip host's clock into the counters and the log; the heartbeat's note ("": all agree)."""
+        counters, lines, note = self.clocks.report(mono_now, "TACTILE_{NAME}")
+        self.counters.update(counters)
+        for line in lines:
+            log.warning("%s", line)
+        return note
 
     def on_hand(self, msg, _channel: str, recv: int) -> None:
         if self._from_future(msg.utime, recv):
