@@ -526,7 +526,7 @@ def test_launch_runs_the_bridge_only_when_asked():
         return r.stdout
 
     assert not re.search(r"^foxglove_bridge ", listed(), re.M)
-    assert re.search(r"^foxglove_bridge .*tools/foxglove_bridge.py --port", listed("--with", "foxglove_bridge"), re.M)
+    assert re.search(r"^foxglove_bridge .*-m tools.foxglove_bridge --port", listed("--with", "foxglove_bridge"), re.M)
     r = subprocess.run([sys.executable, "launch.py", "--list", "--with", "nosuch"], cwd=ROOT, capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2 and "nosuch" in r.stderr

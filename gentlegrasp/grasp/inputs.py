@@ -88,9 +88,11 @@ class InputCache:
         self.tactile_utimes[i] = utime
         self.counters["tactile_frames"] += 1
 
-    def clock_check(self, mono_now: float) -> str:
-        """Each fingertip host's clock into the counters and the log; the heartbeat's note ("": all agree)."""
-        counters, lines, note = self.clocks.report(mono_now, "TACTILE_{NAME}")
+    def clock_check(self, mono_now: float | None = None) -> str:
+        """Each fingertip host's clock into the counters and the log; the heartbeat's note ("": all agree).
+        mono_now: time.monotonic() unless given (a replay gives its own)."""
+        counters, lines, note = self.clocks.report(time.monotonic() if mono_now is None else mono_now,
+                                                   "TACTILE_{NAME}")
         self.counters.update(counters)
         for line in lines:
             log.warning("%s", line)
