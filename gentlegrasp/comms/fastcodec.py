@@ -5,7 +5,7 @@ a message here; at three messages a millisecond across the controller and the dr
 per cent of a core. A message whose fields are all fixed-size primitives is one struct layout: its
 8-byte fingerprint, then each field big-endian, arrays expanded. FixedCodec builds that layout from the
 generated class's own field tables (__slots__, __typenames__, __dimensions__), so it cannot drift from
-the .lcm definition, and produces exactly lcm-gen's bytes (tests/test_fastcodec.py checks both ways).
+the .lcm definition, and produces exactly lcm-gen's bytes (tests/comms/test_fastcodec.py checks both ways).
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ PHASE_NAMES = {
 PALM_UP = (0.0, 0.0, 0.0)  # tool z (the palm normal) along base +z
 # Palm down: turned 180 degrees about a horizontal axis 45 degrees between base x and y. About base x
 # itself, the carry's straight line from most handover poses passes the wrist singularity (on a UR a
-# protective stop; tests/test_executive.py scans the handover region): from 30 degrees on, none does.
+# protective stop; tests/handover/test_executive.py scans the handover region): from 30 degrees on, none does.
 PALM_DOWN = (np.pi * np.sqrt(0.5), np.pi * np.sqrt(0.5), 0.0)
 
 

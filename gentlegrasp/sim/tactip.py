@@ -326,7 +326,7 @@ class TacTipRenderer:
 
 # Delta of the default simulated sensor (TacTipConfig(), sim_preprocess_config, reference = mean of 5
 # frames) at a central contact, mean of 8 noisy frames: `tools/bench_tactile.py --calibrate` prints it.
-# tests/test_tactip.py re-renders points of it, so a renderer change that moves the curve fails there.
+# tests/sim/test_tactip.py re-renders points of it, so a renderer change that moves the curve fails there.
 _CURVE = (  # (indentation mm, Delta)
     (0, 0.0044), (0.1, 0.0051), (0.2, 0.0078), (0.3, 0.0136), (0.4, 0.0232), (0.5, 0.0384),
     (0.6, 0.0534), (0.7, 0.0722), (0.8, 0.0941), (0.9, 0.1182), (1, 0.1452), (1.25, 0.2133),

@@ -16,7 +16,7 @@ from gentlegrasp.grasp.inputs import InputCache
 from gentlegrasp.grasp.node_replay import INPUT_CHANNELS, replay_controller_node
 from gentlegrasp.logs import iter_messages
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 FIXTURE = ROOT / "tests" / "fixtures" / "grasp_node.mcap"
 
 

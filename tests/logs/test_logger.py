@@ -300,7 +300,7 @@ def test_bad_regex_and_help(procs, tmp_path):
         out, _ = p.communicate(timeout=20)
         assert p.returncode == 2 and "regex" in out.decode() and "Traceback" not in out.decode(), out
         assert not (tmp_path / f"x{opt}.mcap").exists()  # bad configuration: no file
-    r = subprocess.run([sys.executable, "-m", "procs.logger", "--help"], cwd=Path(__file__).resolve().parent.parent,
+    r = subprocess.run([sys.executable, "-m", "procs.logger", "--help"], cwd=Path(__file__).resolve().parents[2],
                        capture_output=True, text=True)
     assert r.returncode == 0 and "--rotate-mb" in r.stdout and "--flush-s" in r.stdout
 

@@ -23,7 +23,7 @@ from gentlegrasp.sim.aruco_render import MarkerRenderer
 from gentlegrasp.vision.aruco import CameraModel, make_detector
 from gentlegrasp.vision.calibration import load_calibration
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ("-m", "procs.aruco_tracker")
 
 

@@ -21,7 +21,7 @@ from gentlegrasp.comms.channels import TYPES_BY_NAME
 from gentlegrasp.hand import qbproto as qb
 from gentlegrasp.system.profile import ProfileError, parse_profile
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 TYPES = sorted(TYPES_BY_NAME.values(), key=lambda t: t.__name__)
 FINGERPRINTS = [t._get_packed_fingerprint() for t in TYPES]
 

@@ -17,7 +17,7 @@ from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.grasp.control import GRASP, HOLD, OPEN, SAFE_ESTOP, SAFE_OK, SAFE_STALE_TACTILE
 from gentlegrasp.grasp.inputs import InputCache
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ("-m", "procs.grasp_controller")
 
 

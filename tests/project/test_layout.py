@@ -54,3 +54,13 @@ def test_imports_only_go_down_and_the_core_never_imports_sim() -> None:
             if LAYERS.index(theirs) > LAYERS.index(own):
                 wrong.append(f"{rel}.py:{line} ({own}) imports {mod} ({theirs})")
     assert wrong == [], "imports going up the stack:\n" + "\n".join(wrong)
+
+
+def test_tests_mirror_the_packages() -> None:
+    """Every test file sits in tests/<subpackage>/, or in faults/, whole/ or project/ (README, "Layout")."""
+    tests = Path(__file__).resolve().parents[1]
+    allowed = set(LAYERS) | {"faults", "whole", "project"}
+    stray = sorted(str(p.relative_to(tests)) for p in tests.rglob("test_*.py") if p.parent.name not in allowed
+                   or p.parent.parent != tests)
+    assert stray == [], f"test files outside tests/<package>/: {stray}"
+    assert (tests / "whole").is_dir() and any((tests / "whole").glob("test_*.py"))

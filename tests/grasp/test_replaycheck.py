@@ -16,7 +16,7 @@ from gentlegrasp.grasp.replaycheck import replay
 from gentlegrasp.logs import LogWriter, iter_messages
 from tools import make_fixtures, replay_check
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 FIXTURES = sorted((ROOT / "tests" / "fixtures").glob("*.mcap"))
 
 

@@ -27,7 +27,7 @@ from gentlegrasp.tactile.sensor import (
 from gentlegrasp.vision.camera import Preprocess
 
 SCRIPT = ("-m", "procs.tactile_sensor")
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 # -- pure logic ----------------------------------------------------------------------------------------
 

@@ -16,7 +16,7 @@ from gentlegrasp.comms.bus import Bus
 from gentlegrasp.comms.channels import ESTOP, HEARTBEAT, PROCESS_TABLE
 from gentlegrasp.system.profile import ProfileError, load_profile, parse_profile
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 PROFILE = """
 [profile]

@@ -16,7 +16,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp import logs as ml
 from gentlegrasp.comms.bus import now_utime
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def lcmlog(*args: str) -> subprocess.CompletedProcess:

@@ -15,14 +15,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rtde_control  # noqa: F401  (ur-rtde is a dependency: a missing one fails here, not skips)
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.arm import ur5
 from gentlegrasp.comms.bus import Bus
 from gentlegrasp.comms.channels import HANDOVER_STATUS
 from gentlegrasp.handover.executive import ExecutiveConfig
-
-pytest.importorskip("rtde_control")
 
 S = msgs.handover_status_t
 HOME_Q = np.array([-0.325085, -1.703243, 4.177581, -0.903542, -1.570796, -1.245711])  # sim.toml: TCP at home

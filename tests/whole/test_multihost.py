@@ -20,7 +20,7 @@ from gentlegrasp.grasp.control import SAFE_MISSING_SENSOR, SAFE_OK, GraspControl
 from gentlegrasp.grasp.inputs import InputCache
 from gentlegrasp.system.profile import ProfileError, hosts, load_profile, parse_profile
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 RING = channels.FINGERS.index("ring")
 
 

@@ -32,7 +32,7 @@ from gentlegrasp.handover import geometry as ho
 from gentlegrasp.logs import LogWriter, iter_messages, read_metadata
 from gentlegrasp.viz import views as viz
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SCENE_LOG = ROOT / "tests" / "fixtures" / "handover_scene.mcap"
 LAYOUT = ROOT / "docs" / "foxglove-layout.json"
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk servers speak: the ws-protocol v1 messages under a new name

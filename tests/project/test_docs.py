@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 # Phrases of a work diary (people, work sessions, stories of what was tried); docs say what holds now and
 # keep the reasons of a decision in docs/decisions/, the history in commit bodies.
@@ -37,7 +37,7 @@ def test_no_development_diary_in_docs_comments_or_help() -> None:
         for n, line in enumerate(f.read_text().splitlines(), 1):
             if DIARY.search(line) and f.name != "test_docs.py":
                 hits.append(f"{f.relative_to(ROOT)}:{n}: {line.strip()}")
-    assert not hits, "diary phrases (see tests/test_docs.py):\n" + "\n".join(hits)
+    assert not hits, "diary phrases (see tests/project/test_docs.py):\n" + "\n".join(hits)
 
 
 def test_every_decision_record_is_listed_and_has_its_sections() -> None:

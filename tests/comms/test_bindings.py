@@ -7,7 +7,7 @@ from pathlib import Path
 
 from tools import gen_lcm
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_committed_bindings_match_fresh_generation(tmp_path: Path) -> None:

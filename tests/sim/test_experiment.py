@@ -17,7 +17,7 @@ from gentlegrasp.sim.objects import object_by_id
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, World
 from tools import experiment as tool
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 FAST = ex.TrialConfig(hold_s=1.0)

@@ -13,7 +13,7 @@ import pytest
 from gentlegrasp.comms import channels
 from gentlegrasp.logs import iter_messages
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 CORE = [
     *channels.TACTILE_CHANNELS, channels.HAND_STATE, channels.HAND_COMMAND, channels.GRASP_STATE,
     channels.GRASP_REQUEST, channels.ARUCO_MARKERS, channels.HANDOVER_TARGET, channels.ARM_STATE,

@@ -19,7 +19,7 @@ from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import HAND_STATE, HEARTBEAT, PROCESS_TABLE
 from gentlegrasp.system import monitorstats as ms
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 # ---------------------------------------------------------------------------------------------
 # statistics
