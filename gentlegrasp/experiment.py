@@ -39,6 +39,7 @@ from gentlegrasp.control import GRASP, OPEN, ControlInputs, ControllerConfig, Co
 from gentlegrasp.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 from gentlegrasp.handsafety import HandSafety, HandSafetyConfig
 from gentlegrasp.plant import NUM_FINGERS
+from gentlegrasp.sim.model import SensorPath, sim_model
 from gentlegrasp.sim.objects import ObjectSpec
 from gentlegrasp.sim.scene import PLACED, Operator, SceneConfig
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, FALLING, STATE_NAMES, HandMotion, World
@@ -74,9 +75,9 @@ class TactileConfig:
 
     rate_hz: float = 30.0  # camera frame rate (paper: 30 fps)
     contact_rate_hz: float = 200.0  # how often the world publishes the contact state (SIM_CONTACT)
-    # capture -> controller: render + preprocess + SSIM (~2.5 ms on the 2-core VM) + LCM; measured in
-    # the live system from tactile_state_t.processing_us (docs/experiments.md)
-    latency_s: float = 0.004
+    # capture stamp -> controller, mean; None = the model's sensor path (gentlegrasp.sim.model.SensorPath:
+    # 4 ms in the ideal model, the live pipeline's render + preprocess + SSIM + LCM)
+    latency_s: float | None = None
     image_size: int = 256  # sensor image side (the calibration belongs to 256)
     rings: int = 8
     # An untouched tip renders the same clean image every frame; only the camera noise differs. Its
@@ -87,6 +88,7 @@ class TactileConfig:
 @dataclass(frozen=True)
 class TrialConfig:
     dt_s: float = 0.001  # lockstep: world, hand link and controller
+    model: str = "ideal"  # gentlegrasp.sim.model.MODELS: the physics and the sensor path
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     hand_safety: HandSafetyConfig = field(default_factory=HandSafetyConfig)
     tactile: TactileConfig = field(default_factory=TactileConfig)
@@ -113,8 +115,11 @@ class FingerSensors:
 
     _renderers: dict[tuple[int, int], tuple[TacTipRenderer, Preprocess]] = {}
 
-    def __init__(self, cfg: TactileConfig, seed: int, t0: float = 0.0) -> None:
+    def __init__(self, cfg: TactileConfig, seed: int, t0: float = 0.0, path: SensorPath | None = None) -> None:
         self.cfg = cfg
+        path = path or SensorPath()
+        self.path = path
+        self.latency_s = path.processing_s if cfg.latency_s is None else cfg.latency_s
         key = (cfg.rings, cfg.image_size)
         if key not in FingerSensors._renderers:  # the renderer is a pure function of its config: share it
             tip = TacTipConfig(rings=cfg.rings)
@@ -124,6 +129,17 @@ class FingerSensors:
         phase_rng = np.random.default_rng([seed, 2])
         self.period = 1.0 / cfg.rate_hz
         self.next_t = [t0 + float(p) for p in phase_rng.uniform(0.0, self.period, NUM_FINGERS)]
+        # the sensor path's randomness (its own stream: the ideal path draws nothing from it)
+        self.path_rng = np.random.default_rng([seed, 4])
+        self.periods = [self.period] * NUM_FINGERS
+        if path.rate_tolerance > 0:
+            self.periods = [self.period * (1.0 + float(e)) for e in
+                            self.path_rng.uniform(-path.rate_tolerance, path.rate_tolerance, NUM_FINGERS)]
+        if path.processing_sd_s > 0:
+            k = (self.latency_s / path.processing_sd_s) ** 2
+            self._gamma = (k, self.latency_s / k)
+        else:
+            self._gamma = None
         self.cams = [SimulatedCamera(renderer, pre, rng=np.random.default_rng([seed, 1, i]))
                      for i in range(NUM_FINGERS)]
         self.sensors = [TactileSensor() for _ in range(NUM_FINGERS)]
@@ -150,14 +166,32 @@ class FingerSensors:
         reading = self.sensors[i].on_frame(frame.image, frame.utime, t)
         return None if reading is None else float(reading.deformation)
 
-    def poll(self, t: float, contacts: list) -> None:
-        """Capture every frame due by t from the contact state `contacts` (the world's last publication),
-        and deliver the readings that have arrived by t."""
+    def _delay(self) -> float:
+        """Capture stamp -> controller for one frame."""
+        path = self.path
+        if self._gamma is None:
+            d = self.latency_s
+        else:
+            d = float(self.path_rng.gamma(*self._gamma))
+        if path.poll_period_s > 0:
+            d += float(self.path_rng.uniform(0.0, path.poll_period_s))
+        return d
+
+    def poll(self, t: float, contacts, history=None) -> None:
+        """Capture every frame due by t from the contact state `contacts` (the world's last publication,
+        or, with the camera's exposure latency, the one in `history` (time, contacts) that old), and
+        deliver the readings that have arrived by t."""
+        path = self.path
         for i in range(NUM_FINGERS):
             if t + 1e-9 >= self.next_t[i]:
                 tc = self.next_t[i]
-                self.next_t[i] += self.period
-                fc = contacts[i]
+                step = self.periods[i]
+                if path.frame_interval_sd_s > 0:
+                    step += float(self.path_rng.normal(0.0, path.frame_interval_sd_s))
+                self.next_t[i] += max(0.5 * self.period, step)
+                if path.drop_probability > 0 and self.path_rng.random() < path.drop_probability:
+                    continue
+                fc = contacts[i] if history is None else _seen(history, tc - path.exposure_latency_s)[i]
                 if fc.in_contact or not self.bank[i]:
                     d = self._frame(i, _contact(fc), tc)
                 else:
@@ -165,11 +199,30 @@ class FingerSensors:
                     d = bank[int(self.pick.integers(len(bank)))]
                 self.frames += 1
                 if d is not None:
-                    self.pending.append((tc + self.cfg.latency_s, i, d, EPOCH_US + int(round(tc * 1e6))))
+                    self.pending.append((tc + self._delay(), i, d, EPOCH_US + int(round(tc * 1e6))))
+        if self._gamma is not None or path.poll_period_s > 0:  # jitter may reorder arrivals
+            ready = [x for x in self.pending if x[0] <= t + 1e-9]
+            if ready:
+                self.pending = deque(x for x in self.pending if x[0] > t + 1e-9)
+                for _, i, d, u in sorted(ready):
+                    if u >= self.utimes[i]:
+                        self.deformation[i], self.utimes[i] = d, u
+            return
         while self.pending and self.pending[0][0] <= t + 1e-9:
             _, i, d, u = self.pending.popleft()
             if u >= self.utimes[i]:
                 self.deformation[i], self.utimes[i] = d, u
+
+
+def _seen(history, t: float):
+    """The newest contact state published at or before t (the oldest kept if none is that old)."""
+    best = history[0][1]
+    for ts, c in history:
+        if ts <= t + 1e-9:
+            best = c
+        else:
+            break
+    return best
 
 
 def _contact(fc) -> Contact:
@@ -283,15 +336,22 @@ class Rig:
                  sensor_seed: int | None = None) -> None:
         self.cfg = cfg
         self.spec = spec
-        self.world = World(spec, seed=world_seed(seed))
+        model = sim_model(cfg.model)
+        self.model = model
+        self.world = World(spec, seed=world_seed(seed), plant_params=model.plant, params=model.world)
         self.ctl = GraspController(cfg.controller)
         self.safety = HandSafety(cfg.hand_safety)
-        self.sensors = FingerSensors(cfg.tactile, seed if sensor_seed is None else sensor_seed)
+        self.sensors = FingerSensors(cfg.tactile, seed if sensor_seed is None else sensor_seed, path=model.sensor)
         self.t = 0.0
         self.tick = 0
         self.dt = cfg.dt_s
         self.contact_every = max(1, int(round(1.0 / (cfg.tactile.contact_rate_hz * self.dt))))
         self.contacts = self.world.finger_contacts()
+        # what the cameras see lags the world by their exposure latency: keep that much of SIM_CONTACT
+        self.history: deque | None = None
+        if model.sensor.exposure_latency_s > 0:
+            keep = int(math.ceil(model.sensor.exposure_latency_s * cfg.tactile.contact_rate_hz)) + 3
+            self.history = deque([(0.0, self.contacts)], maxlen=keep)
         self.mode = OPEN
         self.out: ControlOutput | None = None
         self.events: list[tuple[float, str, str]] = []
@@ -305,6 +365,8 @@ class Rig:
         now = EPOCH_US + int(round(t * 1e6))
         if self.tick % self.contact_every == 0:
             self.contacts = w.finger_contacts()
+            if self.history is not None:
+                self.history.append((t, self.contacts))
         # Hand driver: measure, decide the reference from that measurement and the newest command.
         pos = p.encoders()[0]
         cur = p.currents_ma()[0]
@@ -317,7 +379,7 @@ class Rig:
             p.set_reference(d.reference)
         # Sensors, then the controller (its command goes out on the next cycle).
         s = self.sensors
-        s.poll(t, self.contacts)
+        s.poll(t, self.contacts, self.history)
         self.out = out = self.ctl.step(ControlInputs(
             now_utime=now, deformation=tuple(s.deformation), tactile_utimes=tuple(s.utimes), position=pos,
             hand_utime=now, current_ma=cur, mode=self.mode))
@@ -548,7 +610,7 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
         if rig.tick % object_every == 0 and op.phase == PLACED:
             holds = w.in_hand and w.object_truth().total_force_n > 0 and w.grip_margin_n > 0
         if op.step(dt, tcp, float(np.linalg.norm(arm.speed[:3])), holds) == "place":
-            w.place_in_hand()
+            w.place_in_hand(handover=True)
             placement = w.events[-1].detail if w.events and w.events[-1].kind == "placed" else "placed"
         rig.step(arm.motion())
         if w.state in (DEPOSITED, DROPPED):

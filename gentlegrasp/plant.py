@@ -16,6 +16,11 @@ Model (see docs/physics.md):
   currents on small objects) + tendon load proportional to the summed link forces. The firmware
   current limit caps it: the motor stalls where the load current reaches the limit (and yields back
   if the load rises above it).
+- Tendon friction (off by default, on in the calibrated model, gentlegrasp.sim.model): the tendon slides
+  through its routing only when the motor side's tension exceeds the fingers' side by the friction,
+  a fixed fraction of the tension (capstan friction). Between the two edges the motor only stretches
+  the tendon: a play of tension-dependent width between the motor position and the position that
+  drives the fingers, and a motor current between (1 - f) and (1 + f) times the fingers' load.
 """
 
 from __future__ import annotations
@@ -76,6 +81,14 @@ class SoftHandParams:
     encoder2_scale: float = 1.002
     # [assumed] time constant of the firmware's current estimate (second current channel), s.
     current_estimate_tau_s: float = 0.02
+    # Tendon friction (docs/physics.md, "Calibrated model"); all 0 = a frictionless tendon.
+    # f: share of the tendon's tension lost to friction in its routing, in each direction (capstan friction
+    # proportional to tension); the motor current swings between (1 - f) and (1 + f) x the fingers' load.
+    tendon_friction: float = 0.0
+    # play between the motor and the fingers' drive, ticks: gearbox backlash, plus the tendon's stretch at
+    # the friction limit, which grows with the tension (ticks per 100 mA of load current).
+    tendon_backlash_ticks: float = 0.0
+    tendon_play_ticks_per_100ma: float = 0.0
     # Integration substep (the firmware loop runs at 5 kHz; 1 ms is stable for the gains above).
     max_substep_s: float = 0.001
     synergy_arr: np.ndarray = field(init=False, repr=False)
@@ -85,6 +98,8 @@ class SoftHandParams:
             raise ValueError("max_ticks and closure_time_s must be positive")
         if self.current_limit_ma <= 0 or self.link_stiffness_n <= 0:
             raise ValueError("current_limit_ma and link_stiffness_n must be positive")
+        if not 0.0 <= self.tendon_friction < 1.0 or self.tendon_backlash_ticks < 0 or self.tendon_play_ticks_per_100ma < 0:
+            raise ValueError("tendon friction must be in [0, 1) and its play >= 0")
         if len(self.synergy) != NUM_FINGERS:
             raise ValueError(f"synergy needs {NUM_FINGERS} values, got {len(self.synergy)}")
         self.synergy_arr = np.asarray(self.synergy, dtype=float)
@@ -250,10 +265,12 @@ class SoftHandPlant:
         self.reference = 0.0
         self.motor_position = 0.0
         self.motor_velocity = 0.0  # ticks/s
+        self.tendon_position = 0.0  # ticks: the position that drives the fingers (= motor without tendon play)
         self.finger_closure = np.zeros(NUM_FINGERS)
         self.finger_force = np.zeros(NUM_FINGERS)
         self.current_ma = 0.0
         self.current_estimate_ma = 0.0
+        self._half_width = 0.0  # tendon play at the last load (0 without tendon friction)
         self.stalled = False  # the current limit stopped the motor on the last substep
         self.time_s = 0.0
 
@@ -276,9 +293,30 @@ class SoftHandPlant:
         self._update_fingers()
 
     # -- physics ----------------------------------------------------------------------------------
+    def _play_half_width(self, load_ma: float) -> float:
+        """Half-width of the play between motor and tendon (ticks) at this load current."""
+        p = self.params
+        return p.tendon_backlash_ticks + p.tendon_play_ticks_per_100ma * max(0.0, load_ma) * 0.01
+
+    def _tendon_for(self, motor_ticks: float) -> float:
+        """Where the fingers' drive is when the motor is at motor_ticks: it moves only when the motor
+        pulls it past the edge of the play (at the present load)."""
+        hw = self._half_width
+        if hw <= 0.0:
+            return motor_ticks
+        return _clamp(self.tendon_position, motor_ticks - hw, motor_ticks + hw)
+
+    def _motor_side(self, load_ma: float, motor_ticks: float, tendon_ticks: float) -> float:
+        """Motor current for the fingers' load current: (1 +- f) at the edges of the play, in between
+        linear (the tendon's stretch)."""
+        f, hw = self.params.tendon_friction, self._half_width
+        if f == 0.0 or hw <= 0.0:
+            return load_ma
+        return load_ma * (1.0 + f * _clamp((motor_ticks - tendon_ticks) / hw, -1.0, 1.0))
+
     def _fingers_at(self, motor_ticks: float) -> tuple[np.ndarray, np.ndarray]:
         p = self.params
-        s = motor_ticks / p.max_ticks
+        s = self._tendon_for(motor_ticks) / p.max_ticks
         free = np.minimum(1.0, p.synergy_arr * s)
         return solve_link_equilibrium(free, p.link_stiffness_n, self.contact, guess=self.finger_closure)
 
@@ -292,7 +330,8 @@ class SoftHandPlant:
     def load_current_at(self, motor_ticks: float) -> float:
         """Static load current (mA, idle included) if the motor were at motor_ticks, object as now."""
         q, f = self._fingers_at(motor_ticks)
-        return self.params.idle_current_ma + self._load_current(q, f)
+        load = self._motor_side(self._load_current(q, f), motor_ticks, self._tendon_for(motor_ticks))
+        return self.params.idle_current_ma + load
 
     def _update_fingers(self) -> None:
         self.finger_closure, self.finger_force = self._fingers_at(self.motor_position)
@@ -311,7 +350,9 @@ class SoftHandPlant:
         p = self.params
         m0 = self.motor_position
         q0, f0 = self.finger_closure, self.finger_force
-        load0 = p.idle_current_ma + self._load_current(q0, f0)
+        fingers0 = self._load_current(q0, f0)
+        self._half_width = self._play_half_width(fingers0)
+        load0 = p.idle_current_ma + self._motor_side(fingers0, m0, self.tendon_position)
         self.stalled = False
         if not self.active or h == 0.0:
             # Motor off: the high-ratio gearbox holds the position; the fingers still respond to the object.
@@ -328,7 +369,7 @@ class SoftHandPlant:
         v = self.motor_velocity + dv
         m1 = _clamp(m0 + v * h, 0.0, float(p.max_ticks))
         q1, f1 = self._fingers_at(m1)
-        load1 = p.idle_current_ma + self._load_current(q1, f1)
+        load1 = p.idle_current_ma + self._motor_side(self._load_current(q1, f1), m1, self._tendon_for(m1))
         if load1 > p.current_limit_ma and m1 >= m0:
             # Current limit: the motor cannot hold more load; it stops (or is back-driven) where the load
             # current equals the limit, at most at the speed limit.
@@ -345,9 +386,10 @@ class SoftHandPlant:
                 m1 = float(_illinois(over, np.array([m_lo]), np.array([m1]), np.array([-h_lo]),
                                      np.array([lim - load1]), tol=1e-3, iters=40)[0])
             q1, f1 = self._fingers_at(m1)
-            load1 = p.idle_current_ma + self._load_current(q1, f1)
+            load1 = p.idle_current_ma + self._motor_side(self._load_current(q1, f1), m1, self._tendon_for(m1))
             self.stalled = True
         v = (m1 - m0) / h
+        self.tendon_position = self._tendon_for(m1)
         self.motor_position = m1
         self.motor_velocity = v
         self.finger_closure, self.finger_force = q1, f1

@@ -37,6 +37,7 @@ import numpy as np  # noqa: E402
 
 from gentlegrasp import experiment as ex  # noqa: E402
 from gentlegrasp.runtime import die_with_parent  # noqa: E402
+from gentlegrasp.sim.model import MODELS  # noqa: E402
 from gentlegrasp.sim.objects import CATEGORIES, ObjectSpec, load_objects, object_by_id  # noqa: E402
 
 CATEGORY_LABELS = {"rigid": "rigid", "household": "household", "soft": "soft", "fruit_veg": "fruit & veg",
@@ -692,7 +693,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="base seed; trial seed = base*1e5 + id*100 + trial")
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--jobs", type=int, default=1, help="batch worker processes")
-    ap.add_argument("--latency-ms", type=float, default=None, help="tactile capture -> controller latency")
+    ap.add_argument("--model", choices=sorted(MODELS), default="ideal",
+                    help="simulation model (gentlegrasp.sim.model): ideal, or calibrated against the real cell")
+    ap.add_argument("--latency-ms", type=float, default=None,
+                    help="tactile capture -> controller latency, mean (default: the model's sensor path)")
     ap.add_argument("--hold-s", type=float, default=None, help="exp1: hold after stable")
     ap.add_argument("--live-timeout", type=float, default=240.0, help="live: seconds per launch.py run")
     ap.add_argument("--no-figures", action="store_true")
@@ -709,7 +713,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     specs = parse_objects(a.objects)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = ex.TrialConfig()
+    cfg = ex.TrialConfig(model=a.model)
     if a.latency_ms is not None:
         cfg = replace(cfg, tactile=replace(cfg.tactile, latency_s=a.latency_ms / 1000.0))
     if a.hold_s is not None:
@@ -727,7 +731,7 @@ def main(argv: list[str] | None = None) -> int:
     write_csv(out / "trials.csv", results, a.mode)
     save_traces(out / "traces.npz", results)
     extra = {"wall_s": wall, "jobs": a.jobs if a.mode == "batch" else 1, "seed": a.seed, "machine": machine(),
-             "config": {"tactile_latency_s": cfg.tactile.latency_s, "tactile_rate_hz": cfg.tactile.rate_hz,
+             "config": {"model": cfg.model, "tactile_latency_s": cfg.tactile.latency_s, "tactile_rate_hz": cfg.tactile.rate_hz,
                         "untouched_bank": cfg.tactile.untouched_bank, "image_size": cfg.tactile.image_size,
                         "hold_s": cfg.hold_s, "dt_s": cfg.dt_s},
              "sim_s": float(sum(r.duration_s for r in results)),

@@ -15,6 +15,13 @@ A ContactModel (gentlegrasp.plant) built from an ObjectSpec and a placement:
   for small objects the fingers curl over, low for large ones touched from the side); s_i fades to
   zero once the object has moved delta_escape_i out (the tips have slid past its widest part).
 
+- The skin is viscoelastic when `viscoelastic_gain` > 0 (the calibrated model): a quasi-linear
+  viscoelastic law (Fung), F = F_e(p) + g (F_e(p) - F_e(x)) with the relaxed penetration x following p
+  with the time constant tau: stiffer by (1 + g) to a quick press, relaxing to the elastic law F_e at
+  rest, so under a constant pull of the links the skin creeps further in. The world advances x
+  (`relax`) after each plant step; within a step x is fixed, so the force stays non-decreasing in the
+  closure (what the plant's link solve needs).
+
 Pure and deterministic: the placement is drawn from a numpy Generator the caller seeds.
 """
 
@@ -158,6 +165,8 @@ class HandGeometry:
     escape_min_mm: float = 3.0
     # fingertip radius for the contact position on the tip, mm
     tip_radius_mm: float = 10.0
+    # the distance on the tip that contact_x = 1 stands for: the TacTip's outermost pin ring (8 x 1.1 mm)
+    tip_contact_scale_mm: float = 8.8
 
     def closure_at_size(self, finger: int, size_mm: float) -> float:
         """Closure at which finger's tip reaches an object of this size (under it)."""
@@ -301,7 +310,11 @@ class ObjectContact:
         placement: Placement | None = None,
         hand: HandGeometry | None = None,
         skin_force: Callable[[float], float] | None = None,
+        viscoelastic_gain: float = 0.0,
+        viscoelastic_tau_s: float = 1.0,
     ) -> None:
+        if viscoelastic_gain < 0 or not viscoelastic_tau_s > 0:
+            raise ValueError("viscoelastic gain must be >= 0 and its time constant > 0")
         self.spec = spec
         self.placement = placement or Placement.nominal(spec)
         self.hand = hand or HandGeometry()
@@ -316,6 +329,11 @@ class ObjectContact:
         self._travel = self.hand.travel_mm
         self._palm_c = np.array(self.hand.palm_contact_closure, dtype=float)
         self._lateral_sine: dict[bool, np.ndarray] = {}
+        # viscoelastic skin: per finger, the relaxed penetration x and the elastic force there F_e(x)
+        self.qlv_gain = float(viscoelastic_gain)
+        self.qlv_tau_s = float(viscoelastic_tau_s)
+        self._x = [0.0] * NUM_FINGERS
+        self._fx = [0.0] * NUM_FINGERS
 
     # -- geometry of the object's displacement ---------------------------------------------------
     @property
@@ -385,11 +403,19 @@ class ObjectContact:
         q_out, f_out = [0.0] * NUM_FINGERS, [0.0] * NUM_FINGERS
         obj0, palm0 = obj.force1(0.0), palm.force1(0.0)  # the spring not pressed (added as the array form does)
 
+        qg, fx = self.qlv_gain, self._fx
+
         def force(i: int, q: float) -> tuple[float, float]:  # (F, dF/dq) of finger i at closure q
             if on[i]:
                 p = q * travel + base[i] + appr[i]  # the order penetration_mm adds them in
+                if qg:
+                    fe = obj.force1(p)
+                    return max(0.0, fe + qg * (fe - fx[i])), (1.0 + qg) * obj.stiffness1(p) * travel
                 return obj.force1(p) + palm0, obj.stiffness1(p) * travel
             p = (q - palm_c[i]) * travel
+            if qg:
+                fe = palm.force1(p)
+                return max(0.0, fe + qg * (fe - fx[i])), (1.0 + qg) * palm.stiffness1(p) * travel
             return obj0 + palm.force1(p), palm.stiffness1(p) * travel
 
         for i in range(NUM_FINGERS):
@@ -417,9 +443,15 @@ class ObjectContact:
             f_out[i] = f if done else force(i, q)[0]
         return np.array(q_out), np.array(f_out)
 
+    def _viscous(self, fe: np.ndarray) -> np.ndarray:
+        """The viscoelastic force from the elastic one (identity for an elastic skin)."""
+        if not self.qlv_gain:
+            return fe
+        return np.maximum(0.0, fe + self.qlv_gain * (fe - np.asarray(self._fx)))
+
     def finger_forces(self, closure: np.ndarray) -> np.ndarray:
         p_obj, p_palm = self.penetration_mm(closure)
-        return self.object_spring.force_n(p_obj) + self.palm_spring.force_n(p_palm)
+        return self._viscous(self.object_spring.force_n(p_obj) + self.palm_spring.force_n(p_palm))
 
     def finger_forces_and_stiffness(self, closure: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Forces and dF/dq, for the plant's Newton solve."""
@@ -428,8 +460,41 @@ class ObjectContact:
         fp, kp = self.palm_spring.force_and_stiffness(p_palm)
         g = self.geometry
         on = g.on_object & self.present
-        dq = np.where(on, ko, kp) * self._travel
-        return fo + fp, dq
+        dq = np.where(on, ko, kp) * self._travel * (1.0 + self.qlv_gain)
+        return self._viscous(fo + fp), dq
+
+    def object_forces_and_stiffness(self, p_obj: list[float]) -> tuple[list[float], list[float]]:
+        """Force on the object and dF/dp (N/mm) per finger from its penetration into the object (scalar
+        lookups, for the world's load balance each step); 0 where a finger does not press."""
+        spring, g, fx = self.object_spring, self.qlv_gain, self._fx
+        f, k = [], []
+        for i, x in enumerate(p_obj):
+            if x > 0.0:
+                fe = spring.force1(x)
+                if g:
+                    f.append(max(0.0, fe + g * (fe - fx[i])))
+                    k.append((1.0 + g) * spring.stiffness1(x))
+                else:
+                    f.append(fe)
+                    k.append(spring.stiffness1(x))
+            else:
+                f.append(0.0)
+                k.append(0.0)
+        return f, k
+
+    def relax(self, closure: np.ndarray, h: float) -> None:
+        """Advance the viscoelastic skin by h seconds at these finger closures (no-op for an elastic skin)."""
+        if not self.qlv_gain:
+            return
+        p_obj, p_palm = self.penetration_mm(closure)
+        a = 1.0 - math.exp(-h / self.qlv_tau_s)
+        on = (self.geometry.on_object & self.present).tolist()
+        po, pp = p_obj.tolist(), p_palm.tolist()
+        for i in range(NUM_FINGERS):
+            target = po[i] if on[i] else pp[i]
+            x = self._x[i] + a * (max(0.0, target) - self._x[i])
+            self._x[i] = x
+            self._fx[i] = (self.object_spring if on[i] else self.palm_spring).force1(x) if x > 0.0 else 0.0
 
     def skin_indentation_mm(self, closure: np.ndarray) -> np.ndarray:
         """Fingertip skin indentation (the renderer's input), mm."""
@@ -459,8 +524,12 @@ class ObjectContact:
             self._lateral_sine[key] = cached
         return cached
 
-    def contact_position(self, closure: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Contact centre on each tip, (x along the finger -1 base .. +1 tip end, y across -1..1)."""
+    def contact_position(self, closure: np.ndarray, slip_xy_mm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Contact centre on each tip, (x along the finger -1 base .. +1 tip end, y across -1..1).
+
+        slip_xy_mm: how far the object has slid in the palm plane. Sliding without rolling moves the contact
+        over the tip by slip x R_tip / (R_tip + R_object) where the object is curved (round sections along
+        x, and along y for spheres, ellipsoids and clusters; flat faces and a cylinder's axis: not at all)."""
         g = self.geometry
         x0 = self.placement.x_mm
         on = g.on_object & self.present
@@ -468,4 +537,10 @@ class ObjectContact:
         cx = np.where(on, 0.8 * (g.support - 0.45) + x0 / 30.0 + 0.5 * frac, 0.8)
         reach = 0.5 * np.maximum(g.wrap_mm, 1.0) + self.hand.tip_radius_mm
         cy = np.where(on, 0.9 * g.lateral_mm / reach, 0.0)
+        if slip_xy_mm is not None and self.spec.shape != "box":
+            rt = self.hand.tip_radius_mm
+            lever = rt / (rt + 0.5 * np.maximum(g.wrap_mm, 1.0)) / self.hand.tip_contact_scale_mm
+            cx = cx + np.where(on, float(slip_xy_mm[0]) * lever, 0.0)
+            if self.spec.shape != "cylinder":
+                cy = cy + np.where(on, float(slip_xy_mm[1]) * lever, 0.0)
         return np.clip(cx, -1.0, 1.0), np.clip(cy, -1.0, 1.0)

@@ -75,6 +75,27 @@ class WorldParams:
     bin_floor_z: float = 0.0
     floor_z: float = 0.0
     operator_palm_m: tuple[float, float, float] = (0.55, 0.10, 0.30)
+    # -- what the calibrated model adds (gentlegrasp.sim.model; docs/physics.md). The defaults switch
+    # every one of them off, which is the ideal model.
+    # Skin viscoelasticity (quasi-linear, Fung): instantaneous stiffness (1 + gain) x the elastic law,
+    # relaxing with this time constant.
+    skin_viscoelastic_gain: float = 0.0
+    skin_viscoelastic_tau_s: float = 1.0
+    # Rate-dependent kinetic friction of the rubber-like skin: kinetic / static = kinetic_friction_ratio +
+    # this x log10(1 + v / slip_ref_speed); 0 = a constant kinetic friction (and a slip that, once friction
+    # holds again, dies away with slip_damping_s).
+    kinetic_friction_per_decade: float = 0.0
+    slip_ref_speed_mm_s: float = 1.0
+    # Partial slip of each contact (Cattaneo-Mindlin): the skin's shear grows as 1 - (1 - T/(mu N))^(2/3)
+    # towards 1.5 x its linear value at full slip, instead of linearly up to mu N.
+    mindlin_shear: bool = False
+    # The contact spot moves over the tip as the object slides (sliding without rolling: by the slip x
+    # R_tip / (R_tip + R_object) along a curved surface).
+    slip_moves_contact: bool = False
+    # The handover adds to the placement scatter (operator's hand and the arm's stop; added in quadrature).
+    handover_sd_x_mm: float = 0.0
+    handover_sd_y_mm: float = 0.0
+    handover_sd_yaw_deg: float = 0.0
 
 
 @dataclass
@@ -180,6 +201,17 @@ class ObjectTruth:
     load_n: np.ndarray  # load in the hand frame, N
 
 
+@dataclass
+class SlipEpisode:
+    """Ground truth of one slip: from the first step the object moved against the skin until it stopped
+    (end None while it slides, or when it left the hand sliding). Read only by scoring."""
+
+    onset_s: float
+    end_s: float | None = None
+    mm: float = 0.0
+    fell: bool = False
+
+
 @dataclass(frozen=True)
 class WorldEvent:
     time_s: float
@@ -225,6 +257,7 @@ class World:
         self.load_hand_n = np.zeros(3)
         self._palm_force = 0.0
         self._shear = np.zeros((NUM_FINGERS, 2))
+        self.slip_episodes: list[SlipEpisode] = []  # ground truth for scoring slip detection
         # Where the object waits before the handover; the live world sets it from its operator model.
         self.operator_position_m = np.asarray(self.params.operator_palm_m, dtype=float).copy()
         self._position = self.operator_position_m.copy()
@@ -233,17 +266,25 @@ class World:
         self._yaw = np.eye(3)
 
     # -- scenario ---------------------------------------------------------------------------------
-    def draw_placement(self) -> Placement:
+    def draw_placement(self, handover: bool = False) -> Placement:
+        """The seeded placement; a handover (the operator's hand meeting the arm's) scatters more."""
         p = self.params
         sd_y = p.placement_sd_y_mm + p.placement_sd_y_per_length * max(0.0, self.spec.extent_mm[1] - 60.0)
-        return Placement.draw(self.spec, self.rng, p.placement_sd_x_mm, sd_y, p.placement_sd_yaw_deg)
+        sd_x, sd_yaw = p.placement_sd_x_mm, p.placement_sd_yaw_deg
+        if handover:
+            sd_x, sd_y = math.hypot(sd_x, p.handover_sd_x_mm), math.hypot(sd_y, p.handover_sd_y_mm)
+            sd_yaw = math.hypot(sd_yaw, p.handover_sd_yaw_deg)
+        return Placement.draw(self.spec, self.rng, sd_x, sd_y, sd_yaw)
 
-    def place_in_hand(self, placement: Placement | None = None) -> Placement:
-        """The operator puts the object on the (open) hand's palm; placement drawn if not given."""
+    def place_in_hand(self, placement: Placement | None = None, handover: bool = False) -> Placement:
+        """The object is put on the (open) hand's palm; placement drawn if not given (with the handover's
+        extra scatter when the operator hands it over)."""
         if self.state not in (ON_OPERATOR, ON_TABLE):
             raise RuntimeError(f"cannot place: object is {STATE_NAMES[self.state]}")
-        pl = placement if placement is not None else self.draw_placement()
-        self.contact = ObjectContact(self.spec, pl, self.hand, self._skin_force)
+        pl = placement if placement is not None else self.draw_placement(handover)
+        p = self.params
+        self.contact = ObjectContact(self.spec, pl, self.hand, self._skin_force, p.skin_viscoelastic_gain,
+                                     p.skin_viscoelastic_tau_s)
         self._yaw = rotvec_matrix([0.0, 0.0, math.radians(pl.yaw_deg)])
         self.plant.set_contact(self.contact)
         self.state = IN_HAND
@@ -270,6 +311,8 @@ class World:
             self.plant.step(h)
             self._substep(h)
             self.time_s += h
+            if self.contact is not None and self.contact.qlv_gain:
+                self.contact.relax(self.plant.finger_closure, h)
 
     def _substep(self, h: float) -> None:
         if self.state in (IN_HAND, SLIPPING):
@@ -284,9 +327,7 @@ class World:
         c = self.contact
         q = self.plant.finger_closure
         p_obj, _ = c.penetration_mm(q)
-        spring = c.object_spring  # scalar lookups: the same numbers as force_and_stiffness, less overhead
-        f = [spring.force1(x) if x > 0.0 else 0.0 for x in p_obj.tolist()]
-        k = [spring.stiffness1(x) if x > 0.0 else 0.0 for x in p_obj.tolist()]
+        f, k = c.object_forces_and_stiffness(p_obj.tolist())  # scalar lookups, less overhead than arrays
         return np.array(f), np.array(k), q
 
     def _in_hand(self, h: float) -> None:
@@ -374,17 +415,25 @@ class World:
 
         # --- slip ------------------------------------------------------------------------------
         was_slipping = self._slip_speed > 0.0
+        kinetic = self.kinetic_ratio(self._slip_speed)
         if util > 1.0 or was_slipping:
             if math.isfinite(util) and cap_lin > 0.0:
-                excess = (util - p.kinetic_friction_ratio) * cap_lin
+                excess = (util - kinetic) * cap_lin
             else:
                 excess = max(lin_n, m * p.gravity_m_s2 * 0.1)
             if util > 1.0 or excess > 0.0:
                 self._slip_speed = max(0.0, self._slip_speed + 1e3 * excess / m * h)  # mm/s
+            elif p.kinetic_friction_per_decade > 0.0:
+                # rate-dependent friction: friction now exceeds the demand and brakes the object to rest
+                self._slip_speed = max(0.0, self._slip_speed + 1e3 * excess / m * h)
             else:
                 self._slip_speed *= math.exp(-h / p.slip_damping_s)
                 if self._slip_speed < 0.5:
                     self._slip_speed = 0.0
+        if self._slip_speed > 0.0 and not was_slipping:
+            self.slip_episodes.append(SlipEpisode(self.time_s))
+        elif was_slipping and self._slip_speed <= 0.0 and self.slip_episodes:
+            self.slip_episodes[-1].end_s = self.time_s
         ds = self._slip_speed * h
         if ds > 0.0:
             direction = lin / lin_n if lin_n > 1e-9 else np.array([1.0, 0.0, 0.0])
@@ -392,6 +441,8 @@ class World:
             delta_new += ds * float(direction[2])
             self.slip_mm += ds
             self._episode_slip += ds
+            if self.slip_episodes:
+                self.slip_episodes[-1].mm += ds
             if self.state == IN_HAND:
                 self.state = SLIPPING
             if not self._slip_reported and self._episode_slip > p.slip_event_mm:
@@ -411,14 +462,28 @@ class World:
             # per finger, in scalars (the same operations as the array form, in the same order)
             k_skin = p.skin_shear_stiffness_n_per_mm
             rows = []
-            for fi in f.tolist():
-                s0, s1 = fi / f_tot * t0, fi / f_tot * t1
-                cap = mu * fi
-                mag = math.sqrt(s0 * s0 + s1 * s1)
-                if mag > cap:
-                    m = max(mag, 1e-12)
-                    s0, s1 = s0 * cap / m, s1 * cap / m
-                rows.append((s0 / k_skin, s1 / k_skin))
+            if p.mindlin_shear:
+                # partial slip: the traction a sliding contact transmits is the kinetic friction at its speed
+                limit = min(1.0, kinetic) if self._slip_speed > 0.0 else 1.0
+                for fi in f.tolist():
+                    s0, s1 = fi / f_tot * t0, fi / f_tot * t1
+                    cap = mu * fi
+                    mag = math.sqrt(s0 * s0 + s1 * s1)
+                    if cap <= 0.0 or mag <= 0.0:
+                        rows.append((0.0, 0.0))
+                        continue
+                    ratio = min(mag / cap, limit)
+                    disp = 1.5 * cap / k_skin * (1.0 - (1.0 - ratio) ** (2.0 / 3.0))  # Mindlin's tangential compliance
+                    rows.append((s0 / mag * disp, s1 / mag * disp))
+            else:
+                for fi in f.tolist():
+                    s0, s1 = fi / f_tot * t0, fi / f_tot * t1
+                    cap = mu * fi
+                    mag = math.sqrt(s0 * s0 + s1 * s1)
+                    if mag > cap:
+                        m = max(mag, 1e-12)
+                        s0, s1 = s0 * cap / m, s1 * cap / m
+                    rows.append((s0 / k_skin, s1 / k_skin))
             self._shear = np.array(rows)
         else:
             self._shear = np.zeros((NUM_FINGERS, 2))
@@ -436,7 +501,16 @@ class World:
             why = "slipped out" if out_slip else ("passed the fingertips" if out_tips else "nothing holds it")
             self._release(why)
 
+    def kinetic_ratio(self, speed_mm_s: float) -> float:
+        """Kinetic / static friction at a sliding speed (constant unless the friction is rate-dependent)."""
+        p = self.params
+        if p.kinetic_friction_per_decade <= 0.0:
+            return p.kinetic_friction_ratio
+        return p.kinetic_friction_ratio + p.kinetic_friction_per_decade * math.log10(1.0 + speed_mm_s / p.slip_ref_speed_mm_s)
+
     def _release(self, why: str) -> None:
+        if self._slip_speed > 0.0 and self.slip_episodes and self.slip_episodes[-1].end_s is None:
+            self.slip_episodes[-1].end_s, self.slip_episodes[-1].fell = self.time_s, True
         self.state = FALLING
         self._velocity = np.asarray(self.motion.velocity_m_s, dtype=float).copy()
         self.contact.present = False
@@ -486,7 +560,7 @@ class World:
         c = self.contact
         ind = c.skin_indentation_mm(q)
         on = c.object_touch(q)
-        cx, cy = c.contact_position(q)
+        cx, cy = c.contact_position(q, self.slip_xy_mm if self.params.slip_moves_contact else None)
         out = []
         for i in range(NUM_FINGERS):
             touching = bool(force[i] > 0.0)

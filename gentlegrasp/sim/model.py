@@ -1,0 +1,97 @@
+"""Named simulation models: "ideal" (the hand, skin, contact and sensors as first modelled) and
+"calibrated" (what the real cell has on top, each with its physical reason; docs/physics.md).
+
+A model is the parameter set of every simulated piece: the SoftHand plant (gentlegrasp.plant), the
+world's load and contact model (gentlegrasp.sim.world) and the tactile sensor path (camera, sensor
+computer, network) that batch runs emulate. The live world process takes the same name
+(`procs/sim_world.py --model`); there the sensor path is the real processes' own, except the camera's
+exposure-to-readout delay, which the world emulates by publishing the contact state that much late.
+
+Nothing here is fitted per object or per trial: one set of numbers for the 43 objects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from gentlegrasp.plant import SoftHandParams
+
+from .world import WorldParams
+
+
+@dataclass(frozen=True)
+class SensorPath:
+    """What lies between the fingertip and the controller's input, per camera frame."""
+
+    # scene -> frame in the sensor computer's memory, before its capture stamp: half the exposure plus
+    # the sensor's readout and the USB transfer. The stamp (tactile_state_t.utime) is taken after it, so
+    # no staleness check can see it.
+    exposure_latency_s: float = 0.0
+    # capture stamp -> the controller's input: decode, crop, resize, SSIM, network; mean and spread
+    # (gamma-distributed: never negative, a tail of slow frames).
+    processing_s: float = 0.004
+    processing_sd_s: float = 0.0
+    # the controller reads each sensor's newest value once a cycle of this period (uniform extra delay)
+    poll_period_s: float = 0.0
+    # frame timing: per-frame jitter of the interval, and each camera's own rate error (crystal)
+    frame_interval_sd_s: float = 0.0
+    rate_tolerance: float = 0.0
+    # a frame lost (the sensor computer busy, a USB hiccup)
+    drop_probability: float = 0.0
+
+
+@dataclass(frozen=True)
+class SimModel:
+    name: str
+    plant: SoftHandParams = field(default_factory=SoftHandParams)
+    world: WorldParams = field(default_factory=WorldParams)
+    sensor: SensorPath = field(default_factory=SensorPath)
+    summary: str = ""
+
+
+IDEAL = SimModel(
+    name="ideal",
+    summary="frictionless tendon, elastic skin, constant kinetic friction, 4 ms sensor path",
+)
+
+# Each number: docs/physics.md, "The calibrated model", has its physical reason and source.
+CALIBRATED = SimModel(
+    name="calibrated",
+    plant=SoftHandParams(
+        tendon_friction=0.10,  # tendon-pulley friction: 9-12 % of the force in the human hand's tendons
+        tendon_backlash_ticks=20.0,  # gearbox and spool backlash
+        tendon_play_ticks_per_100ma=50.0,  # the tendon's stretch at the friction limit, grows with tension
+    ),
+    world=WorldParams(
+        skin_viscoelastic_gain=0.4,  # printed rubber-like skin over silicone gel: strongly rate-dependent
+        skin_viscoelastic_tau_s=1.0,
+        kinetic_friction_per_decade=0.10,  # rubber friction rises with the log of the sliding speed
+        slip_ref_speed_mm_s=1.0,
+        mindlin_shear=True,
+        slip_moves_contact=True,
+        handover_sd_x_mm=5.0,  # the operator's unseen-hand placement and the arm's stop
+        handover_sd_y_mm=5.0,
+        handover_sd_yaw_deg=6.0,
+    ),
+    sensor=SensorPath(
+        exposure_latency_s=0.033,  # one frame at 30 fps: half the exposure + rolling readout + USB
+        processing_s=0.021,  # Raspberry Pi 4: grab, 1080p decode, crop, resize, SSIM; Pyro4 read
+        processing_sd_s=0.005,
+        poll_period_s=0.0035,  # the paper's control loop, 286 Hz, reads the Pyro4 objects each cycle
+        frame_interval_sd_s=0.001,
+        rate_tolerance=0.002,
+        drop_probability=0.01,
+    ),
+    summary="tendon friction and play, viscoelastic skin, rate-dependent friction with partial slip, "
+            "Pi/Pyro4 sensor path with latency and jitter, handover placement scatter",
+)
+
+MODELS: dict[str, SimModel] = {m.name: m for m in (IDEAL, CALIBRATED)}
+
+
+def sim_model(name: str) -> SimModel:
+    """The model of this name; KeyError naming the known ones otherwise."""
+    try:
+        return MODELS[name]
+    except KeyError:
+        raise KeyError(f"unknown model {name!r}; known: {', '.join(MODELS)}") from None
