@@ -49,14 +49,21 @@ def preview_channel(finger: str | int) -> str:
     return tactile_channel(finger).replace("TACTILE_", "TACTILE_PREVIEW_")
 
 
+def shear_channel(finger: str | int) -> str:
+    """TACTILE_SHEAR_<FINGER>: the pins' displacement field of the finger's frames."""
+    return tactile_channel(finger).replace("TACTILE_", "TACTILE_SHEAR_")
+
+
 TACTILE_THUMB, TACTILE_INDEX, TACTILE_MIDDLE, TACTILE_RING, TACTILE_LITTLE = (
     tactile_channel(f) for f in FINGERS
 )
 TACTILE_CHANNELS: tuple[str, ...] = tuple(tactile_channel(f) for f in FINGERS)
+SHEAR_CHANNELS: tuple[str, ...] = tuple(shear_channel(f) for f in FINGERS)
 TACTILE_REREFERENCE = "TACTILE_REREFERENCE"
 HAND_STATE = "HAND_STATE"
 HAND_COMMAND = "HAND_COMMAND"
 GRASP_STATE = "GRASP_STATE"
+GRASP_SLIP_STATE = "GRASP_SLIP_STATE"
 GRASP_REQUEST = "GRASP_REQUEST"
 ARUCO_MARKERS = "ARUCO_MARKERS"
 HANDOVER_TARGET = "HANDOVER_TARGET"
@@ -77,10 +84,13 @@ GROUPS: tuple[str, ...] = (MAIN, HAND_LOOP, SAFETY)  # the order is the UDP port
 _TABLE: list[Channel] = [
     *(Channel(tactile_channel(f), msgs.tactile_state_t, f"tactile_{f}", 30.0) for f in FINGERS),
     *(Channel(preview_channel(f), msgs.tactile_preview_t, f"tactile_{f}", 2.0) for f in FINGERS),
+    *(Channel(shear_channel(f), msgs.tactile_shear_t, f"tactile_{f}", 30.0) for f in FINGERS),
     Channel(TACTILE_REREFERENCE, msgs.tactile_rereference_t, "any (operator, executive)", 0),
     Channel(HAND_STATE, msgs.hand_state_t, "hand_driver", 1000.0, group=HAND_LOOP),
     Channel(HAND_COMMAND, msgs.hand_command_t, "grasp_controller", 1000.0, group=HAND_LOOP),
     Channel(GRASP_STATE, msgs.grasp_state_t, "grasp_controller", 1000.0, group=HAND_LOOP),
+    Channel(GRASP_SLIP_STATE, msgs.grasp_slip_state_t, "grasp_controller (--controller slip)", 1000.0,
+            group=HAND_LOOP),
     Channel(GRASP_REQUEST, msgs.grasp_request_t, "executive (or operator)", 0),
     Channel(ARUCO_MARKERS, msgs.aruco_markers_t, "aruco_tracker", 30.0),
     Channel(HANDOVER_TARGET, msgs.handover_target_t, "aruco_tracker", 30.0),

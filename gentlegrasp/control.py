@@ -149,6 +149,10 @@ class ControlInputs:
     mode: int = OPEN  # grasp_request_t mode requested
     setpoint: float | None = None  # mu setpoint requested (None: the config's)
     estop: bool = False  # ESTOP engaged
+    # Limits a supervising controller may add (gentlegrasp.slipcontrol); the paper's controller never sets
+    # them, and GRASP_STATE does not record them: the supervisor's own state message does.
+    no_open: bool = False  # the PI may not open the hand this cycle (its integrator does not wind up)
+    no_close: bool = False  # the PI and the approach may not close it
 
 
 @dataclass(frozen=True)
@@ -203,6 +207,11 @@ class GraspController:
 
     def reset(self) -> None:
         self._s = _State()
+
+    @property
+    def command(self) -> float:
+        """The command (ticks) the last step ended with."""
+        return self._s.command
 
     def can_resume_from(self, msg: Any) -> bool:
         """True when a recorded grasp_state_t fixes this controller's whole state, so that replay can
@@ -310,6 +319,11 @@ class GraspController:
                 demand, path = approach, "approach"
         else:
             demand, path = cmd, "hold"  # an unknown mode holds (the shell rejects them first)
+        wanted = demand  # what the PI asked for, before a supervisor's limit (for its integrator)
+        if x.mode == GRASP and pi_in_force and x.no_open and demand < cmd:
+            demand = cmd  # a supervisor holds the grip: the PI may not open (it keeps its integrator)
+        if x.mode == GRASP and x.no_close and demand > cmd:
+            demand = cmd
         if not (tactile_ok and hand_ok) and demand > cmd:
             demand, path, pi_in_force = cmd, "hold", False  # stale or missing data: no closing
         if SAFE_ESTOP in flags:
@@ -330,7 +344,7 @@ class GraspController:
 
         # Integrator: integrate when the PI is in force and unconstrained; otherwise track.
         if pi_in_force:
-            held_back = (demand - new) * e > 0 and abs(demand - new) > 1e-9
+            held_back = (wanted - new) * e > 0 and abs(wanted - new) > 1e-9
             integral = s.integral if held_back else i_next
             # back-calculation at the reference limits: the PI output may not pass them
             integral = min(max(integral, c.ref_min - c.kp_mu * e), c.ref_max - c.kp_mu * e)

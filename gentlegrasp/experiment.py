@@ -43,7 +43,9 @@ from gentlegrasp.sim.model import SensorPath, sim_model
 from gentlegrasp.sim.objects import ObjectSpec
 from gentlegrasp.sim.scene import PLACED, Operator, SceneConfig
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, FALLING, STATE_NAMES, HandMotion, World
+from gentlegrasp.slipcontrol import ShearInput, SlipConfig, SlipController
 from gentlegrasp.tactile import TactileSensor
+from gentlegrasp.tactile_shear import NO_SHEAR, ShearConfig, ShearReading, ShearSensor
 from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 from gentlegrasp.ur5 import HOME_Q, CartesianTrajectory, JointTrajectory, matrix_to_pose, pose_to_matrix
 from gentlegrasp.ur5 import fk as ur5_fk
@@ -56,6 +58,9 @@ EXEC_PHASES = {
     PH.IDLE: "idle", PH.APPROACH: "approach", PH.WAIT_OBJECT: "wait_object", PH.GRASP: "grasp",
     PH.CARRY: "carry", PH.RELEASE: "release", PH.RETURN: "return", PH.DONE: "done", PH.ABORTED: "aborted",
 }
+
+
+CONTROLLERS = ("paper", "slip")  # gentlegrasp.control.GraspController, gentlegrasp.slipcontrol.SlipController
 
 
 def world_seed(trial_seed: int) -> int:
@@ -83,6 +88,8 @@ class TactileConfig:
     # An untouched tip renders the same clean image every frame; only the camera noise differs. Its
     # Delta is drawn from this many real noisy renders per finger and trial (0 = render every frame).
     untouched_bank: int = 8
+    # the pins' displacement field from the same frames (gentlegrasp.tactile_shear); None = not measured
+    shear: ShearConfig | None = field(default_factory=ShearConfig)
 
 
 @dataclass(frozen=True)
@@ -90,6 +97,8 @@ class TrialConfig:
     dt_s: float = 0.001  # lockstep: world, hand link and controller
     model: str = "ideal"  # gentlegrasp.sim.model.MODELS: the physics and the sensor path
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    grasp: str = "paper"  # CONTROLLERS: the paper's controller, or the slip-aware one around it
+    slip: SlipConfig = field(default_factory=SlipConfig)  # the slip-aware layer's settings
     hand_safety: HandSafetyConfig = field(default_factory=HandSafetyConfig)
     tactile: TactileConfig = field(default_factory=TactileConfig)
     # Experiment 1
@@ -143,9 +152,13 @@ class FingerSensors:
         self.cams = [SimulatedCamera(renderer, pre, rng=np.random.default_rng([seed, 1, i]))
                      for i in range(NUM_FINGERS)]
         self.sensors = [TactileSensor() for _ in range(NUM_FINGERS)]
+        self.shear_sensors = [ShearSensor(cfg.shear) for _ in range(NUM_FINGERS)] if cfg.shear else None
+        self.shear: list[ShearReading] = [NO_SHEAR] * NUM_FINGERS  # newest delivered, as deformation
+        self.shear_log: list[tuple[float, int, ShearReading]] = []  # every frame's reading (capture time, finger)
         self.pick = np.random.default_rng([seed, 3])
         self.bank: list[list[float]] = [[] for _ in range(NUM_FINGERS)]
-        self.pending: deque[tuple[float, int, float, int]] = deque()  # (arrival, finger, delta, capture utime)
+        self.pending: deque[tuple] = deque()  # (arrival, finger, delta, capture utime, shear reading)
+        self._shear_now: ShearReading = NO_SHEAR
         self.deformation = [0.0] * NUM_FINGERS
         self.utimes = [0] * NUM_FINGERS
         self.frames = 0
@@ -163,8 +176,14 @@ class FingerSensors:
         utime = EPOCH_US + int(round(t * 1e6))
         frame = self.cams[i].capture(contact, utime)
         self.rendered += 1
-        reading = self.sensors[i].on_frame(frame.image, frame.utime, t)
-        return None if reading is None else float(reading.deformation)
+        sensor = self.sensors[i]
+        reading = sensor.on_frame(frame.image, frame.utime, t)
+        if reading is None:
+            return None
+        if self.shear_sensors is not None:
+            self._shear_now = self.shear_sensors[i].on_reading(frame.image, reading.utime, reading.contact,
+                                                               sensor.deformation.reference, sensor.reference_utime)
+        return float(reading.deformation)
 
     def _delay(self) -> float:
         """Capture stamp -> controller for one frame."""
@@ -192,26 +211,33 @@ class FingerSensors:
                 if path.drop_probability > 0 and self.path_rng.random() < path.drop_probability:
                     continue
                 fc = contacts[i] if history is None else _seen(history, tc - path.exposure_latency_s)[i]
+                u = EPOCH_US + int(round(tc * 1e6))
+                self._shear_now = NO_SHEAR
                 if fc.in_contact or not self.bank[i]:
                     d = self._frame(i, _contact(fc), tc)
                 else:
                     bank = self.bank[i]
                     d = bank[int(self.pick.integers(len(bank)))]
+                    if self.shear_sensors is not None:
+                        self._shear_now = self.shear_sensors[i].idle(u)
                 self.frames += 1
                 if d is not None:
-                    self.pending.append((tc + self._delay(), i, d, EPOCH_US + int(round(tc * 1e6))))
+                    sh = self._shear_now
+                    if self.shear_sensors is not None:
+                        self.shear_log.append((tc, i, sh))
+                    self.pending.append((tc + self._delay(), i, d, u, sh))
         if self._gamma is not None or path.poll_period_s > 0:  # jitter may reorder arrivals
             ready = [x for x in self.pending if x[0] <= t + 1e-9]
             if ready:
                 self.pending = deque(x for x in self.pending if x[0] > t + 1e-9)
-                for _, i, d, u in sorted(ready):
+                for _, i, d, u, sh in sorted(ready, key=lambda x: (x[0], x[1])):
                     if u >= self.utimes[i]:
-                        self.deformation[i], self.utimes[i] = d, u
+                        self.deformation[i], self.utimes[i], self.shear[i] = d, u, sh
             return
         while self.pending and self.pending[0][0] <= t + 1e-9:
-            _, i, d, u = self.pending.popleft()
+            _, i, d, u, sh = self.pending.popleft()
             if u >= self.utimes[i]:
-                self.deformation[i], self.utimes[i] = d, u
+                self.deformation[i], self.utimes[i], self.shear[i] = d, u, sh
 
 
 def _seen(history, t: float):
@@ -326,7 +352,7 @@ class Arm:
 
 # ---------------------------------------------------------------------------------------- rig ----
 TRACE_FIELDS = ("t", "mu", "d0", "d1", "d2", "d3", "d4", "command", "reference", "position", "current",
-                "epsilon", "mode", "stable", "phase", "state")
+                "epsilon", "mode", "stable", "phase", "state", "setpoint", "load", "slip")
 
 
 class Rig:
@@ -339,7 +365,10 @@ class Rig:
         model = sim_model(cfg.model)
         self.model = model
         self.world = World(spec, seed=world_seed(seed), plant_params=model.plant, params=model.world)
-        self.ctl = GraspController(cfg.controller)
+        if cfg.grasp not in CONTROLLERS:
+            raise ValueError(f"unknown grasp controller {cfg.grasp!r}; known: {', '.join(CONTROLLERS)}")
+        self.ctl = GraspController(cfg.controller) if cfg.grasp == "paper" else SlipController(cfg.controller,
+                                                                                               cfg.slip)
         self.safety = HandSafety(cfg.hand_safety)
         self.sensors = FingerSensors(cfg.tactile, seed if sensor_seed is None else sensor_seed, path=model.sensor)
         self.t = 0.0
@@ -380,14 +409,22 @@ class Rig:
         # Sensors, then the controller (its command goes out on the next cycle).
         s = self.sensors
         s.poll(t, self.contacts, self.history)
-        self.out = out = self.ctl.step(ControlInputs(
-            now_utime=now, deformation=tuple(s.deformation), tactile_utimes=tuple(s.utimes), position=pos,
-            hand_utime=now, current_ma=cur, mode=self.mode))
+        x = ControlInputs(now_utime=now, deformation=tuple(s.deformation), tactile_utimes=tuple(s.utimes),
+                          position=pos, hand_utime=now, current_ma=cur, mode=self.mode)
+        if isinstance(self.ctl, SlipController):
+            shear = tuple(ShearInput(r.utime, r.shear_x, r.shear_y, r.pressed, r.slip) for r in s.shear)
+            self.out = out = self.ctl.step(x, shear)
+        else:
+            self.out = out = self.ctl.step(x)
         r = self.rec[self.n]
         r[0], r[1] = t, out.mu
         r[2:7] = s.deformation
         r[7], r[8], r[9], r[10] = out.command, d.reference, pos, cur
         r[11], r[12], r[13], r[14], r[15] = out.epsilon, self.mode, out.stable, self.phase, w.state
+        r[16] = out.setpoint
+        if isinstance(self.ctl, SlipController) and self.ctl.last is not None:
+            r[17] = self.ctl.last.load
+        r[18] = any(sh.slip for sh in s.shear)
         self.n += 1
         w.step(self.dt, motion)
         for ev in w.pop_events():
@@ -454,6 +491,48 @@ def slip_starts(events, before_s: float = math.inf) -> int:
     return sum(1 for (ts, kind, detail) in events if kind == "slip" and detail.startswith("slipping") and ts < before_s)
 
 
+@dataclass
+class SlipDetection:
+    """The sensors' incipient-slip flags against the world's own slip episodes (which no sensor reads)."""
+
+    events: int = 0  # slip episodes over the event threshold while the hand held the object
+    detected: int = 0  # ... flagged by a finger in contact within the window around the onset
+    latencies_s: list[float] = field(default_factory=list)  # first flag - onset, of the detected ones
+    false_alarms: int = 0  # flags raised during steady holding (no slip, hand still)
+    steady_s: float = 0.0  # how long the grasp was held steady
+
+
+def score_slip_detection(shear_log, episodes, window_s: tuple[float, float], steady: list[tuple[float, float]],
+                         frames: float = 2.0, lead_s: float = 0.3, period_s: float = 1.0 / 30.0,
+                         min_mm: float = 1.0) -> SlipDetection:
+    """Score the flags of `shear_log` ((capture time, finger, ShearReading) per frame).
+
+    An event is a world slip episode of more than min_mm starting inside window_s (the object held,
+    before the release). It is detected when some finger's frame captured from lead_s before its onset to
+    `frames` frame periods after it raised the slip flag (a flag ahead of the onset is the point of
+    *incipient* slip detection). A false alarm is a rising edge of the hand's flag (any finger) in a
+    steady interval; flags in one run of frames (gaps under 0.2 s) count once."""
+    res = SlipDetection(steady_s=sum(max(0.0, b - a) for a, b in steady))
+    flags = [tc for tc, _i, r in shear_log if r.slip]
+    t0, t1 = window_s
+    for ep in episodes:
+        if not (t0 <= ep.onset_s < t1) or ep.mm <= min_mm:
+            continue
+        res.events += 1
+        hits = [tc for tc in flags if ep.onset_s - lead_s <= tc <= ep.onset_s + frames * period_s + 1e-9]
+        if hits:
+            res.detected += 1
+            res.latencies_s.append(min(hits) - ep.onset_s)
+    for a, b in steady:
+        last = -math.inf
+        for tc in flags:
+            if a <= tc <= b:
+                if tc - last > 0.2:
+                    res.false_alarms += 1
+                last = tc
+    return res
+
+
 # ------------------------------------------------------------------------------------- trials ----
 @dataclass
 class TrialResult:
@@ -487,7 +566,14 @@ class TrialResult:
     exec_detail: str = ""
     rendered_frames: int = 0
     live_health: str = ""  # live runs: did the system keep real time (world speed, HAND_STATE rate, tactile age)
+    controller: str = "paper"  # which grasp controller ran the trial
+    gt_slips: int = 0  # slip detection, scored against the world's slip episodes (score_slip_detection)
+    gt_detected: int = 0
+    detect_ms: str = ""  # latency of each detected slip, first flag - onset, ms (";"-separated)
+    false_alarms: int = 0  # incipient-slip flags during steady holding
+    steady_s: float = 0.0
     wall_s: float = 0.0
+    cpu_s: float = 0.0  # CPU time of the trial (its worker process)
     trace: dict | None = None
 
     def row(self) -> dict:
@@ -525,7 +611,7 @@ def run_exp1(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
         if not w.in_hand:
             break
     tr = rig.trace()
-    g = grasp_metrics(tr["t"], tr["mu"], tr["epsilon"], tr["current"], t_grasp, rig.t, rig.out.setpoint,
+    g = grasp_metrics(tr["t"], tr["mu"], tr["epsilon"], tr["current"], t_grasp, rig.t, cfg.controller.setpoint,
                       cfg.controller.band_frac)
     defs = rig.sensors.deformation
     if not w.in_hand:
@@ -537,8 +623,11 @@ def run_exp1(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
     else:
         outcome = "stable"
     on_obj = [fc.on_object for fc in w.finger_contacts()]
+    det = score_slip_detection(rig.sensors.shear_log, w.slip_episodes, (0.0, rig.t),
+                               [(t_stable, rig.t)] if t_stable is not None else [])
     return TrialResult(
-        experiment="exp1", object=spec.id, name=spec.name, category=spec.category, trial=trial, seed=seed,
+        experiment="exp1", controller=cfg.grasp, object=spec.id, name=spec.name, category=spec.category, trial=trial,
+        seed=seed,
         world_seed=world_seed(seed), outcome=outcome, score=1.0 if outcome == "stable" else 0.0,
         settle_time_s=g.settle_time_s, controller_settle_s=rig.out.settle_time_s if rig.out.settle_time_s >= 0
         else float("nan"), first_contact_s=g.first_contact_s, pmc_ma=g.pmc_ma, overshoot_pct=g.overshoot_pct,
@@ -547,8 +636,14 @@ def run_exp1(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
         n_contacts=int(sum(d > cfg.controller.contact_threshold for d in defs)), on_object=contact_string(on_obj),
         slip_events=slip_starts(rig.events), slip_mm=float(w.slip_mm), duration_s=rig.t - t_grasp,
         placement=next((d for _, k, d in rig.events if k == "placed"), ""), rendered_frames=rig.sensors.rendered,
-        trace=_decimate(tr, cfg.trace_every) if cfg.trace_every else None,
+        trace=_decimate(tr, cfg.trace_every) if cfg.trace_every else None, **_detection_fields(det),
     )
+
+
+def _detection_fields(det: SlipDetection) -> dict:
+    return dict(gt_slips=det.events, gt_detected=det.detected,
+                detect_ms=";".join(f"{x * 1e3:.0f}" for x in det.latencies_s), false_alarms=det.false_alarms,
+                steady_s=det.steady_s)
 
 
 def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | None = None,
@@ -574,6 +669,7 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
     phase_t: dict[int, float] = {}
     placement = ""
     t_done = None
+    t_stable = None
     while rig.t < cfg.exp2_timeout_s - 1e-9:
         t = rig.t
         arm.sample(t)
@@ -613,6 +709,8 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
             w.place_in_hand(handover=True)
             placement = w.events[-1].detail if w.events and w.events[-1].kind == "placed" else "placed"
         rig.step(arm.motion())
+        if t_stable is None and rig.phase == PH.GRASP and rig.out is not None and rig.out.stable:
+            t_stable = rig.t
         if w.state in (DEPOSITED, DROPPED):
             break
         if exe.phase in (PH.DONE, PH.ABORTED):
@@ -626,8 +724,8 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
     t_release = phase_t.get(PH.RELEASE, math.inf)
     t_gend = t_carry if math.isfinite(t_carry) else min(t_release, rig.t)
     if math.isfinite(t_grasp):
-        g = grasp_metrics(tr["t"], tr["mu"], tr["epsilon"], tr["current"], t_grasp, t_gend, rig.out.setpoint,
-                          cfg.controller.band_frac)
+        g = grasp_metrics(tr["t"], tr["mu"], tr["epsilon"], tr["current"], t_grasp, t_gend,
+                          cfg.controller.setpoint, cfg.controller.band_frac)
         k = min(int(np.searchsorted(tr["t"], t_gend)), len(tr["t"]) - 1)
         defs = [tr[f"d{i}"][k] for i in range(NUM_FINGERS)]
     else:
@@ -641,8 +739,12 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
             mu_min, mu_max = float(np.min(tr["mu"][m])), float(np.max(tr["mu"][m]))
     slips = slip_starts(rig.events, t_release)
     outcome, score = score_handover(w.state, slips, math.isfinite(t_carry), placement != "")
+    t_placed = next((ts for ts, k, _d in rig.events if k == "placed"), math.inf)
+    steady = [(t_stable, t_carry)] if t_stable is not None and math.isfinite(t_carry) else []
+    det = score_slip_detection(rig.sensors.shear_log, w.slip_episodes, (t_placed, min(t_release, rig.t)), steady)
     return TrialResult(
-        experiment="exp2", object=spec.id, name=spec.name, category=spec.category, trial=trial, seed=seed,
+        experiment="exp2", controller=cfg.grasp, object=spec.id, name=spec.name, category=spec.category, trial=trial,
+        seed=seed,
         world_seed=world_seed(seed), outcome=outcome, score=score, settle_time_s=g.settle_time_s,
         controller_settle_s=exe.settle_time_s if exe.settle_time_s >= 0 else float("nan"),
         first_contact_s=g.first_contact_s, pmc_ma=g.pmc_ma, overshoot_pct=g.overshoot_pct,
@@ -652,7 +754,7 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
         on_object="", slip_events=slips, slip_mm=float(w.slip_mm), duration_s=rig.t, placement=placement,
         pmc_carry_ma=pmc_carry, carry_mu_min=mu_min, carry_mu_max=mu_max, exec_phase=EXEC_PHASES[exe.phase],
         exec_detail=exe.detail, rendered_frames=rig.sensors.rendered,
-        trace=_decimate(tr, cfg.trace_every) if cfg.trace_every else None,
+        trace=_decimate(tr, cfg.trace_every) if cfg.trace_every else None, **_detection_fields(det),
     )
 
 

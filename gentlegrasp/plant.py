@@ -81,14 +81,20 @@ class SoftHandParams:
     encoder2_scale: float = 1.002
     # [assumed] time constant of the firmware's current estimate (second current channel), s.
     current_estimate_tau_s: float = 0.02
-    # Tendon friction (docs/physics.md, "Calibrated model"); all 0 = a frictionless tendon.
-    # f: share of the tendon's tension lost to friction in its routing, in each direction (capstan friction
-    # proportional to tension); the motor current swings between (1 - f) and (1 + f) x the fingers' load.
+    # Tendon friction (docs/physics.md, "The calibrated model"); all 0 = a frictionless tendon.
+    # Kinetic and static friction of the tendon in its routing, as shares of its tension (capstan
+    # friction, proportional to tension): while it slides the motor current is (1 + f) x the fingers'
+    # load closing and (1 - f) x opening; to start it sliding again takes the static share.
     tendon_friction: float = 0.0
-    # play between the motor and the fingers' drive, ticks: gearbox backlash, plus the tendon's stretch at
-    # the friction limit, which grows with the tension (ticks per 100 mA of load current).
+    tendon_static_friction: float = 0.0
+    # the tendon's own compliance: motor travel per 100 mA of load current it takes up before the
+    # friction lets the tendon slide, ticks (its stretch); the play is this x friction x load, plus
+    # the gearbox and spool backlash.
+    tendon_compliance_ticks_per_100ma: float = 0.0
     tendon_backlash_ticks: float = 0.0
-    tendon_play_ticks_per_100ma: float = 0.0
+    # below this sliding speed the tendon sticks again (the Stribeck rise of friction towards rest):
+    # dragged slowly, it moves in stick-slip steps.
+    tendon_stick_speed_ticks_s: float = 0.0
     # Integration substep (the firmware loop runs at 5 kHz; 1 ms is stable for the gains above).
     max_substep_s: float = 0.001
     synergy_arr: np.ndarray = field(init=False, repr=False)
@@ -98,8 +104,10 @@ class SoftHandParams:
             raise ValueError("max_ticks and closure_time_s must be positive")
         if self.current_limit_ma <= 0 or self.link_stiffness_n <= 0:
             raise ValueError("current_limit_ma and link_stiffness_n must be positive")
-        if not 0.0 <= self.tendon_friction < 1.0 or self.tendon_backlash_ticks < 0 or self.tendon_play_ticks_per_100ma < 0:
-            raise ValueError("tendon friction must be in [0, 1) and its play >= 0")
+        if not 0.0 <= self.tendon_friction <= max(self.tendon_friction, self.tendon_static_friction) < 1.0:
+            raise ValueError("tendon friction must be in [0, 1)")
+        if min(self.tendon_backlash_ticks, self.tendon_compliance_ticks_per_100ma) < 0:
+            raise ValueError("tendon backlash and compliance must be >= 0")
         if len(self.synergy) != NUM_FINGERS:
             raise ValueError(f"synergy needs {NUM_FINGERS} values, got {len(self.synergy)}")
         self.synergy_arr = np.asarray(self.synergy, dtype=float)
@@ -270,7 +278,9 @@ class SoftHandPlant:
         self.finger_force = np.zeros(NUM_FINGERS)
         self.current_ma = 0.0
         self.current_estimate_ma = 0.0
-        self._half_width = 0.0  # tendon play at the last load (0 without tendon friction)
+        self._half_width = 0.0  # tendon play at the last load, kinetic and static (0 without tendon friction)
+        self._half_width_static = 0.0
+        self._tendon_sliding = False
         self.stalled = False  # the current limit stopped the motor on the last substep
         self.time_s = 0.0
 
@@ -293,26 +303,35 @@ class SoftHandPlant:
         self._update_fingers()
 
     # -- physics ----------------------------------------------------------------------------------
-    def _play_half_width(self, load_ma: float) -> float:
-        """Half-width of the play between motor and tendon (ticks) at this load current."""
+    def _play(self, load_ma: float, friction: float) -> float:
+        """Half-width of the play between motor and tendon (ticks) at this load current and friction share."""
         p = self.params
-        return p.tendon_backlash_ticks + p.tendon_play_ticks_per_100ma * max(0.0, load_ma) * 0.01
+        return p.tendon_backlash_ticks + p.tendon_compliance_ticks_per_100ma * friction * max(0.0, load_ma) * 0.01
 
     def _tendon_for(self, motor_ticks: float) -> float:
-        """Where the fingers' drive is when the motor is at motor_ticks: it moves only when the motor
-        pulls it past the edge of the play (at the present load)."""
+        """Where the fingers' drive is when the motor is at motor_ticks. A stuck tendon moves only once the
+        motor has stretched it past the static friction, and then slips back to the kinetic edge of the
+        play (stick-slip); a sliding one follows at the kinetic edge."""
         hw = self._half_width
         if hw <= 0.0:
             return motor_ticks
-        return _clamp(self.tendon_position, motor_ticks - hw, motor_ticks + hw)
+        st = self.tendon_position
+        lag = motor_ticks - st
+        edge = hw if self._tendon_sliding else self._half_width_static
+        if lag > edge:
+            return motor_ticks - hw
+        if lag < -edge:
+            return motor_ticks + hw
+        return st
 
     def _motor_side(self, load_ma: float, motor_ticks: float, tendon_ticks: float) -> float:
-        """Motor current for the fingers' load current: (1 +- f) at the edges of the play, in between
-        linear (the tendon's stretch)."""
+        """Motor current for the fingers' load current: the tendon's stretch takes (1 + f x lag / play)
+        times the fingers' load (f kinetic; up to the static share while it sticks)."""
         f, hw = self.params.tendon_friction, self._half_width
         if f == 0.0 or hw <= 0.0:
             return load_ma
-        return load_ma * (1.0 + f * _clamp((motor_ticks - tendon_ticks) / hw, -1.0, 1.0))
+        fs = max(f, self.params.tendon_static_friction)
+        return load_ma * (1.0 + _clamp(f * (motor_ticks - tendon_ticks) / hw, -fs, fs))
 
     def _fingers_at(self, motor_ticks: float) -> tuple[np.ndarray, np.ndarray]:
         p = self.params
@@ -351,7 +370,9 @@ class SoftHandPlant:
         m0 = self.motor_position
         q0, f0 = self.finger_closure, self.finger_force
         fingers0 = self._load_current(q0, f0)
-        self._half_width = self._play_half_width(fingers0)
+        if p.tendon_friction > 0.0 or p.tendon_backlash_ticks > 0.0:
+            self._half_width = self._play(fingers0, p.tendon_friction)
+            self._half_width_static = self._play(fingers0, max(p.tendon_friction, p.tendon_static_friction))
         load0 = p.idle_current_ma + self._motor_side(fingers0, m0, self.tendon_position)
         self.stalled = False
         if not self.active or h == 0.0:
@@ -389,7 +410,13 @@ class SoftHandPlant:
             load1 = p.idle_current_ma + self._motor_side(self._load_current(q1, f1), m1, self._tendon_for(m1))
             self.stalled = True
         v = (m1 - m0) / h
-        self.tendon_position = self._tendon_for(m1)
+        st1 = self._tendon_for(m1)
+        if self._half_width > 0.0:
+            # it keeps sliding while the motor drags it fast enough; it sticks when the motor stops, turns
+            # back, or drags it slower than the stick speed
+            speed = abs(st1 - self.tendon_position) / h
+            self._tendon_sliding = speed > 0.0 and speed >= p.tendon_stick_speed_ticks_s
+        self.tendon_position = st1
         self.motor_position = m1
         self.motor_velocity = v
         self.finger_closure, self.finger_force = q1, f1

@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from .control import ControllerConfig, ControlOutput, GraspController, inputs_from_state
+from .slipcontrol import SlipConfig, SlipController, shear_inputs_from_state
 
 # recorded grasp_state_t field -> ControlOutput attribute
 COMPARED_FIELDS: tuple[tuple[str, str], ...] = (
@@ -86,13 +87,32 @@ def _equal(a: Any, b: Any, tol: float) -> bool:
 
 def compare(msg: Any, out: ControlOutput, tol: float = 0.0) -> tuple[str, Any, Any] | None:
     """The first output field where the recording and the re-run differ, or None."""
-    for rec_name, out_name in COMPARED_FIELDS:
+    return compare_fields(msg, out, COMPARED_FIELDS, tol)
+
+
+def compare_fields(msg: Any, out: Any, names: tuple[tuple[str, str], ...], tol: float = 0.0
+                   ) -> tuple[str, Any, Any] | None:
+    for rec_name, out_name in names:
         rec, new = getattr(msg, rec_name), getattr(out, out_name)
         if isinstance(rec, bool) or isinstance(new, bool):
             rec, new = bool(rec), bool(new)
         if not _equal(rec, new, tol):
             return rec_name, rec, new
     return None
+
+
+# recorded grasp_slip_state_t field -> SlipOutput attribute
+SLIP_COMPARED_FIELDS: tuple[tuple[str, str], ...] = (
+    ("base_setpoint", "base_setpoint"),
+    ("setpoint", "setpoint"),
+    ("boost", "boost"),
+    ("slip_boost", "slip_boost"),
+    ("load", "load"),
+    ("slip_flag", "slip"),
+    ("no_open", "no_open"),
+    ("no_close", "no_close"),
+    ("guard", "guard"),
+)
 
 
 def replay(states: Iterable[Any], cfg: ControllerConfig | None = None, tol: float = 0.0,
@@ -103,8 +123,31 @@ def replay(states: Iterable[Any], cfg: ControllerConfig | None = None, tol: floa
     re-run on another platform's floating point. With stop_at_first=False the replay goes on past a
     divergence (resynchronising at the next resumable cycle) so every message is accounted for.
     """
-    res = ReplayResult()
     ctl = GraspController(cfg)
+    return _replay(states, ctl, lambda msg: (ctl.step(inputs_from_state(msg)), None), tol, stop_at_first)
+
+
+def replay_slip(states: Iterable[Any], slip_states: Iterable[Any], cfg: ControllerConfig | None = None,
+                slip_cfg: SlipConfig | None = None, tol: float = 0.0, stop_at_first: bool = True) -> ReplayResult:
+    """The same for the slip-aware controller: each grasp_state_t with the grasp_slip_state_t of its cycle
+    (same seq and utime), which carries the shear inputs and the supervisor's outputs; both are compared.
+    A cycle without its slip state cannot be re-run: it counts as a gap."""
+    ctl = SlipController(cfg, slip_cfg)
+    by_seq: dict[tuple[int, int], Any] = {(int(m.seq), int(m.utime)): m for m in slip_states}
+
+    def step(msg: Any):
+        sm = by_seq.get((int(msg.seq), int(msg.utime)))
+        if sm is None:
+            raise KeyError
+        x = replace(inputs_from_state(msg), setpoint=float(sm.base_setpoint))
+        y = ctl.step(x, shear_inputs_from_state(sm))
+        return y, (sm, ctl.last)
+
+    return _replay(states, ctl, step, tol, stop_at_first)
+
+
+def _replay(states: Iterable[Any], ctl: Any, step: Any, tol: float, stop_at_first: bool) -> ReplayResult:
+    res = ReplayResult()
     synced = False
     last_seq: int | None = None
     for i, msg in enumerate(states):
@@ -131,9 +174,16 @@ def replay(states: Iterable[Any], cfg: ControllerConfig | None = None, tol: floa
                 ctl.resume_from(msg)
                 synced = True
             continue
-        out = ctl.step(inputs_from_state(msg))
+        try:
+            out, extra = step(msg)
+        except KeyError:  # the cycle's slip state is missing: its inputs are unknown
+            res.gaps.append((seq - 1, 1))
+            synced = False
+            continue
         res.compared += 1
         diff = compare(msg, out, tol)
+        if diff is None and extra is not None:
+            diff = compare_fields(extra[0], extra[1], SLIP_COMPARED_FIELDS, tol)
         if diff is not None:
             if res.divergence is None:
                 res.divergence = Divergence(i, seq, int(msg.utime), *diff)

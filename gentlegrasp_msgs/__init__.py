@@ -20,6 +20,8 @@ from .estop_t import estop_t as estop_t
 from .heartbeat_t import heartbeat_t as heartbeat_t
 from .process_info_t import process_info_t as process_info_t
 from .process_table_t import process_table_t as process_table_t
+from .tactile_shear_t import tactile_shear_t as tactile_shear_t
+from .grasp_slip_state_t import grasp_slip_state_t as grasp_slip_state_t
 from .sim_finger_contact_t import sim_finger_contact_t as sim_finger_contact_t
 from .sim_contact_t import sim_contact_t as sim_contact_t
 from .sim_object_t import sim_object_t as sim_object_t

@@ -10,6 +10,9 @@ request, OPEN is in force: the hand opens (from wherever it is, at the open rate
 says otherwise. The wait is what lets a controller restarted mid-grasp (by the supervisor) resume: the
 executive repeats its request every 0.1 s, and opening at once would drop the object before it arrives.
 Every ControllerConfig field is a flag, e.g. --kp-mu 1500 --tactile-stale-s 0.1.
+
+--controller slip runs the slip-aware controller (gentlegrasp.slipcontrol) around the same PI: it also
+subscribes TACTILE_SHEAR_<FINGER> and publishes GRASP_SLIP_STATE beside GRASP_STATE (its flags: --slip-*).
 """
 
 from __future__ import annotations
@@ -52,6 +55,14 @@ from gentlegrasp.control import (
 )
 from gentlegrasp.estop import EstopLatch
 from gentlegrasp.runtime import Heartbeat, RateKeeper, StopFlag, base_parser, realtime_setup, setup_logging
+from gentlegrasp.slipcontrol import (
+    NO_SHEAR_INPUTS,
+    SlipController,
+    add_slip_flags,
+    shear_input,
+    slip_config_from_args,
+    slip_state_message,
+)
 
 log = logging.getLogger("grasp_controller")
 
@@ -83,6 +94,8 @@ class InputCache:
         self.episode_start = 0  # utime the current GRASP/HOLD episode began (0: none)
         self.rereferenced: set[int] = set()  # fingers whose reference was retaken during this episode
         self.counters["rereferenced_in_grasp"] = 0
+        self.shear = list(NO_SHEAR_INPUTS)  # newest TACTILE_SHEAR_<FINGER> per finger (slip-aware controller)
+        self.counters["shear_readings"] = 0
 
     def _reject(self, what: str) -> None:
         self.counters["rejected"] += 1
@@ -120,6 +133,17 @@ class InputCache:
         self.deformation[i] = float(msg.deformation)
         self.tactile_utimes[i] = int(msg.utime)
         self.counters["tactile_frames"] += 1
+
+    def on_shear(self, msg, channel: str, recv: int) -> None:
+        i = channels.SHEAR_CHANNELS.index(channel)
+        if msg.finger != i or not (math.isfinite(msg.shear_x) and math.isfinite(msg.shear_y)):
+            return self._reject(f"{channel} reading for finger {msg.finger} or not finite")
+        if self._from_future(msg.utime, recv):
+            return self._reject(f"{channel} reading {(msg.utime - recv) * 1e-3:.0f} ms in the future (clock skew?)")
+        if msg.utime < self.shear[i].utime:
+            return
+        self.shear[i] = shear_input(msg)
+        self.counters["shear_readings"] += 1
 
     def on_hand(self, msg, _channel: str, recv: int) -> None:
         if self._from_future(msg.utime, recv):
@@ -179,7 +203,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="hold where the hand is until the first GRASP_REQUEST, at most this long; then OPEN")
     ap.add_argument("--max-cycles", type=int, default=0,
                     help="stop after this many cycles (0 = run until signal)")
+    ap.add_argument("--controller", choices=("paper", "slip"), default="paper",
+                    help="the paper's controller, or the slip-aware one around it (docs/controller.md)")
     add_config_flags(ap)
+    add_slip_flags(ap)
     args = ap.parse_args(argv)
     setup_logging(args.log_level, args.name)
     if not (math.isfinite(args.rate) and 1.0 <= args.rate <= 10000.0):
@@ -187,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         cfg = config_from_args(args)
+        slip_cfg = slip_config_from_args(args)
     except ConfigError as exc:
         log.error("bad controller setting: %s", exc)
         return 2
@@ -203,8 +231,12 @@ def main(argv: list[str] | None = None) -> int:
     bus.subscribe(channels.HAND_STATE, msgs.hand_state_t, cache.on_hand, queue=100)
     bus.subscribe(channels.GRASP_REQUEST, msgs.grasp_request_t, cache.on_request)
     bus.subscribe(channels.ESTOP, msgs.estop_t, cache.on_estop)
+    slip = args.controller == "slip"
+    if slip:
+        for ch in channels.SHEAR_CHANNELS:
+            bus.subscribe(ch, msgs.tactile_shear_t, cache.on_shear)
 
-    ctl = GraspController(cfg)
+    ctl = SlipController(cfg, slip_cfg) if slip else GraspController(cfg)
     hb = Heartbeat(bus, args.name)
     notes = f"{realtime_setup(args.priority, args.cpu)}, {bus.safety_note}"
     if args.nice:
@@ -213,8 +245,8 @@ def main(argv: list[str] | None = None) -> int:
             notes += f", nice {args.nice}"
         except OSError as exc:
             notes += f", no nice {args.nice} ({exc.strerror})"
-    log.info("running at %g Hz (%s); holding for a GRASP_REQUEST (%g s), then open until one", args.rate, notes,
-             args.request_wait_s)
+    log.info("%s controller at %g Hz (%s); holding for a GRASP_REQUEST (%g s), then open until one",
+             args.controller, args.rate, notes, args.request_wait_s)
     counters = hb.counters
     counters.update(cycles=0, lagging=0, commands=0, **{v: 0 for v in SAFETY_COUNTERS.values()})
     # Under SCHED_FIFO a sleep wakes within tens of microseconds, so the busy-wait tail can be short.
@@ -237,11 +269,17 @@ def main(argv: list[str] | None = None) -> int:
             x = cache.inputs(now)
             if waiting:  # a restarted controller holds until the executive's repeated request arrives
                 x = dataclasses.replace(x, mode=HOLD)
-            y = ctl.step(x)
+            if slip:
+                shear = tuple(cache.shear)
+                y = ctl.step(x, shear)
+            else:
+                y = ctl.step(x)
             if y.initialized:
                 bus.publish(channels.HAND_COMMAND, command_message(y, now))
                 counters["commands"] += 1
             bus.publish(channels.GRASP_STATE, state_message(x, y, seq, period_s * 1e6))
+            if slip:
+                bus.publish(channels.GRASP_SLIP_STATE, slip_state_message(x, shear, ctl.last, seq))
             seq += 1
             for code in y.safety_flags - prev_flags:  # count each condition's onsets
                 counters[SAFETY_COUNTERS[code]] += 1

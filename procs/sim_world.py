@@ -14,6 +14,7 @@ import logging
 import select
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp.bus import Bus, BusError, now_utime
 from gentlegrasp.channels import HANDOVER_STATUS, SIM_ARM, SIM_CONTACT, SIM_EVENT, SIM_MARKERS, SIM_OBJECT
 from gentlegrasp.runtime import Heartbeat, StopFlag, base_parser, setup_logging
+from gentlegrasp.sim.model import MODELS, sim_model
 from gentlegrasp.sim.objects import ObjectSpecError, load_objects, object_by_id
 from gentlegrasp.sim.scene import NextOffer, Operator, SceneConfig, markers_in_camera
 from gentlegrasp.sim.softhand_emulator import Firmware, PtyServer
@@ -55,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pty-link", required=True, help="symlink for the SoftHand pty (the driver's --port)")
     ap.add_argument("--object", type=int, default=20, help="object ID (gentlegrasp/data/objects.toml)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--model", choices=sorted(MODELS), default="ideal",
+                    help="simulation model (gentlegrasp.sim.model); calibrated also delays SIM_CONTACT by the "
+                         "cameras' exposure latency")
     ap.add_argument("--rate", type=float, default=1000.0, help="physics step rate, Hz")
     ap.add_argument("--contact-rate", type=float, default=200.0, help="SIM_CONTACT rate, Hz")
     ap.add_argument("--markers-rate", type=float, default=60.0, help="SIM_MARKERS rate, Hz")
@@ -76,12 +81,13 @@ def main(argv: list[str] | None = None) -> int:
         print(exc, file=sys.stderr)
         return 2
     hb = Heartbeat(bus, args.name)
+    model = sim_model(args.model)
     trial = [0]
 
     def new_trial(plant=None) -> tuple[World, Operator]:
         """A fresh object and operator; the same hand (behind the same pty) carries on."""
         trial[0] += 1
-        w = World(spec, seed=args.seed * 1000 + trial[0], plant=plant)
+        w = World(spec, seed=args.seed * 1000 + trial[0], plant=plant, plant_params=model.plant, params=model.world)
         return w, Operator(SceneConfig())
 
     world, op = new_trial()
@@ -105,8 +111,10 @@ def main(argv: list[str] | None = None) -> int:
     pty_fd = server.fileno()
     steps = late = 0
     truth, holds = world.object_truth(), False
+    exposure = model.sensor.exposure_latency_s
+    contact_queue: deque = deque()
     nxt = time.monotonic()
-    log.info("object %d %s, seed %d, pty %s", spec.id, spec.name, args.seed, args.pty_link)
+    log.info("object %d %s, seed %d, model %s, pty %s", spec.id, spec.name, args.seed, model.name, args.pty_link)
     hb.set(HB.OK, f"object {spec.id} {spec.name}")
     while not stop:
         now = time.monotonic()
@@ -144,12 +152,18 @@ def main(argv: list[str] | None = None) -> int:
             holds = world.in_hand and truth.total_force_n > 0 and truth.grip_margin_n > 0
             bus.publish(SIM_OBJECT, sim_object_msg(world, u))
         if op.step(dt, tcp, speed, holds) == "place":
-            world.place_in_hand()
+            world.place_in_hand(handover=True)
         for ev in world.pop_events():
             bus.publish(SIM_EVENT, sim_event_msg(ev, u))
             log.info("event %s %s", ev.kind, ev.detail)
         if contact_tick.due(t):
-            bus.publish(SIM_CONTACT, sim_contact_msg(world, u))
+            if exposure > 0:  # what a camera shows is that old when its frame is read out
+                contact_queue.append((t, sim_contact_msg(world, u)))
+                while len(contact_queue) > 1 and contact_queue[1][0] <= t - exposure + 1e-9:
+                    contact_queue.popleft()
+                bus.publish(SIM_CONTACT, contact_queue[0][1])
+            else:
+                bus.publish(SIM_CONTACT, sim_contact_msg(world, u))
         if marker_tick.due(t):
             mk = msgs.sim_markers_t()
             mk.utime = u
@@ -163,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
             arm["used"] = None  # the new world starts from rest: give it the arm's motion at its first step
             for tick in (contact_tick, marker_tick, object_tick):  # the new world's clock starts at 0
                 tick.next = 0.0
+            contact_queue.clear()
             log.info("trial %d: new object offered", trial[0])
         if steps % 250 == 0:
             hb.counters.update(steps=steps, late=late, trial=trial[0], object_state=truth.state)

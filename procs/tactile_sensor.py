@@ -54,6 +54,7 @@ from gentlegrasp.tactile import (
     TactileSensor,
     default_backend,
 )
+from gentlegrasp.tactile_shear import ShearSensor, shear_message
 from gentlegrasp.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
 
 log = logging.getLogger("tactile_sensor")
@@ -233,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     stop = StopFlag().install()
     hb = Heartbeat(bus, args.name)
     sensor = TactileSensor(scfg)
+    shear = ShearSensor()  # the pins' displacement field from the same frames (TACTILE_SHEAR_<FINGER>)
+    shear_ch = channels.shear_channel(args.finger)
     reref = threading.Event()
 
     def on_reref(msg, _ch: str, _recv: int) -> None:
@@ -290,6 +293,10 @@ def main(argv: list[str] | None = None) -> int:
                     seq += 1
                     pub_times.append(now_s)
                     counters["processing_us"] = m.processing_us
+                    sr = shear.on_reading(frame.image, reading.utime, reading.contact, sensor.deformation.reference,
+                                          reading.reference_utime)
+                    bus.publish(shear_ch, shear_message(finger, seq - 1, sr, reading.reference_utime,
+                                                        now_utime() - reading.utime))
                     if now_s >= next_preview:
                         next_preview = now_s + preview_period
                         bus.publish(channels.preview_channel(finger),

@@ -44,6 +44,7 @@ CATEGORY_LABELS = {"rigid": "rigid", "household": "household", "soft": "soft", "
                    "irregular": "irregular & multi"}
 CATEGORY_COLOURS = {"rigid": "#4c72b0", "household": "#dd8452", "soft": "#55a868", "fruit_veg": "#c44e52",
                     "irregular": "#8172b3"}
+CONTROLLER_LABELS = {"paper": "paper's controller", "slip": "slip-aware controller"}
 GENTLE_MA = 350.0  # the paper's gentle-grasp current threshold (Mura et al. 2018)
 CSV_FIELDS = [f.name for f in fields(ex.TrialResult) if f.name != "trace"] + ["mode"]
 
@@ -58,9 +59,9 @@ def _init_worker() -> None:
 
 def _run_batch_trial(job: tuple) -> ex.TrialResult:
     experiment, oid, k, seed, cfg = job
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     r = ex.RUNNERS[experiment](object_by_id(oid), seed, k, cfg)
-    r.wall_s = time.perf_counter() - t0
+    r.wall_s, r.cpu_s = time.perf_counter() - t0, time.process_time() - c0
     return r
 
 
@@ -91,11 +92,16 @@ class Progress:
 
 
 def run_batch(experiment: str, specs: list[ObjectSpec], trials: int, seed: int, jobs: int,
-              cfg: ex.TrialConfig, trace_trial: int = 0) -> list[ex.TrialResult]:
-    """All trials of one experiment; the trial `trace_trial` of every object keeps its trace."""
-    traced = replace(cfg, trace_every=cfg.trace_every or 5)
-    work = [(experiment, s.id, k, ex.trial_seed(seed, s.id, k), traced if k == trace_trial else cfg)
-            for s in specs for k in range(trials)]
+              cfg: ex.TrialConfig, trace_trial: int = 0, controllers: tuple[str, ...] | None = None
+              ) -> list[ex.TrialResult]:
+    """All trials of one experiment, for each grasp controller on the same trial seeds; the trial
+    `trace_trial` of every object keeps its trace."""
+    work = []
+    for c in controllers or (cfg.grasp,):
+        ccfg = replace(cfg, grasp=c)
+        traced = replace(ccfg, trace_every=ccfg.trace_every or 5)
+        work += [(experiment, s.id, k, ex.trial_seed(seed, s.id, k), traced if k == trace_trial else ccfg)
+                 for s in specs for k in range(trials)]
     # longest first: fewer idle workers at the end
     bar = Progress(len(work), experiment)
     out: list[ex.TrialResult] = []
@@ -112,7 +118,8 @@ def run_batch(experiment: str, specs: list[ObjectSpec], trials: int, seed: int, 
             for r in pool.imap_unordered(_run_batch_trial, work, chunksize=1):
                 out.append(r)
                 bar.step(f"#{r.object} {r.outcome}")
-    out.sort(key=lambda r: (r.object, r.trial))
+    order = {c: j for j, c in enumerate(controllers or (cfg.grasp,))}
+    out.sort(key=lambda r: (order.get(r.controller, 0), r.object, r.trial))
     return out
 
 
@@ -366,6 +373,7 @@ def summarise(experiment: str, results: list[ex.TrialResult], mode: str, extra: 
                    "by_category": cat_pmc},
         "overshoot_pct": _stats([r.overshoot_pct for r in results]),
         "oscillation": {**_stats([float(r.oscillation) for r in results]),
+                        "trials": sum(1 for r in results if r.oscillation > 0),
                         "most": sorted(by_obj, key=lambda o: -sum(r.oscillation for r in by_obj[o]))[:5]},
         "slip_events": int(sum(r.slip_events for r in results)),
         "per_object": {str(o): {"name": rs[0].name, "category": rs[0].category,
@@ -374,6 +382,7 @@ def summarise(experiment: str, results: list[ex.TrialResult], mode: str, extra: 
                        for o, rs in sorted(by_obj.items())},
         **extra,
     }
+    s["slip_detection"] = detection_summary(results)
     if experiment == "exp2":
         n = len(results)
         s["score"] = {"full_pct": 100.0 * sum(r.score == 1.0 for r in results) / n if n else 0.0,
@@ -382,6 +391,18 @@ def summarise(experiment: str, results: list[ex.TrialResult], mode: str, extra: 
                       "paper_full_pct": 80.0, "paper_with_partial_pct": 87.0}
         s["pmc_carry_ma"] = _stats([r.pmc_carry_ma for r in results])
     return s
+
+
+def detection_summary(results: list[ex.TrialResult]) -> dict:
+    """Incipient-slip detection over the trials, against the world's slip episodes (ground truth)."""
+    lat = [float(x) for r in results for x in r.detect_ms.split(";") if x]
+    events = sum(r.gt_slips for r in results)
+    detected = sum(r.gt_detected for r in results)
+    steady_min = sum(r.steady_s for r in results) / 60.0
+    fa = sum(r.false_alarms for r in results)
+    return {"events": events, "detected": detected, "detected_pct": 100.0 * detected / events if events else None,
+            "latency_ms": _stats(lat), "within_frames": 2, "false_alarms": fa, "steady_min": steady_min,
+            "false_alarms_per_min": fa / steady_min if steady_min > 0 else None}
 
 
 def _nanmedian(v: list[float]) -> float:
@@ -592,11 +613,99 @@ def fig_scores(results: list[ex.TrialResult], title: str):
     return fig
 
 
-def write_figures(experiment: str, results: list[ex.TrialResult], out: Path, mode: str) -> list[Path]:
+def fig_compare(experiment: str, by_ctl: dict[str, list[ex.TrialResult]], title: str):
+    """The controllers side by side on the same trials: per object the handover score (Exp. 2) or the
+    median settle time (Exp. 1), and every trial's peak motor current."""
+    plt = _mpl()
+    ctls = list(by_ctl)
+    fig, (a0, a1) = plt.subplots(2, 1, figsize=(13, 7))
+    ids = sorted({r.object for rs in by_ctl.values() for r in rs})
+    x = np.arange(len(ids))
+    w = 0.8 / max(1, len(ctls))
+    colours = ["#4c72b0", "#dd8452", "#55a868", "#c44e52"]
+    for j, c in enumerate(ctls):
+        by: dict[int, list[ex.TrialResult]] = defaultdict(list)
+        for r in by_ctl[c]:
+            by[r.object].append(r)
+        off = (j - (len(ctls) - 1) / 2) * w
+        if experiment == "exp2":
+            full = [sum(r.score == 1.0 for r in by[o]) for o in ids]
+            part = [0.5 * sum(r.score == 0.5 for r in by[o]) for o in ids]
+            a0.bar(x + off, full, w, color=colours[j % 4], label=f"{c}: success")
+            a0.bar(x + off, part, w, bottom=full, color=colours[j % 4], alpha=0.4, hatch="//",
+                   label=f"{c}: partial (0.5)")
+            a0.set_ylabel(f"handover score (out of {max(len(v) for v in by.values())})")
+        else:
+            med = [_nanmedian([r.settle_time_s for r in by[o]]) for o in ids]
+            a0.bar(x + off, med, w, color=colours[j % 4], label=f"{c}: median settle")
+            a0.set_ylabel("settle time from first contact (s)")
+        pm = [(k + off, r.pmc_ma) for k, o in enumerate(ids) for r in by[o] if math.isfinite(r.pmc_ma)]
+        if pm:
+            a1.plot([q[0] for q in pm], [q[1] for q in pm], ".", color=colours[j % 4], ms=4, label=c)
+    if experiment == "exp1":
+        a0.axhspan(1.0, 3.0, color="0.9", zorder=0, label="paper: 1–3 s")
+    a1.axhline(GENTLE_MA, color="k", ls="--", lw=0.8, label="350 mA gentle-grasp threshold")
+    for a in (a0, a1):
+        a.set_xticks(x, [str(o) for o in ids], fontsize=7)
+        a.set_xlabel("object ID")
+        a.legend(fontsize=7, ncol=3, loc="upper right")
+    a1.set_ylabel("peak motor current, grasp (mA)")
+    a1.set_ylim(0, max(400.0, max((r.pmc_ma for rs in by_ctl.values() for r in rs if math.isfinite(r.pmc_ma)),
+                                  default=0.0) * 1.1))
+    a0.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def compare_table(experiment: str, summaries: dict[str, dict], paper: bool = True) -> str:
+    """One markdown table: a row per measure, a column per controller (and the paper's figure)."""
+    ctls = list(summaries)
+    rows: list[tuple[str, str, list[str]]] = []
+
+    def pct(v):
+        return "" if v is None else f"{v:.1f} %"
+
+    def add(name, ref, f):
+        rows.append((name, ref, [f(summaries[c]) for c in ctls]))
+
+    if experiment == "exp2":
+        add("full success", "80 %", lambda s: pct(s["score"]["full_pct"]))
+        add("with partial successes", "87 %", lambda s: pct(s["score"]["with_partial_pct"]))
+        add("failed handovers (0 points)", "", lambda s: str(sum(n for k, n in s["outcomes"].items()
+                                                                if not k.startswith("deposited"))))
+        add("objects not 5/5", "9, 11 fail; long objects partial",
+            lambda s: ", ".join(f"{o} ({v['score']:g})" for o, v in s["per_object"].items()
+                                if v["score"] < s["trials_per_object"]))
+        add("PMC during the carry, max", "", lambda s: f"{s['pmc_carry_ma'].get('max', float('nan')):.0f} mA")
+    st = "settled within the grasp window" if experiment == "exp2" else "settled"
+    add("settle time, median", "1–3 s", lambda s: f"{s['settle_time_s'].get('median', float('nan')):.2f} s")
+    add("settle time in 1–3 s", "mostly", lambda s: pct(100 * s["settle_time_s"]["frac_within_1_3_s"]))
+    add(st, "", lambda s: f"{s['settle_time_s']['settled']}/{s['trials']}")
+    add("PMC (grasp), max", "< 350 mA", lambda s: f"{s['pmc_ma'].get('max', float('nan')):.0f} mA")
+    add("PMC below 350 mA", "always", lambda s: pct(100 * s["pmc_ma"]["frac_below_350"]))
+    add("highest mean PMC", "small objects (13, 34)", lambda s: ", ".join(map(str, s["pmc_ma"]["highest_objects"])))
+    add("trials leaving the band after entering it", "13, 34 oscillate", lambda s: str(s["oscillation"]["trials"]))
+    add("most band exits", "", lambda s: ", ".join(map(str, s["oscillation"]["most"])))
+    add("slip events (world)", "", lambda s: str(s["slip_detection"]["events"]))
+    add("  flagged within 2 frames", ">= 90 %", lambda s: pct(s["slip_detection"]["detected_pct"]))
+    add("  false alarms / min steady", "< 1", lambda s: "" if s["slip_detection"]["false_alarms_per_min"] is None
+        else f"{s['slip_detection']['false_alarms_per_min']:.2f} ({s['slip_detection']['false_alarms']} in "
+             f"{s['slip_detection']['steady_min']:.1f} min)")
+    head = "| measure | Ford et al. (the real cell) |" if paper else "| measure |"
+    lines = [head + "".join(f" {CONTROLLER_LABELS.get(c, c)} |" for c in ctls),
+             "|---|" + ("---|" if paper else "") + "---|" * len(ctls)]
+    for name, ref, vals in rows:
+        lines.append(f"| {name} |" + (f" {ref} |" if paper else "") + "".join(f" {v} |" for v in vals))
+    return "\n".join(lines)
+
+
+def write_figures(experiment: str, results: list[ex.TrialResult], out: Path, mode: str,
+                  suffix: str = "") -> list[Path]:
     plt = _mpl()
     n = len(results)
     figs = []
-    tag = f"{experiment} ({mode}, {n} trials)"
+    ctl = results[0].controller if results else "paper"
+    tag = f"{experiment} ({mode}, {n} trials{'' if ctl == 'paper' and not suffix else ', ' + ctl + ' controller'})"
     picks = list(typical_trials(results).values())
     if picks:
         what = "Experiment 1: typical control responses" if experiment == "exp1" else \
@@ -619,7 +728,7 @@ def write_figures(experiment: str, results: list[ex.TrialResult], out: Path, mod
         figs.append(("exp2_scores.png", fig_scores(results, f"Experiment 2: handover score per object, {tag}")))
     paths = []
     for name, fig in figs:
-        p = out / name
+        p = out / (name.replace(".png", f"{suffix}.png") if suffix else name)
         fig.savefig(p, dpi=80)
         plt.close(fig)
         paths.append(p)
@@ -631,7 +740,7 @@ def save_traces(path: Path, results: list[ex.TrialResult]) -> None:
     for r in results:
         if r.trace is not None:
             for k, v in r.trace.items():
-                arrays[f"o{r.object}_t{r.trial}_{k}"] = v
+                arrays[f"{r.controller}_o{r.object}_t{r.trial}_{k}"] = v
     if arrays:
         np.savez_compressed(path, **arrays)
 
@@ -639,12 +748,14 @@ def save_traces(path: Path, results: list[ex.TrialResult]) -> None:
 def load_results(out: Path) -> list[ex.TrialResult]:
     """TrialResults back from a run's trials.csv and traces.npz (to re-make the figures)."""
     types = {f.name: f.type for f in fields(ex.TrialResult)}
-    traces: dict[tuple[int, int], dict] = defaultdict(dict)
+    traces: dict[tuple[str, int, int], dict] = defaultdict(dict)
     if (out / "traces.npz").exists():
         with np.load(out / "traces.npz") as z:
             for key in z.files:
-                o, t, name = key.split("_", 2)
-                traces[(int(o[1:]), int(t[1:]))][name] = z[key]
+                if key.startswith("o"):  # written before traces named their controller: the paper's
+                    key = "paper_" + key
+                c, o, t, name = key.split("_", 3)
+                traces[(c, int(o[1:]), int(t[1:]))][name] = z[key]
     res = []
     for row in csv.DictReader(open(out / "trials.csv")):
         kw = {}
@@ -659,7 +770,7 @@ def load_results(out: Path) -> list[ex.TrialResult]:
             else:
                 kw[k] = v
         r = ex.TrialResult(**kw)
-        r.trace = traces.get((r.object, r.trial))
+        r.trace = traces.get((r.controller, r.object, r.trial))
         res.append(r)
     return res
 
@@ -693,6 +804,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="base seed; trial seed = base*1e5 + id*100 + trial")
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--jobs", type=int, default=1, help="batch worker processes")
+    ap.add_argument("--controller", default="paper",
+                    help="grasp controller(s), comma-separated: paper, slip; several run on the same trials and "
+                         "write one comparison table (compare.md) and figure")
     ap.add_argument("--model", choices=sorted(MODELS), default="ideal",
                     help="simulation model (gentlegrasp.sim.model): ideal, or calibrated against the real cell")
     ap.add_argument("--latency-ms", type=float, default=None,
@@ -704,23 +818,30 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.trials < 1 or a.jobs < 1:
         ap.error("--trials and --jobs must be >= 1")
+    controllers = tuple(dict.fromkeys(c.strip() for c in a.controller.split(",") if c.strip()))
+    bad = [c for c in controllers if c not in ex.CONTROLLERS]
+    if bad or not controllers:
+        ap.error(f"--controller: unknown {', '.join(bad) or '(none)'}; choose from {', '.join(ex.CONTROLLERS)}")
+    if a.mode == "live" and controllers != ("paper",):
+        ap.error("--mode live runs the profile's controller: use --controller paper (the default)")
     out = Path(a.out)
     if a.replot:
-        res = load_results(out)
+        res = [r for r in load_results(out) if r.experiment == a.experiment]
         mode = next(iter(csv.DictReader(open(out / "trials.csv"))), {}).get("mode", a.mode)
-        for p in write_figures(a.experiment, [r for r in res if r.experiment == a.experiment], out, mode):
+        for p in write_all_figures(a.experiment, res, out, mode):
             print(p)
         return 0
     specs = parse_objects(a.objects)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = ex.TrialConfig(model=a.model)
+    cfg = ex.TrialConfig(model=a.model, grasp=controllers[0])
     if a.latency_ms is not None:
         cfg = replace(cfg, tactile=replace(cfg.tactile, latency_s=a.latency_ms / 1000.0))
     if a.hold_s is not None:
         cfg = replace(cfg, hold_s=a.hold_s)
     t0 = time.perf_counter()
+    c0 = _children_cpu()
     if a.mode == "batch":
-        results = run_batch(a.experiment, specs, a.trials, a.seed, a.jobs, cfg)
+        results = run_batch(a.experiment, specs, a.trials, a.seed, a.jobs, cfg, controllers=controllers)
     else:
         try:
             results = run_live(a.experiment, specs, a.trials, a.seed, out, a.live_timeout)
@@ -728,26 +849,66 @@ def main(argv: list[str] | None = None) -> int:
             print(f"experiment: live mode unavailable: {exc}", file=sys.stderr)
             return 2
     wall = time.perf_counter() - t0
+    cpu = _children_cpu() - c0 + time.process_time()
     write_csv(out / "trials.csv", results, a.mode)
     save_traces(out / "traces.npz", results)
-    extra = {"wall_s": wall, "jobs": a.jobs if a.mode == "batch" else 1, "seed": a.seed, "machine": machine(),
-             "config": {"model": cfg.model, "tactile_latency_s": cfg.tactile.latency_s, "tactile_rate_hz": cfg.tactile.rate_hz,
-                        "untouched_bank": cfg.tactile.untouched_bank, "image_size": cfg.tactile.image_size,
-                        "hold_s": cfg.hold_s, "dt_s": cfg.dt_s},
-             "sim_s": float(sum(r.duration_s for r in results)),
-             "cpu_s_per_trial": _stats([r.wall_s for r in results])}
-    summary = summarise(a.experiment, results, a.mode, extra)
-    (out / "summary.json").write_text(json.dumps(_json_clean(summary), indent=1) + "\n")
+    summaries = {}
+    for c in controllers:
+        rs = [r for r in results if r.controller == c]
+        extra = {"controller": c, "wall_s": wall, "cpu_s": cpu, "jobs": a.jobs if a.mode == "batch" else 1,
+                 "seed": a.seed, "machine": machine(),
+                 "config": {"model": cfg.model, "tactile_latency_s": cfg.tactile.latency_s,
+                            "tactile_rate_hz": cfg.tactile.rate_hz, "untouched_bank": cfg.tactile.untouched_bank,
+                            "image_size": cfg.tactile.image_size, "hold_s": cfg.hold_s, "dt_s": cfg.dt_s},
+                 "sim_s": float(sum(r.duration_s for r in rs)),
+                 "trial_wall_s": _stats([r.wall_s for r in rs]), "trial_cpu_s": _stats([r.cpu_s for r in rs]),
+                 "trials_cpu_s": float(sum(r.cpu_s for r in rs))}
+        summaries[c] = summarise(a.experiment, rs, a.mode, extra)
+    doc = summaries[controllers[0]] if len(controllers) == 1 else {"controllers": summaries}
+    (out / "summary.json").write_text(json.dumps(_json_clean(doc), indent=1) + "\n")
+    table = compare_table(a.experiment, summaries)
+    (out / "compare.md").write_text(f"{a.experiment}, model {a.model}, {len(results)} trials, seed {a.seed}\n\n"
+                                    + table + "\n")
     if not a.no_figures:
-        write_figures(a.experiment, results, out, a.mode)
-    _print_summary(summary)
+        write_all_figures(a.experiment, results, out, a.mode)
+    for c in controllers:
+        _print_summary(summaries[c])
+    print(f"  wall {wall:.0f} s, CPU {cpu:.0f} s (all processes; wall is inflated when others share the machine)")
+    if len(controllers) > 1:
+        print(table)
     return 0
+
+
+def _children_cpu() -> float:
+    """CPU seconds of this process's finished children (the batch workers)."""
+    r = os.times()
+    return r.children_user + r.children_system
+
+
+def write_all_figures(experiment: str, results: list[ex.TrialResult], out: Path, mode: str) -> list[Path]:
+    """Every controller's figures (suffixed _<controller> when there are several) and, with several, the
+    comparison figure."""
+    ctls = list(dict.fromkeys(r.controller for r in results))
+    paths = []
+    for c in ctls:
+        rs = [r for r in results if r.controller == c]
+        paths += write_figures(experiment, rs, out, mode, suffix="" if len(ctls) == 1 else f"_{c}")
+    if len(ctls) > 1:
+        plt = _mpl()
+        fig = fig_compare(experiment, {c: [r for r in results if r.controller == c] for c in ctls},
+                          f"{experiment}: {' vs '.join(ctls)} on the same {len(results) // len(ctls)} trials")
+        p = out / f"{experiment}_compare.png"
+        fig.savefig(p, dpi=80)
+        plt.close(fig)
+        paths.append(p)
+    return paths
 
 
 def _print_summary(s: dict) -> None:
     st, pm = s["settle_time_s"], s["pmc_ma"]
-    print(f"{s['experiment']} {s['mode']}: {s['trials']} trials on {s['objects']} objects in {s['wall_s']:.0f} s "
-          f"({s['jobs']} jobs, {s['machine']['nproc']} cores)")
+    print(f"{s['experiment']} {s['mode']}, {s.get('controller', 'paper')} controller: {s['trials']} trials on "
+          f"{s['objects']} objects ({s['jobs']} jobs, {s['machine']['nproc']} cores); trials' CPU "
+          f"{s.get('trials_cpu_s', 0):.0f} s")
     if st.get("n"):
         print(f"  settle time: median {st['median']:.2f} s (p10 {st['p10']:.2f}, p90 {st['p90']:.2f}), "
               f"settled {st['settled']}/{s['trials']}, within 1-3 s {100 * st['frac_within_1_3_s']:.0f} %")
@@ -755,6 +916,12 @@ def _print_summary(s: dict) -> None:
         print(f"  PMC: max {pm['max']:.0f} mA, {100 * pm['frac_below_350']:.0f} % below 350 mA, object means "
               f"{pm['object_mean_min']:.0f}..{pm['object_mean_max']:.0f} mA")
     print(f"  outcomes: {s['outcomes']}")
+    d = s.get("slip_detection")
+    if d and d["events"]:
+        fa = d["false_alarms_per_min"]
+        print(f"  slip detection: {d['detected']}/{d['events']} slips flagged within 2 frames; false alarms "
+              f"{d['false_alarms']} in {d['steady_min']:.1f} min of steady holding"
+              + (f" ({fa:.2f}/min)" if fa is not None else ""))
     if "score" in s:
         sc = s["score"]
         print(f"  handover: {sc['full_pct']:.0f} % full, {sc['with_partial_pct']:.0f} % with partial "

@@ -11,7 +11,11 @@ Fixtures:
 - grasp_process.mcap: procs/grasp_controller.py running on the bus against BusRig (this script plays
   the hand driver from the plant model and the five tactile sensors), recorded off the bus. The
   scenario exercises every mode, a contact, a stale sensor, an e-stop.
-- --record-bus: record GRASP_STATE (and HAND_COMMAND, GRASP_REQUEST, ESTOP) of a system that is
+- grasp_slip_offline.mcap: the slip-aware controller (gentlegrasp.slipcontrol) closed around the same
+  plant, with scripted shear readings: a load that comes onto the tips (and presses their Δ up), an
+  incipient-slip flag, a finger whose shear goes stale; GRASP_STATE and GRASP_SLIP_STATE of every cycle.
+  Regenerates bit for bit.
+- --record-bus: record GRASP_STATE (and GRASP_SLIP_STATE, HAND_COMMAND, GRASP_REQUEST, ESTOP) of a system that is
   already running (e.g. the full simulated system under launch.py), for N seconds. Start it before the
   grasp so the recording contains a cycle to resume from (an OPEN/RELEASE cycle).
 
@@ -48,11 +52,14 @@ from gentlegrasp.control import (
 )
 from gentlegrasp.mcaplog import LogWriter
 from gentlegrasp.plant import ScriptedObject, SoftHandPlant
+from gentlegrasp.slipcontrol import ShearInput, SlipConfig, SlipController, slip_state_message
 
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = ROOT / "tests" / "fixtures"
 META_CONFIG_KEY = "grasp_controller_config"
-RECORDED = (channels.GRASP_STATE, channels.HAND_COMMAND, channels.GRASP_REQUEST, channels.ESTOP)
+RECORDED = (channels.GRASP_STATE, channels.GRASP_SLIP_STATE, channels.HAND_COMMAND, channels.GRASP_REQUEST,
+            channels.ESTOP)
+SLIP_META_KEY = "slip_controller_config"
 FRAME_US = 33_333  # 30 Hz tactile frames
 CAPTURE_LATENCY_US = 15_000  # capture to publish (camera + SSIM), as the sensors report it
 
@@ -124,6 +131,73 @@ def simulate_offline(cfg: ControllerConfig, seconds: float = DURATION_S, t0: int
         plant.step(1e-3)
         out.append(state_message(x, y, seq=k, loop_period_us=1000.0))
     return out
+
+
+# The slip scenario: GRASP at 0.3 s, settled by ~1.5 s; then (s, what) ...
+SLIP_DURATION_S = 4.6
+SLIP_LOAD = (2.7, 3.3, 0.40)  # a load comes on from 2.7 s, its shear reaching 0.4 pitch at 3.3 s, then held
+SLIP_FLAG = (3.0, 3.1, 1)  # the index finger flags incipient slip
+SLIP_STALE = (3.5, 3.65, 3)  # the ring finger's shear readings stop coming (the layer goes blind)
+SLIP_RELEASE_S = 3.9
+
+
+def simulate_offline_slip(cfg: ControllerConfig, slip: SlipConfig, seconds: float = SLIP_DURATION_S,
+                          t0: int = 1_700_000_000_000_000):
+    """(grasp_state_t, grasp_slip_state_t) of every cycle of the slip scenario, 1 kHz in simulated time.
+    The shear readings are scripted (fingers in contact: a small no-load bias, plus the load's shear);
+    the load also presses each loaded tip's Δ up, as the weight does when the hand turns."""
+    plant = SoftHandPlant(contact=default_object())
+    plant.activate(True)
+    ctl = SlipController(cfg, slip)
+    defs, tut = [0.0] * 5, [0] * 5
+    shear = [ShearInput()] * 5
+    next_frame = [t0 + i * 6_000 for i in range(5)]
+    in_flight: list[tuple[int, int, float, int, ShearInput]] = []
+    mode = OPEN
+    out, out_slip = [], []
+    for k in range(int(seconds * 1000)):
+        now = t0 + k * 1000
+        t = (now - t0) * 1e-6
+        mode = RELEASE if t >= SLIP_RELEASE_S else (GRASP if t >= 0.3 else OPEN)
+        a, b, top = SLIP_LOAD
+        load = 0.0 if t < a else top * min(1.0, (t - a) / (b - a))
+        for i in range(5):
+            if now >= next_frame[i]:
+                d = force_to_deformation(plant.finger_force[i])
+                touching = d > cfg.contact_threshold
+                if touching:
+                    d = min(0.95, d + 0.25 * load)  # the load presses the tip too
+                flag = SLIP_FLAG[2] == i and SLIP_FLAG[0] <= t < SLIP_FLAG[1]
+                sh = ShearInput(next_frame[i], 0.03 + load if touching else 0.0, -0.01 if touching else 0.0,
+                                120 if touching else 0, flag and touching)
+                stale = SLIP_STALE[2] == i and SLIP_STALE[0] <= t < SLIP_STALE[1]
+                in_flight.append((next_frame[i] + CAPTURE_LATENCY_US, i, d, next_frame[i], None if stale else sh))
+                next_frame[i] += FRAME_US
+        for item in [f for f in in_flight if f[0] <= now]:
+            in_flight.remove(item)
+            defs[item[1]], tut[item[1]] = item[2], item[3]
+            if item[4] is not None:
+                shear[item[1]] = item[4]
+        enc, cur = plant.encoders(), plant.currents_ma()
+        x = ControlInputs(now, tuple(defs), tuple(tut), float(enc[0]), now - 700, cur[0], mode, None, False)
+        sh_in = tuple(shear)
+        y = ctl.step(x, sh_in)
+        if y.initialized:
+            plant.set_reference(y.reference)
+        plant.step(1e-3)
+        out.append(state_message(x, y, seq=k, loop_period_us=1000.0))
+        out_slip.append(slip_state_message(x, sh_in, ctl.last, seq=k))
+    return out, out_slip
+
+
+def write_slip_states(path: Path, states, slip_states, cfg: ControllerConfig, slip: SlipConfig) -> None:
+    if path.exists():
+        path.unlink()
+    info = {**config_meta(cfg), SLIP_META_KEY: json.dumps(asdict(slip), sort_keys=True)}
+    with LogWriter(path, info=info) as w:
+        for m, sm in zip(states, slip_states, strict=True):
+            w.write(channels.GRASP_STATE, m.encode(), m.utime * 1000)
+            w.write(channels.GRASP_SLIP_STATE, sm.encode(), sm.utime * 1000)
 
 
 def write_states(path: Path, states, cfg: ControllerConfig) -> None:
@@ -287,7 +361,7 @@ def record_bus(path: Path, url: str | None, seconds: float) -> dict[str, int]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="Regenerate the grasp controller replay fixtures.")
-    ap.add_argument("--only", choices=("offline", "process"), default=None)
+    ap.add_argument("--only", choices=("offline", "process", "slip"), default=None)
     ap.add_argument("--out-dir", type=Path, default=FIXTURES)
     ap.add_argument("--lcm-url", default=None)
     ap.add_argument("--record-bus", action="store_true", help="record a running system instead")
@@ -303,6 +377,11 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out_dir / "grasp_offline.mcap"
         cfg = ControllerConfig()
         write_states(out, simulate_offline(cfg), cfg)
+        print(f"{out}: {out.stat().st_size / 1e3:.0f} kB")
+    if args.only in (None, "slip"):
+        out = args.out_dir / "grasp_slip_offline.mcap"
+        cfg, slip = ControllerConfig(), SlipConfig()
+        write_slip_states(out, *simulate_offline_slip(cfg, slip), cfg, slip)
         print(f"{out}: {out.stat().st_size / 1e3:.0f} kB")
     if args.only in (None, "process"):
         out = args.out_dir / "grasp_process.mcap"

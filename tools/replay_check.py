@@ -21,12 +21,14 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from gentlegrasp.channels import GRASP_STATE
+from gentlegrasp.channels import GRASP_SLIP_STATE, GRASP_STATE
 from gentlegrasp.control import ConfigError, ControllerConfig, add_config_flags, config_from_args
 from gentlegrasp.mcaplog import iter_messages, read_metadata
-from gentlegrasp.replaycheck import ReplayResult, replay
+from gentlegrasp.replaycheck import ReplayResult, replay, replay_slip
+from gentlegrasp.slipcontrol import SlipConfig, add_slip_flags, slip_config_from_args
 
 META_CONFIG_KEY = "grasp_controller_config"
+SLIP_META_KEY = "slip_controller_config"
 
 
 def recorded_config(paths: list[str]) -> ControllerConfig | None:
@@ -38,12 +40,29 @@ def recorded_config(paths: list[str]) -> ControllerConfig | None:
     return None
 
 
+def recorded_slip_config(paths: list[str]) -> SlipConfig | None:
+    for p in paths:
+        for _name, data in read_metadata(p):
+            if SLIP_META_KEY in data:
+                return SlipConfig().with_overrides(**json.loads(data[SLIP_META_KEY]))
+    return None
+
+
 def check_files(paths: list[str], cfg: ControllerConfig | None = None, tol: float = 0.0,
-                stop_at_first: bool = True) -> ReplayResult:
-    """Replay the GRASP_STATE messages of these files (in log order)."""
+                stop_at_first: bool = True, slip_cfg: SlipConfig | None = None) -> ReplayResult:
+    """Replay the GRASP_STATE messages of these files (in log order); a recording of the slip-aware
+    controller (GRASP_SLIP_STATE present) is replayed with it, both messages compared."""
     if cfg is None:
         cfg = recorded_config(paths)
-    states = (m.msg for m in iter_messages(paths, channels=[GRASP_STATE]) if m.msg is not None)
+    states, slip_states = [], []
+    for m in iter_messages(paths, channels=[GRASP_STATE, GRASP_SLIP_STATE]):
+        if m.msg is not None:
+            (states if m.channel == GRASP_STATE else slip_states).append(m.msg)
+    if slip_states:
+        res = replay_slip(states, slip_states, cfg, slip_cfg or recorded_slip_config(paths), tol=tol,
+                          stop_at_first=stop_at_first)
+        res.notes.insert(0, "slip-aware controller (GRASP_SLIP_STATE): both messages compared")
+        return res
     return replay(states, cfg, tol=tol, stop_at_first=stop_at_first)
 
 
@@ -53,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tol", type=float, default=0.0, help="absolute tolerance on float outputs (0 = exact)")
     ap.add_argument("--all", action="store_true", help="go on past the first divergence")
     add_config_flags(ap)
+    add_slip_flags(ap)
     args = ap.parse_args(argv)
     for p in args.logs:
         if not Path(p).is_file():
@@ -61,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         flags_given = any(getattr(args, k) is not None for k in vars(args) if k.startswith("cfg_"))
         cfg = config_from_args(args) if flags_given else None
-        res = check_files(args.logs, cfg, args.tol, stop_at_first=not args.all)
+        slip_given = any(getattr(args, k) is not None for k in vars(args) if k.startswith("slip_"))
+        slip_cfg = slip_config_from_args(args) if slip_given else None
+        res = check_files(args.logs, cfg, args.tol, stop_at_first=not args.all, slip_cfg=slip_cfg)
     except (ConfigError, json.JSONDecodeError) as exc:
         print(f"replay_check: bad controller settings: {exc}", file=sys.stderr)
         return 2

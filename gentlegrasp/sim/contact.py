@@ -15,12 +15,12 @@ A ContactModel (gentlegrasp.plant) built from an ObjectSpec and a placement:
   for small objects the fingers curl over, low for large ones touched from the side); s_i fades to
   zero once the object has moved delta_escape_i out (the tips have slid past its widest part).
 
-- The skin is viscoelastic when `viscoelastic_gain` > 0 (the calibrated model): a quasi-linear
-  viscoelastic law (Fung), F = F_e(p) + g (F_e(p) - F_e(x)) with the relaxed penetration x following p
-  with the time constant tau: stiffer by (1 + g) to a quick press, relaxing to the elastic law F_e at
-  rest, so under a constant pull of the links the skin creeps further in. The world advances x
-  (`relax`) after each plant step; within a step x is fixed, so the force stays non-decreasing in the
-  closure (what the plant's link solve needs).
+- The contact is viscoelastic when `viscoelastic_gain` g > 0 (the calibrated model): a quasi-linear
+  viscoelastic law (Fung), F = (F_e(p) + g (F_e(p) - F_e(x))) / (1 + g), with the relaxed penetration x
+  following p with the time constant tau. A quick press meets the elastic law F_e (the skin law, an
+  indentation-test modulus); held, the force relaxes to F_e / (1 + g), so under the constant pull of
+  the links the skin creeps further in. The world advances x (`relax`) after each plant step; within
+  a step x is fixed, so the force stays non-decreasing in the closure (what the plant's link solve needs).
 
 Pure and deterministic: the placement is drawn from a numpy Generator the caller seeds.
 """
@@ -404,18 +404,19 @@ class ObjectContact:
         obj0, palm0 = obj.force1(0.0), palm.force1(0.0)  # the spring not pressed (added as the array form does)
 
         qg, fx = self.qlv_gain, self._fx
+        rel = 1.0 / (1.0 + qg)
 
         def force(i: int, q: float) -> tuple[float, float]:  # (F, dF/dq) of finger i at closure q
             if on[i]:
                 p = q * travel + base[i] + appr[i]  # the order penetration_mm adds them in
                 if qg:
                     fe = obj.force1(p)
-                    return max(0.0, fe + qg * (fe - fx[i])), (1.0 + qg) * obj.stiffness1(p) * travel
+                    return max(0.0, fe + qg * (fe - fx[i])) * rel, obj.stiffness1(p) * travel
                 return obj.force1(p) + palm0, obj.stiffness1(p) * travel
             p = (q - palm_c[i]) * travel
             if qg:
                 fe = palm.force1(p)
-                return max(0.0, fe + qg * (fe - fx[i])), (1.0 + qg) * palm.stiffness1(p) * travel
+                return max(0.0, fe + qg * (fe - fx[i])) * rel, palm.stiffness1(p) * travel
             return obj0 + palm.force1(p), palm.stiffness1(p) * travel
 
         for i in range(NUM_FINGERS):
@@ -445,9 +446,10 @@ class ObjectContact:
 
     def _viscous(self, fe: np.ndarray) -> np.ndarray:
         """The viscoelastic force from the elastic one (identity for an elastic skin)."""
-        if not self.qlv_gain:
+        g = self.qlv_gain
+        if not g:
             return fe
-        return np.maximum(0.0, fe + self.qlv_gain * (fe - np.asarray(self._fx)))
+        return np.maximum(0.0, fe + g * (fe - np.asarray(self._fx))) / (1.0 + g)
 
     def finger_forces(self, closure: np.ndarray) -> np.ndarray:
         p_obj, p_palm = self.penetration_mm(closure)
@@ -460,7 +462,7 @@ class ObjectContact:
         fp, kp = self.palm_spring.force_and_stiffness(p_palm)
         g = self.geometry
         on = g.on_object & self.present
-        dq = np.where(on, ko, kp) * self._travel * (1.0 + self.qlv_gain)
+        dq = np.where(on, ko, kp) * self._travel
         return self._viscous(fo + fp), dq
 
     def object_forces_and_stiffness(self, p_obj: list[float]) -> tuple[list[float], list[float]]:
@@ -472,8 +474,8 @@ class ObjectContact:
             if x > 0.0:
                 fe = spring.force1(x)
                 if g:
-                    f.append(max(0.0, fe + g * (fe - fx[i])))
-                    k.append((1.0 + g) * spring.stiffness1(x))
+                    f.append(max(0.0, fe + g * (fe - fx[i])) / (1.0 + g))
+                    k.append(spring.stiffness1(x))
                 else:
                     f.append(fe)
                     k.append(spring.stiffness1(x))
@@ -524,7 +526,8 @@ class ObjectContact:
             self._lateral_sine[key] = cached
         return cached
 
-    def contact_position(self, closure: np.ndarray, slip_xy_mm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def contact_position(self, closure: np.ndarray,
+                         slip_xy_mm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Contact centre on each tip, (x along the finger -1 base .. +1 tip end, y across -1..1).
 
         slip_xy_mm: how far the object has slid in the palm plane. Sliding without rolling moves the contact

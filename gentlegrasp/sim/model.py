@@ -58,9 +58,11 @@ IDEAL = SimModel(
 CALIBRATED = SimModel(
     name="calibrated",
     plant=SoftHandParams(
-        tendon_friction=0.10,  # tendon-pulley friction: 9-12 % of the force in the human hand's tendons
+        tendon_friction=0.08,  # tendon-pulley friction: 9-12 % of the force in the human hand's tendons
+        tendon_static_friction=0.16,
+        tendon_stick_speed_ticks_s=500.0,
+        tendon_compliance_ticks_per_100ma=500.0,  # ~1 mm of tendon stretch per 100 mA of load
         tendon_backlash_ticks=20.0,  # gearbox and spool backlash
-        tendon_play_ticks_per_100ma=50.0,  # the tendon's stretch at the friction limit, grows with tension
     ),
     world=WorldParams(
         skin_viscoelastic_gain=0.4,  # printed rubber-like skin over silicone gel: strongly rate-dependent
@@ -68,6 +70,9 @@ CALIBRATED = SimModel(
         kinetic_friction_per_decade=0.10,  # rubber friction rises with the log of the sliding speed
         slip_ref_speed_mm_s=1.0,
         mindlin_shear=True,
+        skin_shear_modulus_kpa=24.0,  # E* = 95 kPa of the skin's normal calibration, nu = 0.5: G = E / 3
+        friction_load_exponent=1.0 / 3.0,  # Schallamach: rubber on a smooth surface, mu ~ N^(-1/3)
+        friction_reference_n=1.0,
         slip_moves_contact=True,
         handover_sd_x_mm=5.0,  # the operator's unseen-hand placement and the arm's stop
         handover_sd_y_mm=5.0,

@@ -89,6 +89,16 @@ class WorldParams:
     # Partial slip of each contact (Cattaneo-Mindlin): the skin's shear grows as 1 - (1 - T/(mu N))^(2/3)
     # towards 1.5 x its linear value at full slip, instead of linearly up to mu N.
     mindlin_shear: bool = False
+    # Rubber friction falls with the load on a smooth contact (Schallamach): the real contact area grows
+    # as N^(2/3), so the coefficient goes as (N / friction_reference_n)^-exponent; the object table's
+    # coefficient is the one at the reference load. 0 = Coulomb (the same coefficient at any load).
+    friction_load_exponent: float = 0.0
+    # Tangential stiffness of each contact from Mindlin, k_t = 8 G a / (2 - nu), a = sqrt(R_tip d) the
+    # Hertz contact radius at the skin's indentation d, G the skin's shear modulus (kPa; 0 = the fixed
+    # skin_shear_stiffness_n_per_mm). Only with mindlin_shear.
+    skin_shear_modulus_kpa: float = 0.0
+    skin_poisson: float = 0.5
+    friction_reference_n: float = 1.0
     # The contact spot moves over the tip as the object slides (sliding without rolling: by the slip x
     # R_tip / (R_tip + R_object) along a curved surface).
     slip_moves_contact: bool = False
@@ -379,6 +389,11 @@ class World:
         f_tot = float(np.sum(f))
         palm_f = self._palm_force
         mu_palm = mu * p.palm_friction_factor
+        if p.friction_load_exponent > 0.0:
+            # load-dependent coefficients: each contact's capacity is mu(N) N; mu is then the tips' mean
+            tip_cap = sum(mu * self._load_factor(fi) * fi for fi in f.tolist())
+            mu = tip_cap / f_tot if f_tot > 0.0 else mu
+            mu_palm *= self._load_factor(palm_f)
         cap_lin = mu * f_tot + mu_palm * palm_f
         # Enclosure: fingers touching the object's side (lateral offset on a round section) push back
         # on lateral loads with a share of their normal force; only the rest is left to friction.
@@ -465,7 +480,16 @@ class World:
             if p.mindlin_shear:
                 # partial slip: the traction a sliding contact transmits is the kinetic friction at its speed
                 limit = min(1.0, kinetic) if self._slip_speed > 0.0 else 1.0
-                for fi in f.tolist():
+                ks = [k_skin] * NUM_FINGERS
+                if p.skin_shear_modulus_kpa > 0.0:  # Mindlin's k_t = 8 G a / (2 - nu), N/mm with a in mm
+                    # the shear modulus relaxes as the normal one does (the same material; a load comes on
+                    # over about a second, slow against the relaxation)
+                    gk = (8.0 * p.skin_shear_modulus_kpa * 1e-3 / (2.0 - p.skin_poisson)
+                          / (1.0 + p.skin_viscoelastic_gain))
+                    rt = self.hand.tip_radius_mm
+                    ks = [max(0.05, gk * math.sqrt(rt * max(d, 0.0)))
+                          for d in c.skin_indentation_mm(self.plant.finger_closure).tolist()]
+                for fi, k_skin in zip(f.tolist(), ks, strict=True):
                     s0, s1 = fi / f_tot * t0, fi / f_tot * t1
                     cap = mu * fi
                     mag = math.sqrt(s0 * s0 + s1 * s1)
@@ -501,12 +525,20 @@ class World:
             why = "slipped out" if out_slip else ("passed the fingertips" if out_tips else "nothing holds it")
             self._release(why)
 
+    def _load_factor(self, normal_n: float) -> float:
+        """Schallamach's load dependence of rubber friction, (N / N0)^-n, at most 2 (a very light touch)."""
+        p = self.params
+        if normal_n <= 0.0:
+            return 1.0
+        return min(2.0, (normal_n / p.friction_reference_n) ** -p.friction_load_exponent)
+
     def kinetic_ratio(self, speed_mm_s: float) -> float:
         """Kinetic / static friction at a sliding speed (constant unless the friction is rate-dependent)."""
         p = self.params
         if p.kinetic_friction_per_decade <= 0.0:
             return p.kinetic_friction_ratio
-        return p.kinetic_friction_ratio + p.kinetic_friction_per_decade * math.log10(1.0 + speed_mm_s / p.slip_ref_speed_mm_s)
+        rise = math.log10(1.0 + speed_mm_s / p.slip_ref_speed_mm_s)
+        return p.kinetic_friction_ratio + p.kinetic_friction_per_decade * rise
 
     def _release(self, why: str) -> None:
         if self._slip_speed > 0.0 and self.slip_episodes and self.slip_episodes[-1].end_s is None:

@@ -1,0 +1,190 @@
+"""gentlegrasp.slipcontrol: the slip-aware controller is the paper's while nothing slips, tightens (never
+opens) on load and incipient slip, keeps its own bounds, and replays exactly."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from gentlegrasp.control import GRASP, OPEN, RELEASE, ConfigError, ControlInputs, ControllerConfig, GraspController
+from gentlegrasp.replaycheck import replay_slip
+from gentlegrasp.slipcontrol import (
+    GUARD_CURRENT_CAP,
+    GUARD_STALE_SHEAR,
+    GUARD_TIGHTEN_CAP,
+    ShearInput,
+    SlipConfig,
+    SlipController,
+    shear_inputs_from_state,
+    slip_state_message,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tools"))
+import make_fixtures  # noqa: E402
+
+T0 = 1_700_000_000_000_000
+
+
+def inputs(k: int, defs=(0.5,) * 5, mode=GRASP, position=10000.0, current=120, tactile_age_us=20_000):
+    now = T0 + k * 1000
+    return ControlInputs(now_utime=now, deformation=tuple(defs), tactile_utimes=(now - tactile_age_us,) * 5,
+                         position=position, hand_utime=now - 500, current_ma=current, mode=mode)
+
+
+def shear(k: int, sx=0.02, slip=False, age_us=20_000, pressed=120):
+    now = T0 + k * 1000
+    return tuple(ShearInput(now - age_us, sx, 0.0, pressed, slip) for _ in range(5))
+
+
+def settle(ctl, n=800):
+    """OPEN then GRASP at the setpoint until stable (mu = 0.5 exactly)."""
+    def step(x, sh):
+        return ctl.step(x, sh) if isinstance(ctl, SlipController) else ctl.step(x)
+
+    for k in range(50):
+        step(inputs(k, defs=(0.0,) * 5, mode=OPEN), shear(k, pressed=0))
+    for k in range(50, n):
+        y = step(inputs(k), shear(k))
+    assert y.stable
+    return n
+
+
+def test_without_load_or_slip_it_is_the_paper_controller_bit_for_bit():
+    states = make_fixtures.simulate_offline(ControllerConfig(), seconds=2.5)  # the paper controller's own run
+    slip = SlipController()
+    for m in states:
+        from gentlegrasp.control import inputs_from_state
+
+        x = inputs_from_state(m)
+        y = slip.step(x, tuple(ShearInput(u, 0.03, -0.01, 100 if d > 0.05 else 0, False)
+                               for u, d in zip(x.tactile_utimes, x.deformation, strict=True)))
+        assert (y.command, y.integral, y.stable, y.safety) == (m.command, m.integral, m.stable, m.safety)
+        assert slip.last.boost == 0.0 and not slip.last.no_open
+
+
+def test_a_load_raises_the_setpoint_and_the_grip_never_opens():
+    ctl, paper = SlipController(), GraspController()
+    k0 = settle(ctl)
+    settle(paper)
+    cmd0 = ctl.inner.command
+    # the weight comes onto the tips: Delta up (what makes the paper's PI open) and shear moving 0.3 pitch
+    for k in range(k0, k0 + 600):
+        y = ctl.step(inputs(k, defs=(0.56,) * 5), shear(k, sx=0.02 + 0.3))
+        yp = paper.step(inputs(k, defs=(0.56,) * 5))
+    assert ctl.last.load == pytest.approx(0.3 - SlipConfig().load_deadband)
+    assert ctl.last.setpoint > 0.5 + 0.05 and ctl.last.no_open
+    assert y.command >= cmd0 - 1e-9  # tightened, or held: never opened
+    assert yp.command < cmd0 - 100  # the paper's controller opened
+
+
+def test_incipient_slip_ratchets_the_setpoint_up():
+    c = SlipConfig()
+    ctl = SlipController(slip=c)
+    k0 = settle(ctl)
+    ctl.step(inputs(k0), shear(k0, slip=True))
+    assert ctl.last.slip and ctl.last.slip_boost == pytest.approx(c.slip_step) and ctl.last.no_open
+    for k in range(k0 + 1, k0 + 100):  # the flag stays up: one onset, one step
+        ctl.step(inputs(k), shear(k, slip=True))
+    assert ctl.last.slip_boost == pytest.approx(c.slip_step)
+    for k in range(k0 + 100, k0 + 2000):  # it goes: the ratchet stays for the rest of the grasp
+        ctl.step(inputs(k), shear(k))
+    assert ctl.last.setpoint == pytest.approx(0.5 + c.slip_step) and not ctl.last.no_open
+    k = k0 + 2000
+    ctl.step(inputs(k, mode=RELEASE), shear(k))
+    ctl.step(inputs(k + 1, mode=GRASP), shear(k + 1))
+    assert ctl.last.boost == 0.0 and ctl.last.setpoint == 0.5  # a new grasp starts gentle again
+
+
+def test_stale_shear_leaves_it_blind_and_the_paper_behaviour_back():
+    ctl = SlipController()
+    k0 = settle(ctl)
+    for k in range(k0, k0 + 50):
+        ctl.step(inputs(k, defs=(0.56,) * 5), shear(k, sx=0.4, age_us=150_000))  # older than 100 ms
+    assert ctl.last.guard == GUARD_STALE_SHEAR and not ctl.last.no_open and ctl.last.boost == 0.0
+    cmd = ctl.inner.command
+    ctl.step(inputs(k0 + 50, defs=(0.56,) * 5), shear(k0 + 50, sx=0.4, age_us=150_000))
+    assert ctl.inner.command < cmd  # mu above the setpoint and nothing to say it is load: the PI opens
+
+
+def test_bounds_current_and_tightening():
+    ctl = SlipController()
+    k0 = settle(ctl)
+    cmd = ctl.inner.command
+    for k in range(k0, k0 + 300):  # load on, but the current is at the cap: no closing
+        ctl.step(inputs(k, current=330), shear(k, sx=0.5))
+    assert ctl.last.guard == GUARD_CURRENT_CAP and ctl.last.no_close and ctl.inner.command <= cmd + 1e-9
+    small = SlipController(slip=SlipConfig(max_tighten_ticks=50.0))
+    k0 = settle(small)
+    cmd = small.inner.command
+    for k in range(k0, k0 + 2000):
+        small.step(inputs(k), shear(k, sx=0.5))
+    assert small.last.guard == GUARD_TIGHTEN_CAP
+    assert small.inner.command <= cmd + 50.0 + 12000 * 0.001  # at most one cycle's closing past the cap
+    ctl2 = SlipController(slip=SlipConfig(max_setpoint=0.55))
+    k0 = settle(ctl2)
+    for k in range(k0, k0 + 2000):
+        ctl2.step(inputs(k), shear(k, sx=2.0, slip=(k % 300 == 0)))
+    assert ctl2.last.setpoint <= 0.55 + 1e-12
+
+
+def test_safety_of_the_paper_controller_stays_in_force():
+    ctl = SlipController()
+    k0 = settle(ctl)
+    y = ctl.step(inputs(k0, current=600), shear(k0, sx=0.5))  # over the hard limit: the PI backs off
+    assert y.path == "backoff"
+    y = ctl.step(replace(inputs(k0 + 1), estop=True), shear(k0 + 1, sx=0.5))
+    assert y.path == "estop"
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ConfigError, match="max_setpoint"):
+        SlipConfig(max_setpoint=1.2).validate()
+    with pytest.raises(ConfigError, match="unknown"):
+        SlipConfig().with_overrides(nope=1)
+
+
+# -- replay ----------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def slip_run():
+    return make_fixtures.simulate_offline_slip(ControllerConfig(), SlipConfig())
+
+
+def test_the_slip_scenario_exercises_the_layer(slip_run):
+    states, slips = slip_run
+    assert any(s.no_open for s in slips) and any(s.slip_flag for s in slips) and any(s.boost > 0.1 for s in slips)
+    assert {s.guard for s in slips} >= {0, GUARD_STALE_SHEAR}
+    assert any(m.stable for m in states) and any(m.mode == RELEASE for m in states)
+
+
+def test_replay_slip_reproduces_and_catches_a_change(slip_run):
+    states, slips = slip_run
+    assert replay_slip(states, slips).ok
+    i = next(k for k, s in enumerate(slips) if s.boost > 0.05)
+    bad = [type(s).decode(s.encode()) for s in slips]
+    bad[i].boost += 1e-6
+    res = replay_slip(states, bad)
+    assert res.divergence is not None and (res.divergence.index, res.divergence.field) == (i, "boost")
+    tampered = [type(s).decode(s.encode()) for s in slips]
+    tampered[i].shear_x = [v + 0.2 for v in tampered[i].shear_x]  # the recorded inputs no longer explain it
+    assert replay_slip(states, tampered).divergence is not None
+    missing = replay_slip(states, slips[:i] + slips[i + 1:])
+    assert missing.divergence is None and missing.gaps and missing.compared < len(states)
+
+
+def test_slip_state_round_trips_its_inputs(slip_run):
+    states, slips = slip_run
+    s = slips[len(slips) // 2]
+    again = slip_state_message(ControlInputs(now_utime=s.utime), shear_inputs_from_state(s),
+                               SlipController().last or _out(s), s.seq)
+    assert shear_inputs_from_state(again) == shear_inputs_from_state(s)
+
+
+def _out(s):
+    from gentlegrasp.slipcontrol import SlipOutput
+
+    return SlipOutput(s.base_setpoint, s.setpoint, s.boost, s.slip_boost, s.load, s.slip_flag, s.no_open,
+                      s.no_close, s.guard)
