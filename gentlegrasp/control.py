@@ -151,8 +151,9 @@ class ControlInputs:
     estop: bool = False  # ESTOP engaged
     # Limits a supervising controller may add (gentlegrasp.slipcontrol); the paper's controller never sets
     # them, and GRASP_STATE does not record them: the supervisor's own state message does.
-    no_open: bool = False  # the PI may not open the hand this cycle (its integrator does not wind up)
-    no_close: bool = False  # the PI and the approach may not close it
+    grip_floor: float = -math.inf  # the PI's demand may not be below this command, ticks (its integrator
+    # does not wind up meanwhile); -inf = no floor
+    no_close: bool = False  # the PI and the approach may not close the hand
 
 
 @dataclass(frozen=True)
@@ -320,8 +321,8 @@ class GraspController:
         else:
             demand, path = cmd, "hold"  # an unknown mode holds (the shell rejects them first)
         wanted = demand  # what the PI asked for, before a supervisor's limit (for its integrator)
-        if x.mode == GRASP and pi_in_force and x.no_open and demand < cmd:
-            demand = cmd  # a supervisor holds the grip: the PI may not open (it keeps its integrator)
+        if x.mode == GRASP and pi_in_force and demand < x.grip_floor:
+            demand = x.grip_floor  # a supervisor holds the grip: the PI may not open below its floor
         if x.mode == GRASP and x.no_close and demand > cmd:
             demand = cmd
         if not (tactile_ok and hand_ok) and demand > cmd:

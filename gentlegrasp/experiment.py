@@ -352,7 +352,7 @@ class Arm:
 
 # ---------------------------------------------------------------------------------------- rig ----
 TRACE_FIELDS = ("t", "mu", "d0", "d1", "d2", "d3", "d4", "command", "reference", "position", "current",
-                "epsilon", "mode", "stable", "phase", "state", "setpoint", "load", "slip")
+                "epsilon", "mode", "stable", "phase", "state", "floor", "load", "slip")
 
 
 class Rig:
@@ -421,9 +421,9 @@ class Rig:
         r[2:7] = s.deformation
         r[7], r[8], r[9], r[10] = out.command, d.reference, pos, cur
         r[11], r[12], r[13], r[14], r[15] = out.epsilon, self.mode, out.stable, self.phase, w.state
-        r[16] = out.setpoint
+        r[16] = -1.0
         if isinstance(self.ctl, SlipController) and self.ctl.last is not None:
-            r[17] = self.ctl.last.load
+            r[16], r[17] = self.ctl.last.floor, self.ctl.last.load
         r[18] = any(sh.slip for sh in s.shear)
         self.n += 1
         w.step(self.dt, motion)

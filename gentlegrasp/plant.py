@@ -48,6 +48,13 @@ class SoftHandParams:
     # [assumed] firmware position loop, as a proportional speed command (1/s): speed = gain x error.
     # The firmware's PID [0.04, 0, 0.06] acts on PWM; 60/s gives a ~17 ms time constant near the target.
     position_gain_per_s: float = 60.0
+    # Firmware position loop as the qbrobotics firmware has it (the calibrated model; 0 = the speed
+    # servo above): PWM = this x (reference - position), proportional only (default PID [0.04, 0, 0.06],
+    # PWM full scale 100), the motor's speed following the PWM left after holding the load, and the
+    # gearbox's static / kinetic friction as PWM shares.
+    firmware_pwm_per_tick: float = 0.0
+    motor_static_friction_pwm: float = 0.0
+    motor_kinetic_friction_pwm: float = 0.0
     # [assumed] motor+gearbox acceleration limit, ticks/s^2 (full speed in ~30 ms).
     max_accel_ticks_s2: float = 6.0e5
     # [ref] firmware current limit, mA (qbrobotics default 750; NMMI builds 1500).
@@ -383,9 +390,12 @@ class SoftHandPlant:
             self._filter_estimate(h)
             return
         vmax = p.max_speed_ticks_s
-        v_cmd = _clamp(p.position_gain_per_s * (self.reference - m0), -vmax, vmax)
-        if v_cmd > 0.0:  # closing works against the load: torque-speed line
-            v_cmd *= max(0.0, 1.0 - load0 / p.stall_current_ma)
+        if p.firmware_pwm_per_tick > 0.0:
+            v_cmd = self._pwm_speed(load0, vmax)
+        else:
+            v_cmd = _clamp(p.position_gain_per_s * (self.reference - m0), -vmax, vmax)
+            if v_cmd > 0.0:  # closing works against the load: torque-speed line
+                v_cmd *= max(0.0, 1.0 - load0 / p.stall_current_ma)
         dv = _clamp(v_cmd - self.motor_velocity, -p.max_accel_ticks_s2 * h, p.max_accel_ticks_s2 * h)
         v = self.motor_velocity + dv
         m1 = _clamp(m0 + v * h, 0.0, float(p.max_ticks))
@@ -429,6 +439,19 @@ class SoftHandPlant:
             cur = max(p.idle_current_ma, load1 - fric)
         self.current_ma = min(cur, p.current_limit_ma)
         self._filter_estimate(h)
+
+    def _pwm_speed(self, load_ma: float, vmax: float) -> float:
+        """The firmware's proportional position loop on PWM (no integral): the motor's speed follows the
+        PWM left over from holding the load (the torque-speed line of the DC motor), so it settles short of
+        a loaded reference by load / gain; a PWM that cannot overcome the gearbox's static friction does
+        not turn it at all."""
+        p = self.params
+        pwm = _clamp(p.firmware_pwm_per_tick * (self.reference - self.motor_position), -1.0, 1.0)
+        drive = pwm - load_ma / p.stall_current_ma  # the load resists closing and helps opening
+        if abs(self.motor_velocity) < 1e-6 and abs(drive) <= p.motor_static_friction_pwm:
+            return 0.0  # stuck
+        drive -= math.copysign(min(abs(drive), p.motor_kinetic_friction_pwm), drive)
+        return _clamp(vmax * drive, -vmax, vmax)
 
     def _filter_estimate(self, h: float) -> None:
         a = 1.0 - np.exp(-h / self.params.current_estimate_tau_s) if h > 0 else 0.0

@@ -104,12 +104,11 @@ def compare_fields(msg: Any, out: Any, names: tuple[tuple[str, str], ...], tol: 
 # recorded grasp_slip_state_t field -> SlipOutput attribute
 SLIP_COMPARED_FIELDS: tuple[tuple[str, str], ...] = (
     ("base_setpoint", "base_setpoint"),
-    ("setpoint", "setpoint"),
-    ("boost", "boost"),
-    ("slip_boost", "slip_boost"),
+    ("floor", "floor"),
+    ("load_ticks", "load_ticks"),
+    ("slip_ticks", "slip_ticks"),
     ("load", "load"),
     ("slip_flag", "slip"),
-    ("no_open", "no_open"),
     ("no_close", "no_close"),
     ("guard", "guard"),
 )

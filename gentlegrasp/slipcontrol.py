@@ -4,21 +4,26 @@ load comes onto the fingertips or they feel incipient slip. Pure and determinist
 The paper's controller (gentlegrasp.control) holds μ = mean Δ at 0.5 with a PI. Δ = 1 − SSIM mixes the
 squeeze with the load: when the hand turns and the weight comes onto the tips, Δ rises and the PI
 opens, exactly when the object needs a firmer grip (the paper's failures on heavy and large items).
+A higher μ setpoint cannot ask for a firmer squeeze either, since the load alone can hold μ above it.
 This controller runs that same PI, inside it, and adds what the pins' displacement field tells apart
-(gentlegrasp.tactile_shear, TACTILE_SHEAR_<FINGER>):
+(gentlegrasp.tactile_shear, TACTILE_SHEAR_<FINGER>), as a floor under the PI's command, in ticks:
 
-* load: how far each finger's shear has moved since the grasp became stable. The grip follows it,
-  as a person's grip force follows the load force (Johansson & Westling 1984): the μ setpoint rises by
-  `load_gain` per pitch of load shear, and while a load is on, the PI may tighten but not open.
-* incipient slip: a finger's slip flag raises the setpoint by `slip_step` (a ratchet: it stays up for
-  the rest of the grasp) and holds the grip against opening for `hold_open_s`.
-* nothing slips and no load: the setpoint is the paper's, and the controller is the paper's, bit for bit.
+* load: how far each finger's shear has moved since the grasp became stable (the largest finger,
+  beyond a dead band). The grip follows it, as a person's grip force follows the load force (Johansson
+  & Westling 1984): the floor rises `load_ticks_per_pitch` above the stable grasp's command per pitch.
+* incipient slip: each onset of a finger's slip flag adds `slip_ticks` to the floor, for the rest of the
+  grasp (a ratchet).
+* the PI may close above the floor, never open below it; the floor comes down slowly
+  (`floor_fall_per_s`) when the load goes. Nothing slips and no load: no floor, the paper's controller
+  bit for bit.
+* it acts once the grasp has been stable (the gentle grasp is the no-load reference; while the hand
+  closes, the contacts forming are not slips).
 
-Its own bounds: it never tightens while the motor current is at `current_cap_ma` (under the paper's
-350 mA gentle-grasp threshold), nor more than `max_tighten_ticks` past the command at which the grasp
-became stable, nor above `max_setpoint`; shear readings older than `shear_stale_s` from a finger in
-contact leave it blind: the boost then freezes and the PI may open again (the paper's behaviour).
-Every safety rule of the paper's controller (stale data, current limit, E-stop) stays in force.
+Its own bounds: no closing while the motor current is at `current_cap_ma` (under the paper's 350 mA
+gentle-grasp threshold, whatever asks for it), the floor never more than `max_tighten_ticks` above the
+stable grasp's command; shear readings older than `shear_stale_s` from a finger in contact leave it
+blind: the floor is dropped and the PI may open again (the paper's behaviour). Every safety rule of the
+paper's controller (stale data, current limit, E-stop) stays in force.
 
 Replay: grasp_slip_state_t (GRASP_SLIP_STATE) records each cycle's shear inputs and the outputs here;
 with the cycle's grasp_state_t it re-runs exactly (gentlegrasp.replaycheck.replay_slip).
@@ -53,28 +58,23 @@ GUARD_NAMES = {GUARD_OK: "ok", GUARD_STALE_SHEAR: "stale shear", GUARD_CURRENT_C
 class SlipConfig:
     """The slip-aware layer's settings (the inner PI keeps ControllerConfig)."""
 
-    load_gain: float = 0.25  # setpoint raise per pin pitch of load shear (grip follows load)
+    load_ticks_per_pitch: float = 1500.0  # grip floor per pin pitch of load shear (grip follows load)
     load_deadband: float = 0.05  # shear change (pitches) from the stable grasp's that is not yet load
-    slip_step: float = 0.05  # setpoint raise per incipient-slip onset (kept for the rest of the grasp)
-    max_setpoint: float = 0.75  # the setpoint in force never exceeds this
-    boost_rise_per_s: float = 1.0  # how fast the setpoint may rise
-    boost_fall_per_s: float = 0.05  # how fast the load part comes down again once the load goes
-    hold_open_s: float = 0.5  # after a slip flag, no opening for this long
-    current_cap_ma: float = 320.0  # no tightening at or above this current
-    max_tighten_ticks: float = 4000.0  # the command may not close more than this past the stable grasp's
+    slip_ticks: float = 300.0  # floor raise per incipient-slip onset (kept for the rest of the grasp)
+    floor_fall_per_s: float = 500.0  # how fast the load part of the floor comes down once the load goes
+    current_cap_ma: float = 330.0  # no closing at or above this current
+    max_tighten_ticks: float = 4000.0  # the floor stays within this of the stable grasp's command
     shear_stale_s: float = 0.100  # a finger in contact with older shear data: blind
 
     def validate(self) -> SlipConfig:
-        for name in ("load_gain", "load_deadband", "slip_step", "boost_fall_per_s", "hold_open_s"):
+        for name in ("load_ticks_per_pitch", "load_deadband", "slip_ticks", "floor_fall_per_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be >= 0, got {v!r}")
-        for name in ("boost_rise_per_s", "current_cap_ma", "max_tighten_ticks", "shear_stale_s"):
+        for name in ("current_cap_ma", "max_tighten_ticks", "shear_stale_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a positive number, got {v!r}")
-        if not 0 < self.max_setpoint < 1:
-            raise ConfigError(f"max_setpoint must be in (0, 1), got {self.max_setpoint!r}")
         return self
 
     def with_overrides(self, **kw: Any) -> SlipConfig:
@@ -101,14 +101,13 @@ NO_SHEAR_INPUTS: tuple[ShearInput, ...] = (ShearInput(),) * N_FINGERS
 
 @dataclass(frozen=True)
 class SlipOutput:
-    base_setpoint: float  # μ setpoint asked for
-    setpoint: float  # μ setpoint in force (base + boost)
-    boost: float  # setpoint raise in force
-    slip_boost: float  # its ratchet part (incipient slips)
+    base_setpoint: float  # μ setpoint in force (the request's or the configured one; this layer keeps it)
+    floor: float  # grip floor under the PI's command, ticks (-1: none)
+    load_ticks: float  # its load part above the stable grasp's command
+    slip_ticks: float  # its ratchet part (incipient slips)
     load: float  # load indicator, pitches beyond the dead band (largest finger)
     slip: bool  # a fresh finger in contact flags incipient slip this cycle
-    no_open: bool  # the PI was not allowed to open
-    no_close: bool  # the PI was not allowed to close
+    no_close: bool  # closing was held (the current cap)
     guard: int  # GUARD_* (the most severe in force)
 
 
@@ -117,12 +116,10 @@ class _SlipState:
     episode: bool = False  # a GRASP episode is under way
     base: list[tuple[float, float] | None] = field(default_factory=lambda: [None] * N_FINGERS)
     stable_command: float | None = None
-    boost: float = 0.0
-    slip_boost: float = 0.0
+    load_ticks: float = 0.0
+    slip_ticks: float = 0.0
     slip_prev: bool = False
-    slip_hold_until: int = 0
     last_utime: int | None = None
-    was_stable: bool = False
 
 
 def _fresh(u: int, now: int, stale_s: float) -> bool:
@@ -165,54 +162,47 @@ class SlipController:
         elif x.mode == GRASP and not s.episode:
             s.episode = True
         grasping = x.mode == GRASP and s.episode
+        active = grasping and s.stable_command is not None
         guard = GUARD_OK
         # Which fingers the layer can read: in contact with fresh shear data; a finger in contact whose
         # shear is stale (or never came) blinds it.
         contact = [d > self.cfg.contact_threshold for d in x.deformation]
         fresh = [_fresh(sh.utime, now, c.shear_stale_s) for sh in shear]
         blind = any(ci and not fi for ci, fi in zip(contact, fresh, strict=True))
-        if blind:
+        if blind and active:
             guard = GUARD_STALE_SHEAR
         slip_now = any(ci and fi and sh.slip for ci, fi, sh in zip(contact, fresh, shear, strict=True))
-        # load: shear moved since the stable grasp (per finger, the largest)
         load = 0.0
-        if grasping and s.stable_command is not None:
-            for i, sh in enumerate(shear):
-                b = s.base[i]
-                if contact[i] and fresh[i] and sh.pressed:
+        floor = -math.inf
+        if active and not blind:
+            for i, sh in enumerate(shear):  # load: shear moved since the stable grasp, the largest finger
+                if contact[i] and sh.pressed:
+                    b = s.base[i]
                     if b is None:  # a finger that touched after the grasp became stable: its shear now
                         s.base[i] = b = (sh.shear_x, sh.shear_y)
                     load = max(load, math.hypot(sh.shear_x - b[0], sh.shear_y - b[1]) - c.load_deadband)
-        load = max(0.0, load)
-        if grasping and not blind:
+            load = max(0.0, load)
             if slip_now and not s.slip_prev:
-                s.slip_boost = min(c.max_setpoint - base_sp, s.slip_boost + c.slip_step)
-            if slip_now:
-                s.slip_hold_until = now + int(c.hold_open_s * 1e6)
-            target = min(max(0.0, c.max_setpoint - base_sp), s.slip_boost + c.load_gain * load)
-            if target > s.boost:
-                s.boost = min(target, s.boost + c.boost_rise_per_s * dt)
-            else:
-                s.boost = max(target, s.boost - c.boost_fall_per_s * dt)
+                s.slip_ticks += c.slip_ticks
+            target = c.load_ticks_per_pitch * load
+            s.load_ticks = target if target > s.load_ticks else max(target, s.load_ticks - c.floor_fall_per_s * dt)
+            raise_ = min(s.load_ticks + s.slip_ticks, c.max_tighten_ticks)
+            if raise_ > 0.0:
+                floor = s.stable_command + raise_
         s.slip_prev = slip_now
-        sp = base_sp + s.boost if grasping else base_sp
-        no_open = grasping and not blind and (load > 0.0 or now < s.slip_hold_until)
-        no_close = False
-        if grasping and s.boost > 0.0:
-            if abs(x.current_ma) >= c.current_cap_ma:
-                no_close, guard = True, max(guard, GUARD_CURRENT_CAP)
-            elif s.stable_command is not None and self.inner.command >= s.stable_command + c.max_tighten_ticks:
-                no_close, guard = True, max(guard, GUARD_TIGHTEN_CAP)
-        inner_x = replace(x, setpoint=sp if grasping else x.setpoint, no_open=no_open, no_close=no_close)
-        y = self.inner.step(inner_x)
-        if grasping and y.stable and not s.was_stable and s.stable_command is None:
-            # the gentle grasp is reached: its shear is the no-load baseline, its command the tightening base
+        no_close = grasping and abs(x.current_ma) >= c.current_cap_ma
+        if no_close:
+            guard = max(guard, GUARD_CURRENT_CAP)
+        if active and s.load_ticks + s.slip_ticks > c.max_tighten_ticks:
+            guard = max(guard, GUARD_TIGHTEN_CAP)
+        y = self.inner.step(replace(x, grip_floor=floor, no_close=no_close))
+        if grasping and y.stable and s.stable_command is None:
+            # the gentle grasp is reached: its shear is the no-load reference, its command the floor's base
             s.stable_command = y.command
             s.base = [(sh.shear_x, sh.shear_y) if contact[i] and fresh[i] and sh.pressed else None
                       for i, sh in enumerate(shear)]
-        s.was_stable = y.stable
-        self.last = SlipOutput(base_sp, sp, s.boost if grasping else 0.0, s.slip_boost if grasping else 0.0, load,
-                               slip_now, no_open, no_close, guard)
+        self.last = SlipOutput(base_sp, floor if math.isfinite(floor) else -1.0, s.load_ticks if active else 0.0,
+                               s.slip_ticks if active else 0.0, load, slip_now, no_close, guard)
         return y
 
 
@@ -250,12 +240,11 @@ def slip_state_message(x: ControlInputs, shear: tuple[ShearInput, ...], y: SlipO
     m.pressed = [int(sh.pressed) for sh in shear]
     m.slip = [bool(sh.slip) for sh in shear]
     m.base_setpoint = float(y.base_setpoint)
-    m.setpoint = float(y.setpoint)
-    m.boost = float(y.boost)
-    m.slip_boost = float(y.slip_boost)
+    m.floor = float(y.floor)
+    m.load_ticks = float(y.load_ticks)
+    m.slip_ticks = float(y.slip_ticks)
     m.load = float(y.load)
     m.slip_flag = bool(y.slip)
-    m.no_open = bool(y.no_open)
     m.no_close = bool(y.no_close)
     m.guard = int(y.guard)
     return m

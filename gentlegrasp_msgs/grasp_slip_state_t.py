@@ -13,11 +13,11 @@ class grasp_slip_state_t(object):
     GRASP_STATE (same utime and seq): its shear inputs and its outputs, so that replay can re-run it.
     """
 
-    __slots__ = ["utime", "seq", "shear_utimes", "shear_x", "shear_y", "pressed", "slip", "base_setpoint", "setpoint", "boost", "slip_boost", "load", "slip_flag", "no_open", "no_close", "guard"]
+    __slots__ = ["utime", "seq", "shear_utimes", "shear_x", "shear_y", "pressed", "slip", "base_setpoint", "floor", "load_ticks", "slip_ticks", "load", "slip_flag", "no_close", "guard"]
 
-    __typenames__ = ["int64_t", "int64_t", "int64_t", "double", "double", "int16_t", "boolean", "double", "double", "double", "double", "double", "boolean", "boolean", "boolean", "int8_t"]
+    __typenames__ = ["int64_t", "int64_t", "int64_t", "double", "double", "int16_t", "boolean", "double", "double", "double", "double", "double", "boolean", "boolean", "int8_t"]
 
-    __dimensions__ = [None, None, [5], [5], [5], [5], [5], None, None, None, None, None, None, None, None, None]
+    __dimensions__ = [None, None, [5], [5], [5], [5], [5], None, None, None, None, None, None, None, None]
 
     def __init__(self):
         self.utime = 0
@@ -48,21 +48,21 @@ class grasp_slip_state_t(object):
         """ LCM Type: boolean[5] """
         self.base_setpoint = 0.0
         """ LCM Type: double """
-        self.setpoint = 0.0
+        self.floor = 0.0
         """
-        mu setpoint asked for (the GRASP_REQUEST's or the configured one)
+        mu setpoint in force (the GRASP_REQUEST's or the configured one)
         LCM Type: double
         """
 
-        self.boost = 0.0
+        self.load_ticks = 0.0
         """
-        mu setpoint in force (the base setpoint + boost)
+        grip floor under the PI's command, ticks (-1: none)
         LCM Type: double
         """
 
-        self.slip_boost = 0.0
+        self.slip_ticks = 0.0
         """
-        setpoint raise in force
+        its load part, above the stable grasp's command
         LCM Type: double
         """
 
@@ -78,21 +78,15 @@ class grasp_slip_state_t(object):
         LCM Type: boolean
         """
 
-        self.no_open = False
+        self.no_close = False
         """
         a finger in contact flags incipient slip
         LCM Type: boolean
         """
 
-        self.no_close = False
-        """
-        the PI was held from opening
-        LCM Type: boolean
-        """
-
         self.guard = 0
         """
-        the PI was held from closing (a bound)
+        closing was held (the current cap)
         LCM Type: int8_t
         """
 
@@ -110,7 +104,7 @@ class grasp_slip_state_t(object):
         buf.write(struct.pack('>5d', *self.shear_y[:5]))
         buf.write(struct.pack('>5h', *self.pressed[:5]))
         buf.write(struct.pack('>5b', *self.slip[:5]))
-        buf.write(struct.pack(">dddddbbbb", self.base_setpoint, self.setpoint, self.boost, self.slip_boost, self.load, self.slip_flag, self.no_open, self.no_close, self.guard))
+        buf.write(struct.pack(">dddddbbb", self.base_setpoint, self.floor, self.load_ticks, self.slip_ticks, self.load, self.slip_flag, self.no_close, self.guard))
 
     @staticmethod
     def decode(data: bytes):
@@ -131,9 +125,8 @@ class grasp_slip_state_t(object):
         self.shear_y = struct.unpack('>5d', buf.read(40))
         self.pressed = struct.unpack('>5h', buf.read(10))
         self.slip = [bool(x) for x in struct.unpack('>5b', buf.read(5))]
-        self.base_setpoint, self.setpoint, self.boost, self.slip_boost, self.load = struct.unpack(">ddddd", buf.read(40))
+        self.base_setpoint, self.floor, self.load_ticks, self.slip_ticks, self.load = struct.unpack(">ddddd", buf.read(40))
         self.slip_flag = bool(struct.unpack('b', buf.read(1))[0])
-        self.no_open = bool(struct.unpack('b', buf.read(1))[0])
         self.no_close = bool(struct.unpack('b', buf.read(1))[0])
         self.guard = struct.unpack(">b", buf.read(1))[0]
         return self
@@ -141,7 +134,7 @@ class grasp_slip_state_t(object):
     @staticmethod
     def _get_hash_recursive(parents):
         if grasp_slip_state_t in parents: return 0
-        tmphash = (0x678f4bbc93c8b95a) & 0xffffffffffffffff
+        tmphash = (0x98321dceb3554bfa) & 0xffffffffffffffff
         tmphash  = (((tmphash<<1)&0xffffffffffffffff) + (tmphash>>63)) & 0xffffffffffffffff
         return tmphash
     _packed_fingerprint = None

@@ -54,20 +54,21 @@ def settle(ctl, n=800):
 
 
 def test_without_load_or_slip_it_is_the_paper_controller_bit_for_bit():
+    from gentlegrasp.control import inputs_from_state
+
     states = make_fixtures.simulate_offline(ControllerConfig(), seconds=2.5)  # the paper controller's own run
     slip = SlipController()
     for m in states:
-        from gentlegrasp.control import inputs_from_state
-
         x = inputs_from_state(m)
         y = slip.step(x, tuple(ShearInput(u, 0.03, -0.01, 100 if d > 0.05 else 0, False)
                                for u, d in zip(x.tactile_utimes, x.deformation, strict=True)))
         assert (y.command, y.integral, y.stable, y.safety) == (m.command, m.integral, m.stable, m.safety)
-        assert slip.last.boost == 0.0 and not slip.last.no_open
+        assert slip.last.floor == -1.0
 
 
-def test_a_load_raises_the_setpoint_and_the_grip_never_opens():
-    ctl, paper = SlipController(), GraspController()
+def test_a_load_raises_a_floor_and_the_grip_never_opens():
+    c = SlipConfig()
+    ctl, paper = SlipController(slip=c), GraspController()
     k0 = settle(ctl)
     settle(paper)
     cmd0 = ctl.inner.command
@@ -75,28 +76,43 @@ def test_a_load_raises_the_setpoint_and_the_grip_never_opens():
     for k in range(k0, k0 + 600):
         y = ctl.step(inputs(k, defs=(0.56,) * 5), shear(k, sx=0.02 + 0.3))
         yp = paper.step(inputs(k, defs=(0.56,) * 5))
-    assert ctl.last.load == pytest.approx(0.3 - SlipConfig().load_deadband)
-    assert ctl.last.setpoint > 0.5 + 0.05 and ctl.last.no_open
-    assert y.command >= cmd0 - 1e-9  # tightened, or held: never opened
+    load = 0.3 - c.load_deadband
+    assert ctl.last.load == pytest.approx(load)
+    assert ctl.last.floor == pytest.approx(cmd0 + c.load_ticks_per_pitch * load)
+    assert y.command == pytest.approx(ctl.last.floor)  # tightened to the floor, at the closing rate
     assert yp.command < cmd0 - 100  # the paper's controller opened
+    for k in range(k0 + 600, k0 + 1600):  # the load goes: the floor comes down slowly
+        ctl.step(inputs(k), shear(k))
+    assert ctl.last.load == 0.0 and ctl.last.load_ticks == pytest.approx(
+        max(0.0, c.load_ticks_per_pitch * load - c.floor_fall_per_s * 1.0), abs=1.0)
 
 
-def test_incipient_slip_ratchets_the_setpoint_up():
+def test_it_waits_for_the_stable_grasp():
+    ctl = SlipController()
+    for k in range(50):
+        ctl.step(inputs(k, defs=(0.0,) * 5, mode=OPEN), shear(k, pressed=0))
+    for k in range(50, 300):  # closing, not yet stable: a flag and a shear change do nothing
+        ctl.step(inputs(k, defs=(0.3,) * 5), shear(k, sx=0.5, slip=True))
+    assert ctl.last.floor == -1.0 and ctl.last.slip_ticks == 0.0
+
+
+def test_incipient_slip_ratchets_the_floor_up():
     c = SlipConfig()
     ctl = SlipController(slip=c)
     k0 = settle(ctl)
+    cmd0 = ctl.inner.command
     ctl.step(inputs(k0), shear(k0, slip=True))
-    assert ctl.last.slip and ctl.last.slip_boost == pytest.approx(c.slip_step) and ctl.last.no_open
+    assert ctl.last.slip and ctl.last.slip_ticks == c.slip_ticks
+    assert ctl.last.floor == pytest.approx(cmd0 + c.slip_ticks)
     for k in range(k0 + 1, k0 + 100):  # the flag stays up: one onset, one step
         ctl.step(inputs(k), shear(k, slip=True))
-    assert ctl.last.slip_boost == pytest.approx(c.slip_step)
     for k in range(k0 + 100, k0 + 2000):  # it goes: the ratchet stays for the rest of the grasp
-        ctl.step(inputs(k), shear(k))
-    assert ctl.last.setpoint == pytest.approx(0.5 + c.slip_step) and not ctl.last.no_open
+        y = ctl.step(inputs(k, defs=(0.55,) * 5), shear(k))
+    assert ctl.last.slip_ticks == c.slip_ticks and y.command == pytest.approx(cmd0 + c.slip_ticks)
     k = k0 + 2000
     ctl.step(inputs(k, mode=RELEASE), shear(k))
     ctl.step(inputs(k + 1, mode=GRASP), shear(k + 1))
-    assert ctl.last.boost == 0.0 and ctl.last.setpoint == 0.5  # a new grasp starts gentle again
+    assert ctl.last.floor == -1.0 and ctl.last.slip_ticks == 0.0  # a new grasp starts gentle again
 
 
 def test_stale_shear_leaves_it_blind_and_the_paper_behaviour_back():
@@ -104,7 +120,7 @@ def test_stale_shear_leaves_it_blind_and_the_paper_behaviour_back():
     k0 = settle(ctl)
     for k in range(k0, k0 + 50):
         ctl.step(inputs(k, defs=(0.56,) * 5), shear(k, sx=0.4, age_us=150_000))  # older than 100 ms
-    assert ctl.last.guard == GUARD_STALE_SHEAR and not ctl.last.no_open and ctl.last.boost == 0.0
+    assert ctl.last.guard == GUARD_STALE_SHEAR and ctl.last.floor == -1.0
     cmd = ctl.inner.command
     ctl.step(inputs(k0 + 50, defs=(0.56,) * 5), shear(k0 + 50, sx=0.4, age_us=150_000))
     assert ctl.inner.command < cmd  # mu above the setpoint and nothing to say it is load: the PI opens
@@ -115,20 +131,15 @@ def test_bounds_current_and_tightening():
     k0 = settle(ctl)
     cmd = ctl.inner.command
     for k in range(k0, k0 + 300):  # load on, but the current is at the cap: no closing
-        ctl.step(inputs(k, current=330), shear(k, sx=0.5))
+        ctl.step(inputs(k, current=340), shear(k, sx=0.5))
     assert ctl.last.guard == GUARD_CURRENT_CAP and ctl.last.no_close and ctl.inner.command <= cmd + 1e-9
     small = SlipController(slip=SlipConfig(max_tighten_ticks=50.0))
     k0 = settle(small)
     cmd = small.inner.command
     for k in range(k0, k0 + 2000):
         small.step(inputs(k), shear(k, sx=0.5))
-    assert small.last.guard == GUARD_TIGHTEN_CAP
-    assert small.inner.command <= cmd + 50.0 + 12000 * 0.001  # at most one cycle's closing past the cap
-    ctl2 = SlipController(slip=SlipConfig(max_setpoint=0.55))
-    k0 = settle(ctl2)
-    for k in range(k0, k0 + 2000):
-        ctl2.step(inputs(k), shear(k, sx=2.0, slip=(k % 300 == 0)))
-    assert ctl2.last.setpoint <= 0.55 + 1e-12
+    assert small.last.guard == GUARD_TIGHTEN_CAP and small.last.floor == pytest.approx(cmd + 50.0)
+    assert small.inner.command <= cmd + 50.0 + 1e-9
 
 
 def test_safety_of_the_paper_controller_stays_in_force():
@@ -141,8 +152,8 @@ def test_safety_of_the_paper_controller_stays_in_force():
 
 
 def test_bad_settings_are_refused():
-    with pytest.raises(ConfigError, match="max_setpoint"):
-        SlipConfig(max_setpoint=1.2).validate()
+    with pytest.raises(ConfigError, match="current_cap_ma"):
+        SlipConfig(current_cap_ma=0).validate()
     with pytest.raises(ConfigError, match="unknown"):
         SlipConfig().with_overrides(nope=1)
 
@@ -155,7 +166,8 @@ def slip_run():
 
 def test_the_slip_scenario_exercises_the_layer(slip_run):
     states, slips = slip_run
-    assert any(s.no_open for s in slips) and any(s.slip_flag for s in slips) and any(s.boost > 0.1 for s in slips)
+    assert any(s.floor > 0 for s in slips) and any(s.slip_flag for s in slips)
+    assert any(s.load_ticks > 300 for s in slips)
     assert {s.guard for s in slips} >= {0, GUARD_STALE_SHEAR}
     assert any(m.stable for m in states) and any(m.mode == RELEASE for m in states)
 
@@ -163,11 +175,11 @@ def test_the_slip_scenario_exercises_the_layer(slip_run):
 def test_replay_slip_reproduces_and_catches_a_change(slip_run):
     states, slips = slip_run
     assert replay_slip(states, slips).ok
-    i = next(k for k, s in enumerate(slips) if s.boost > 0.05)
+    i = next(k for k, s in enumerate(slips) if s.load_ticks > 100)
     bad = [type(s).decode(s.encode()) for s in slips]
-    bad[i].boost += 1e-6
+    bad[i].load_ticks += 1e-6
     res = replay_slip(states, bad)
-    assert res.divergence is not None and (res.divergence.index, res.divergence.field) == (i, "boost")
+    assert res.divergence is not None and (res.divergence.index, res.divergence.field) == (i, "load_ticks")
     tampered = [type(s).decode(s.encode()) for s in slips]
     tampered[i].shear_x = [v + 0.2 for v in tampered[i].shear_x]  # the recorded inputs no longer explain it
     assert replay_slip(states, tampered).divergence is not None
@@ -186,5 +198,4 @@ def test_slip_state_round_trips_its_inputs(slip_run):
 def _out(s):
     from gentlegrasp.slipcontrol import SlipOutput
 
-    return SlipOutput(s.base_setpoint, s.setpoint, s.boost, s.slip_boost, s.load, s.slip_flag, s.no_open,
-                      s.no_close, s.guard)
+    return SlipOutput(s.base_setpoint, s.floor, s.load_ticks, s.slip_ticks, s.load, s.slip_flag, s.no_close, s.guard)
