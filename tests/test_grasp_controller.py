@@ -185,3 +185,45 @@ def test_clean_exit_on_signal_without_inputs(procs, sig):
     p.send_signal(sig)
     out, _ = p.communicate(timeout=5)
     assert p.returncode == 0 and b"stopped after" in out
+
+
+def test_slip_controller_process_records_its_own_state_and_replays(procs, lcm_url):
+    """--controller slip: GRASP_SLIP_STATE beside every GRASP_STATE (same seq and utime), the shear
+    readings it used among its inputs, and the recording re-runs exactly (gentlegrasp.replaycheck)."""
+    from gentlegrasp.replaycheck import replay_slip
+
+    rig = Rig(lcm_url)
+    slips: list = []
+    rig.bus.subscribe(channels.GRASP_SLIP_STATE, msgs.grasp_slip_state_t, lambda m, c, r: slips.append(m),
+                      queue=5000)
+    pub = rig.pump
+
+    def pump(seconds: float) -> None:  # the five sensors' shear readings beside their Delta
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            before = rig._next_tactile
+            pub(0.005)
+            if rig._next_tactile != before:
+                for i, ch in enumerate(channels.SHEAR_CHANNELS):
+                    m = msgs.tactile_shear_t()
+                    m.utime, m.finger, m.pressed = rig.last_tactile_utime, i, 100 if rig.defs[i] > 0.05 else 0
+                    m.shear_x = 0.02
+                    rig.bus.publish(ch, m)
+
+    rig.pump = pump
+    p = procs.start(SCRIPT, "--rate", "500", "--controller", "slip", "--log-level", "WARNING")
+    rig.wait_for(lambda s: s.safety == SAFE_OK, timeout=10.0)
+    rig.request(GRASP)
+    rig.defs = [0.5] * 5
+    rig.wait_for(lambda s: s.mode == GRASP and s.epsilon == 1)
+    rig.pump(0.5)
+    p.send_signal(signal.SIGTERM)
+    p.communicate(timeout=5)
+    assert p.returncode == 0
+    by_seq = {m.seq: m for m in slips}
+    pairs = [(s, by_seq[s.seq]) for s in rig.states if s.seq in by_seq]
+    assert len(pairs) > 0.9 * len(rig.states) > 100
+    assert all(sm.utime == s.utime for s, sm in pairs)
+    assert any(sm.shear_utimes[0] > 0 and sm.pressed[0] == 100 for _s, sm in pairs)
+    res = replay_slip(rig.states, slips)
+    assert res.divergence is None and res.compared > 100, res.summary()

@@ -349,3 +349,27 @@ def test_clean_exit_on_signal(procs, rig) -> None:
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=5) == 0
     assert rig.wait_for(lambda: rig.heartbeats[-1].state == msgs.heartbeat_t.STOPPING, 2.0, "STOPPING")
+
+
+def test_process_publishes_the_pin_field_of_the_same_frames(procs, rig) -> None:
+    """TACTILE_SHEAR_<FINGER>: one tactile_shear_t per published frame, same capture utime; pins measured
+    only while the frame reads contact."""
+    shear: list = []
+    rig.bus.subscribe(channels.shear_channel("index"), msgs.tactile_shear_t,
+                      lambda m, _c, _r: shear.append(m), queue=300)
+    start_sensor(procs)
+    rig.wait_for(lambda: len(rig.states) >= 10 and len(shear) >= 10, 30.0, "first readings")
+    assert all(m.pressed == 0 and not m.slip for m in shear)  # untouched: nothing measured
+    rig.depth = 2.5
+    rig.wait_for(lambda: any(m.pressed > 50 for m in shear[-5:]), 5.0, "pins pressed at 2.5 mm")
+    time.sleep(0.3)
+    with rig.lock:
+        states = {m.utime: m for _t, m in rig.states}
+    pressed = [m for m in shear if m.pressed]
+    assert len(pressed) >= 5 and all(m.utime in states and states[m.utime].contact for m in pressed)
+    last = pressed[-1]
+    assert last.finger == 1 and last.pins > 150 and last.reference_utime == states[last.utime].reference_utime
+    assert last.shear_x ** 2 + last.shear_y ** 2 < 0.1 ** 2  # a still press: no shear
+    assert not any(m.slip for m in pressed[2:])
+    seqs = [m.seq for m in shear]
+    assert seqs == sorted(seqs) and {m.seq for m in shear} <= {m.seq for _t, m in rig.states}
