@@ -11,6 +11,9 @@ Each fingertip may run on its own host (docs/multihost.md): its host's clock is 
 (gentlegrasp.comms.clocksync). A clock ahead is corrected (its frames' times are taken on this host's
 clock: GRASP_STATE and HAND_COMMAND carry the corrected times), one behind or too far ahead is reported;
 either way in the heartbeat (counters clock_<finger>_us, and the detail) and the output.
+
+--controller slip runs the slip-aware controller (gentlegrasp.grasp.slip) around the same PI: it also
+subscribes TACTILE_SHEAR_<FINGER> and publishes GRASP_SLIP_STATE beside GRASP_STATE (its flags: --slip-*).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from gentlegrasp.comms.bus import SAFETY_RX_PRIORITY, Bus, BusError
 from gentlegrasp.comms.clocksync import ClockConfig
 from gentlegrasp.grasp.control import add_config_flags, config_from_args
 from gentlegrasp.grasp.controller_node import ControllerNode
+from gentlegrasp.grasp.slip import add_slip_flags, slip_config_from_args
 from gentlegrasp.node.runtime import Heartbeat, RateKeeper, StopFlag, base_parser, realtime_setup, setup_logging
 
 log = logging.getLogger("grasp_controller")
@@ -51,7 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--clock-max-lead-s", type=float, default=ClockConfig.max_lead_s,
                     help="a fingertip frame further in the future than this is refused; a lead below it is taken "
                          "as the host's clock offset and corrected (docs/multihost.md)")
+    ap.add_argument("--controller", choices=("paper", "slip"), default="paper",
+                    help="the paper's controller, or the slip-aware one around it (docs/controller.md)")
     add_config_flags(ap)
+    add_slip_flags(ap)
     return ap
 
 
@@ -67,6 +74,7 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
         return 2
     try:
         cfg = config_from_args(args)
+        slip_cfg = slip_config_from_args(args) if args.controller == "slip" else None
         clock_cfg = ClockConfig(window_s=args.clock_window_s, max_lead_s=args.clock_max_lead_s,
                                 deadband_s=min(ClockConfig.deadband_s, args.clock_max_lead_s)).validate()
     except (ConfigError, ValueError) as exc:
@@ -81,7 +89,7 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
 
     stop = StopFlag().install()
     hb = Heartbeat(bus, args.name)
-    node = ControllerNode(bus, cfg, hb, request_wait_s=args.request_wait_s, clock_cfg=clock_cfg)
+    node = ControllerNode(bus, cfg, hb, request_wait_s=args.request_wait_s, clock_cfg=clock_cfg, slip_cfg=slip_cfg)
     notes = f"{realtime_setup(args.priority, args.cpu)}, {bus.safety_note}"
     if args.nice:
         try:
@@ -89,8 +97,8 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
             notes += f", nice {args.nice}"
         except OSError as exc:
             notes += f", no nice {args.nice} ({exc.strerror})"
-    log.info("running at %g Hz (%s); holding for a GRASP_REQUEST (%g s), then open until one", args.rate, notes,
-             args.request_wait_s)
+    log.info("%s controller at %g Hz (%s); holding for a GRASP_REQUEST (%g s), then open until one",
+             args.controller, args.rate, notes, args.request_wait_s)
     # Under SCHED_FIFO a sleep wakes within tens of microseconds of its time: no busy-wait is needed
     # (and a spin would cost every cycle what the wake-up saves). Normal scheduling wakes later.
     spin_us = args.spin_us if args.spin_us >= 0 else (0 if args.priority > 0 else 300)

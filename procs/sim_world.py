@@ -16,6 +16,7 @@ import sys
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms.bus import Bus, BusError
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
+from gentlegrasp.sim.model import MODELS
 from gentlegrasp.sim.objects import ObjectSpecError, load_objects, object_by_id
 from gentlegrasp.sim.softhand_emulator import add_firmware_args
 from gentlegrasp.sim.world_node import run_world
@@ -31,6 +32,9 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     ap.add_argument("--pty-link", required=True, help="symlink for the SoftHand pty (the driver's --port)")
     ap.add_argument("--object", type=int, default=20, help="object ID (gentlegrasp/data/objects.toml)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--model", choices=sorted(MODELS), default="ideal",
+                    help="simulation model (gentlegrasp.sim.model); calibrated also delays SIM_CONTACT by the "
+                         "cameras' exposure latency")
     ap.add_argument("--rate", type=float, default=1000.0, help="physics step rate, Hz")
     ap.add_argument("--contact-rate", type=float, default=100.0,
                     help="SIM_CONTACT rate, Hz (the 30 Hz cameras see a contact at most 10 ms old)")

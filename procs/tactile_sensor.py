@@ -23,6 +23,7 @@ from gentlegrasp.sim.camera import FAULTS
 from gentlegrasp.sim.tactile_source import ScheduledFault, SimInputs, apply_faults, sim_source
 from gentlegrasp.tactile.sensor import SensorConfig, TactileSensor
 from gentlegrasp.tactile.sensor_node import SensorNode, opencv_source
+from gentlegrasp.tactile.shear import ShearSensor
 
 log = logging.getLogger("tactile_sensor")
 
@@ -109,8 +110,9 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     stop = StopFlag().install()
     hb = Heartbeat(bus, args.name)
     hb.target_hz = args.rate
+    shear = ShearSensor()  # the pins' displacement field from the same frames (TACTILE_SHEAR_<FINGER>)
     node = SensorNode(bus, source, TactileSensor(scfg), args.finger, hb, stop, rate=args.rate,
-                      preview_hz=args.preview_hz, preview_size=args.preview_size)
+                      preview_hz=args.preview_hz, preview_size=args.preview_size, shear=shear)
     if args.source == "sim":
         sim.subscribe(bus)
         return node.run(lambda t: apply_faults(source, sim, schedule, t))

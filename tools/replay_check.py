@@ -24,13 +24,15 @@ import sys
 from pathlib import Path
 
 from gentlegrasp import ConfigError
-from gentlegrasp.comms.channels import GRASP_STATE, HAND_COMMAND
+from gentlegrasp.comms.channels import GRASP_SLIP_STATE, GRASP_STATE, HAND_COMMAND
 from gentlegrasp.grasp.control import ControllerConfig, add_config_flags, config_from_args
 from gentlegrasp.grasp.node_replay import INPUT_CHANNELS, NodeReplayResult, replay_controller_node
-from gentlegrasp.grasp.replaycheck import ReplayResult, replay
+from gentlegrasp.grasp.replaycheck import ReplayResult, replay, replay_slip
+from gentlegrasp.grasp.slip import SlipConfig, add_slip_flags, slip_config_from_args
 from gentlegrasp.logs import iter_messages, read_metadata
 
 META_CONFIG_KEY = "grasp_controller_config"
+SLIP_META_KEY = "slip_controller_config"
 
 
 def recorded_config(paths: list[str]) -> ControllerConfig | None:
@@ -42,12 +44,29 @@ def recorded_config(paths: list[str]) -> ControllerConfig | None:
     return None
 
 
+def recorded_slip_config(paths: list[str]) -> SlipConfig | None:
+    for p in paths:
+        for _name, data in read_metadata(p):
+            if SLIP_META_KEY in data:
+                return SlipConfig().with_overrides(**json.loads(data[SLIP_META_KEY]))
+    return None
+
+
 def check_files(paths: list[str], cfg: ControllerConfig | None = None, tol: float = 0.0,
-                stop_at_first: bool = True) -> ReplayResult:
-    """Replay the GRASP_STATE messages of these files (in log order)."""
+                stop_at_first: bool = True, slip_cfg: SlipConfig | None = None) -> ReplayResult:
+    """Replay the GRASP_STATE messages of these files (in log order); a recording of the slip-aware
+    controller (GRASP_SLIP_STATE present) is replayed with it, both messages compared."""
     if cfg is None:
         cfg = recorded_config(paths)
-    states = (m.msg for m in iter_messages(paths, channels=[GRASP_STATE]) if m.msg is not None)
+    states, slip_states = [], []
+    for m in iter_messages(paths, channels=[GRASP_STATE, GRASP_SLIP_STATE]):
+        if m.msg is not None:
+            (states if m.channel == GRASP_STATE else slip_states).append(m.msg)
+    if slip_states:
+        res = replay_slip(states, slip_states, cfg, slip_cfg or recorded_slip_config(paths), tol=tol,
+                          stop_at_first=stop_at_first)
+        res.notes.insert(0, "slip-aware controller (GRASP_SLIP_STATE): both messages compared")
+        return res
     return replay(states, cfg, tol=tol, stop_at_first=stop_at_first)
 
 
@@ -71,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--request-wait-s", type=float, default=0.5,
                     help="with --node: the controller's --request-wait-s in the recording")
     add_config_flags(ap)
+    add_slip_flags(ap)
     args = ap.parse_args(argv)
     for p in args.logs:
         if not Path(p).is_file():
@@ -79,10 +99,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         flags_given = any(getattr(args, k) is not None for k in vars(args) if k.startswith("cfg_"))
         cfg = config_from_args(args) if flags_given else None
+        slip_given = any(getattr(args, k) is not None for k in vars(args) if k.startswith("slip_"))
+        slip_cfg = slip_config_from_args(args) if slip_given else None
         if args.node:
             res = check_node(args.logs, cfg, args.request_wait_s, stop_at_first=not args.all)
         else:
-            res = check_files(args.logs, cfg, args.tol, stop_at_first=not args.all)
+            res = check_files(args.logs, cfg, args.tol, stop_at_first=not args.all, slip_cfg=slip_cfg)
     except (ConfigError, json.JSONDecodeError) as exc:
         print(f"replay_check: bad controller settings: {exc}", file=sys.stderr)
         return 2

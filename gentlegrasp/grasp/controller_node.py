@@ -46,6 +46,7 @@ from .control import (
     state_bytes,
 )
 from .inputs import InputCache
+from .slip import SlipConfig, SlipController, slip_state_message
 
 log = logging.getLogger("grasp_controller")
 
@@ -63,7 +64,8 @@ class ControllerNode:
 
     def __init__(self, bus: Any, cfg: ControllerConfig, hb: Heartbeat, request_wait_s: float = 0.5,
                  clock: Callable[[], int] = now_utime, mono: Callable[[], float] = time.monotonic,
-                 clock_cfg: ClockConfig | None = None) -> None:
+                 clock_cfg: ClockConfig | None = None, slip_cfg: SlipConfig | None = None) -> None:
+        """slip_cfg: run the slip-aware controller around the paper's (None: the paper's alone)."""
         self.bus, self.hb, self.clock = bus, hb, clock
         self.request_wait_s = request_wait_s
         self.cache = InputCache(cfg.clock_tolerance_s, clock=clock, clock_cfg=clock_cfg)
@@ -72,7 +74,11 @@ class ControllerNode:
         bus.subscribe(channels.HAND_STATE, FixedCodec(msgs.hand_state_t), self.cache.on_hand, queue=100)
         bus.subscribe(channels.GRASP_REQUEST, msgs.grasp_request_t, self.cache.on_request)
         bus.subscribe(channels.ESTOP, msgs.estop_t, self.cache.on_estop)
-        self.ctl = GraspController(cfg)
+        self.slip = slip_cfg is not None
+        if self.slip:
+            for ch in channels.SHEAR_CHANNELS:
+                bus.subscribe(ch, msgs.tactile_shear_t, self.cache.on_shear)
+        self.ctl: GraspController | SlipController = SlipController(cfg, slip_cfg) if slip_cfg else GraspController(cfg)
         self.counters = hb.counters
         self.counters.update(cycles=0, lagging=0, commands=0, **{v: 0 for v in SAFETY_COUNTERS.values()})
         self.seq = 0
@@ -97,11 +103,17 @@ class ControllerNode:
         x = cache.inputs(now)
         if waiting:  # a restarted controller holds until the executive's repeated request arrives
             x = dataclasses.replace(x, mode=HOLD)
-        y = self.ctl.step(x)
+        if self.slip:
+            shear = tuple(cache.shear)
+            y = self.ctl.step(x, shear)
+        else:
+            y = self.ctl.step(x)
         if y.initialized:
             bus.publish(channels.HAND_COMMAND, command_message(y, now))
             counters["commands"] += 1
         bus.publish_raw(channels.GRASP_STATE, state_bytes(x, y, self.seq, period_s * 1e6))
+        if self.slip:
+            bus.publish(channels.GRASP_SLIP_STATE, slip_state_message(x, shear, self.ctl.last, self.seq))
         self.seq += 1
         for code in y.safety_flags - self._prev_flags:  # count each condition's onsets
             counters[SAFETY_COUNTERS[code]] += 1

@@ -14,6 +14,7 @@ from gentlegrasp.comms.clocksync import ClockConfig, ClockWatch
 from gentlegrasp.comms.estop import EstopLatch
 
 from .control import GRASP, HOLD, MODE_NAMES, OPEN, RELEASE, ControlInputs
+from .slip import NO_SHEAR_INPUTS, shear_input
 
 log = logging.getLogger("grasp_controller")
 
@@ -45,6 +46,8 @@ class InputCache:
         self.episode_start = 0  # utime the current GRASP/HOLD episode began (0: none)
         self.rereferenced: set[int] = set()  # fingers whose reference was retaken during this episode
         self.counters["rereferenced_in_grasp"] = 0
+        self.shear = list(NO_SHEAR_INPUTS)  # newest TACTILE_SHEAR_<FINGER> per finger (slip-aware controller)
+        self.counters["shear_readings"] = 0
 
     def _reject(self, what: str) -> None:
         self.counters["rejected"] += 1
@@ -97,6 +100,18 @@ class InputCache:
         for line in lines:
             log.warning("%s", line)
         return note
+
+    def on_shear(self, msg, channel: str, recv: int) -> None:
+        i = channels.SHEAR_CHANNELS.index(channel)
+        if msg.finger != i or not (math.isfinite(msg.shear_x) and math.isfinite(msg.shear_y)):
+            return self._reject(f"{channel} reading for finger {msg.finger} or not finite")
+        msg.utime = self.clocks[i].correct(int(msg.utime))  # the finger's host clock, as for its frames
+        if self._from_future(msg.utime, recv):
+            return self._reject(f"{channel} reading {(msg.utime - recv) * 1e-3:.0f} ms in the future (clock skew?)")
+        if msg.utime < self.shear[i].utime:
+            return
+        self.shear[i] = shear_input(msg)
+        self.counters["shear_readings"] += 1
 
     def on_hand(self, msg, _channel: str, recv: int) -> None:
         if self._from_future(msg.utime, recv):

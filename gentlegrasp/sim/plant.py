@@ -16,6 +16,11 @@ Model (see docs/physics.md):
   currents on small objects) + tendon load proportional to the summed link forces. The firmware
   current limit caps it: the motor stalls where the load current reaches the limit (and yields back
   if the load rises above it).
+- Tendon friction (off by default, on in the calibrated model, gentlegrasp.sim.model): the tendon slides
+  through its routing only when the motor side's tension exceeds the fingers' side by the friction,
+  a fixed fraction of the tension (capstan friction). Between the two edges the motor only stretches
+  the tendon: a play of tension-dependent width between the motor position and the position that
+  drives the fingers, and a motor current between (1 - f) and (1 + f) times the fingers' load.
 """
 
 from __future__ import annotations
@@ -43,6 +48,13 @@ class SoftHandParams:
     # [assumed] firmware position loop, as a proportional speed command (1/s): speed = gain x error.
     # The firmware's PID [0.04, 0, 0.06] acts on PWM; 60/s gives a ~17 ms time constant near the target.
     position_gain_per_s: float = 60.0
+    # Firmware position loop as the qbrobotics firmware has it (the calibrated model; 0 = the speed
+    # servo above): PWM = this x (reference - position), proportional only (default PID [0.04, 0, 0.06],
+    # PWM full scale 100), the motor's speed following the PWM left after holding the load, and the
+    # gearbox's static / kinetic friction as PWM shares.
+    firmware_pwm_per_tick: float = 0.0
+    motor_static_friction_pwm: float = 0.0
+    motor_kinetic_friction_pwm: float = 0.0
     # [assumed] motor+gearbox acceleration limit, ticks/s^2 (full speed in ~30 ms).
     max_accel_ticks_s2: float = 6.0e5
     # [ref] firmware current limit, mA (qbrobotics default 750; NMMI builds 1500).
@@ -76,6 +88,20 @@ class SoftHandParams:
     encoder2_scale: float = 1.002
     # [assumed] time constant of the firmware's current estimate (second current channel), s.
     current_estimate_tau_s: float = 0.02
+    # Tendon friction (docs/physics.md, "The calibrated model"); all 0 = a frictionless tendon.
+    # Kinetic and static friction of the tendon in its routing, as shares of its tension (capstan
+    # friction, proportional to tension): while it slides the motor current is (1 + f) x the fingers'
+    # load closing and (1 - f) x opening; to start it sliding again takes the static share.
+    tendon_friction: float = 0.0
+    tendon_static_friction: float = 0.0
+    # the tendon's own compliance: motor travel per 100 mA of load current it takes up before the
+    # friction lets the tendon slide, ticks (its stretch); the play is this x friction x load, plus
+    # the gearbox and spool backlash.
+    tendon_compliance_ticks_per_100ma: float = 0.0
+    tendon_backlash_ticks: float = 0.0
+    # below this sliding speed the tendon sticks again (the Stribeck rise of friction towards rest):
+    # dragged slowly, it moves in stick-slip steps.
+    tendon_stick_speed_ticks_s: float = 0.0
     # Integration substep (the firmware loop runs at 5 kHz; 1 ms is stable for the gains above).
     max_substep_s: float = 0.001
     synergy_arr: np.ndarray = field(init=False, repr=False)
@@ -85,6 +111,10 @@ class SoftHandParams:
             raise ValueError("max_ticks and closure_time_s must be positive")
         if self.current_limit_ma <= 0 or self.link_stiffness_n <= 0:
             raise ValueError("current_limit_ma and link_stiffness_n must be positive")
+        if not 0.0 <= self.tendon_friction <= max(self.tendon_friction, self.tendon_static_friction) < 1.0:
+            raise ValueError("tendon friction must be in [0, 1)")
+        if min(self.tendon_backlash_ticks, self.tendon_compliance_ticks_per_100ma) < 0:
+            raise ValueError("tendon backlash and compliance must be >= 0")
         if len(self.synergy) != N_FINGERS:
             raise ValueError(f"synergy needs {N_FINGERS} values, got {len(self.synergy)}")
         self.synergy_arr = np.asarray(self.synergy, dtype=float)
@@ -250,10 +280,14 @@ class SoftHandPlant:
         self.reference = 0.0
         self.motor_position = 0.0
         self.motor_velocity = 0.0  # ticks/s
+        self.tendon_position = 0.0  # ticks: the position that drives the fingers (= motor without tendon play)
         self.finger_closure = np.zeros(N_FINGERS)
         self.finger_force = np.zeros(N_FINGERS)
         self.current_ma = 0.0
         self.current_estimate_ma = 0.0
+        self._half_width = 0.0  # tendon play at the last load, kinetic and static (0 without tendon friction)
+        self._half_width_static = 0.0
+        self._tendon_sliding = False
         self.stalled = False  # the current limit stopped the motor on the last substep
         self.time_s = 0.0
 
@@ -276,9 +310,39 @@ class SoftHandPlant:
         self._update_fingers()
 
     # -- physics ----------------------------------------------------------------------------------
+    def _play(self, load_ma: float, friction: float) -> float:
+        """Half-width of the play between motor and tendon (ticks) at this load current and friction share."""
+        p = self.params
+        return p.tendon_backlash_ticks + p.tendon_compliance_ticks_per_100ma * friction * max(0.0, load_ma) * 0.01
+
+    def _tendon_for(self, motor_ticks: float) -> float:
+        """Where the fingers' drive is when the motor is at motor_ticks. A stuck tendon moves only once the
+        motor has stretched it past the static friction, and then slips back to the kinetic edge of the
+        play (stick-slip); a sliding one follows at the kinetic edge."""
+        hw = self._half_width
+        if hw <= 0.0:
+            return motor_ticks
+        st = self.tendon_position
+        lag = motor_ticks - st
+        edge = hw if self._tendon_sliding else self._half_width_static
+        if lag > edge:
+            return motor_ticks - hw
+        if lag < -edge:
+            return motor_ticks + hw
+        return st
+
+    def _motor_side(self, load_ma: float, motor_ticks: float, tendon_ticks: float) -> float:
+        """Motor current for the fingers' load current: the tendon's stretch takes (1 + f x lag / play)
+        times the fingers' load (f kinetic; up to the static share while it sticks)."""
+        f, hw = self.params.tendon_friction, self._half_width
+        if f == 0.0 or hw <= 0.0:
+            return load_ma
+        fs = max(f, self.params.tendon_static_friction)
+        return load_ma * (1.0 + _clamp(f * (motor_ticks - tendon_ticks) / hw, -fs, fs))
+
     def _fingers_at(self, motor_ticks: float) -> tuple[np.ndarray, np.ndarray]:
         p = self.params
-        s = motor_ticks / p.max_ticks
+        s = self._tendon_for(motor_ticks) / p.max_ticks
         free = np.minimum(1.0, p.synergy_arr * s)
         return solve_link_equilibrium(free, p.link_stiffness_n, self.contact, guess=self.finger_closure)
 
@@ -292,7 +356,8 @@ class SoftHandPlant:
     def load_current_at(self, motor_ticks: float) -> float:
         """Static load current (mA, idle included) if the motor were at motor_ticks, object as now."""
         q, f = self._fingers_at(motor_ticks)
-        return self.params.idle_current_ma + self._load_current(q, f)
+        load = self._motor_side(self._load_current(q, f), motor_ticks, self._tendon_for(motor_ticks))
+        return self.params.idle_current_ma + load
 
     def _update_fingers(self) -> None:
         self.finger_closure, self.finger_force = self._fingers_at(self.motor_position)
@@ -311,7 +376,11 @@ class SoftHandPlant:
         p = self.params
         m0 = self.motor_position
         q0, f0 = self.finger_closure, self.finger_force
-        load0 = p.idle_current_ma + self._load_current(q0, f0)
+        fingers0 = self._load_current(q0, f0)
+        if p.tendon_friction > 0.0 or p.tendon_backlash_ticks > 0.0:
+            self._half_width = self._play(fingers0, p.tendon_friction)
+            self._half_width_static = self._play(fingers0, max(p.tendon_friction, p.tendon_static_friction))
+        load0 = p.idle_current_ma + self._motor_side(fingers0, m0, self.tendon_position)
         self.stalled = False
         if not self.active or h == 0.0:
             # Motor off: the high-ratio gearbox holds the position; the fingers still respond to the object.
@@ -321,14 +390,17 @@ class SoftHandPlant:
             self._filter_estimate(h)
             return
         vmax = p.max_speed_ticks_s
-        v_cmd = _clamp(p.position_gain_per_s * (self.reference - m0), -vmax, vmax)
-        if v_cmd > 0.0:  # closing works against the load: torque-speed line
-            v_cmd *= max(0.0, 1.0 - load0 / p.stall_current_ma)
+        if p.firmware_pwm_per_tick > 0.0:
+            v_cmd = self._pwm_speed(load0, vmax)
+        else:
+            v_cmd = _clamp(p.position_gain_per_s * (self.reference - m0), -vmax, vmax)
+            if v_cmd > 0.0:  # closing works against the load: torque-speed line
+                v_cmd *= max(0.0, 1.0 - load0 / p.stall_current_ma)
         dv = _clamp(v_cmd - self.motor_velocity, -p.max_accel_ticks_s2 * h, p.max_accel_ticks_s2 * h)
         v = self.motor_velocity + dv
         m1 = _clamp(m0 + v * h, 0.0, float(p.max_ticks))
         q1, f1 = self._fingers_at(m1)
-        load1 = p.idle_current_ma + self._load_current(q1, f1)
+        load1 = p.idle_current_ma + self._motor_side(self._load_current(q1, f1), m1, self._tendon_for(m1))
         if load1 > p.current_limit_ma and m1 >= m0:
             # Current limit: the motor cannot hold more load; it stops (or is back-driven) where the load
             # current equals the limit, at most at the speed limit.
@@ -345,9 +417,16 @@ class SoftHandPlant:
                 m1 = float(_illinois(over, np.array([m_lo]), np.array([m1]), np.array([-h_lo]),
                                      np.array([lim - load1]), tol=1e-3, iters=40)[0])
             q1, f1 = self._fingers_at(m1)
-            load1 = p.idle_current_ma + self._load_current(q1, f1)
+            load1 = p.idle_current_ma + self._motor_side(self._load_current(q1, f1), m1, self._tendon_for(m1))
             self.stalled = True
         v = (m1 - m0) / h
+        st1 = self._tendon_for(m1)
+        if self._half_width > 0.0:
+            # it keeps sliding while the motor drags it fast enough; it sticks when the motor stops, turns
+            # back, or drags it slower than the stick speed
+            speed = abs(st1 - self.tendon_position) / h
+            self._tendon_sliding = speed > 0.0 and speed >= p.tendon_stick_speed_ticks_s
+        self.tendon_position = st1
         self.motor_position = m1
         self.motor_velocity = v
         self.finger_closure, self.finger_force = q1, f1
@@ -360,6 +439,19 @@ class SoftHandPlant:
             cur = max(p.idle_current_ma, load1 - fric)
         self.current_ma = min(cur, p.current_limit_ma)
         self._filter_estimate(h)
+
+    def _pwm_speed(self, load_ma: float, vmax: float) -> float:
+        """The firmware's proportional position loop on PWM (no integral): the motor's speed follows the
+        PWM left over from holding the load (the torque-speed line of the DC motor), so it settles short of
+        a loaded reference by load / gain; a PWM that cannot overcome the gearbox's static friction does
+        not turn it at all."""
+        p = self.params
+        pwm = _clamp(p.firmware_pwm_per_tick * (self.reference - self.motor_position), -1.0, 1.0)
+        drive = pwm - load_ma / p.stall_current_ma  # the load resists closing and helps opening
+        if abs(self.motor_velocity) < 1e-6 and abs(drive) <= p.motor_static_friction_pwm:
+            return 0.0  # stuck
+        drive -= math.copysign(min(abs(drive), p.motor_kinetic_friction_pwm), drive)
+        return _clamp(vmax * drive, -vmax, vmax)
 
     def _filter_estimate(self, h: float) -> None:
         a = 1.0 - np.exp(-h / self.params.current_estimate_tau_s) if h > 0 else 0.0

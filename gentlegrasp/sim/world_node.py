@@ -15,6 +15,7 @@ import math
 import select
 import sys
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,7 @@ from gentlegrasp.comms.bus import now_utime
 from gentlegrasp.comms.channels import HANDOVER_STATUS, SIM_ARM, SIM_CONTACT, SIM_EVENT, SIM_MARKERS, SIM_OBJECT
 from gentlegrasp.node.runtime import DutyCap, Heartbeat, StopFlag
 
+from .model import sim_model
 from .objects import ObjectSpec
 from .scene import NextOffer, Operator, SceneConfig, markers_in_camera
 from .softhand_emulator import PtyServer, firmware_from_args
@@ -71,12 +73,13 @@ class SpeedMeter:
 def run_world(bus: Any, args: Any, spec: ObjectSpec, hb: Heartbeat, stop: StopFlag) -> int:
     """The world on one bus until stopped. args: procs.sim_world's parsed command line."""
     hb.target_hz = args.rate  # physics steps a second of wall time: below it, the world runs slow
+    model = sim_model(args.model)
     trial = [0]
 
     def new_trial(plant=None) -> tuple[World, Operator]:
         """A fresh object and operator; the same hand (behind the same pty) carries on."""
         trial[0] += 1
-        w = World(spec, seed=args.seed * 1000 + trial[0], plant=plant)
+        w = World(spec, seed=args.seed * 1000 + trial[0], plant=plant, plant_params=model.plant, params=model.world)
         return w, Operator(SceneConfig())
 
     world, op = new_trial()
@@ -101,13 +104,15 @@ def run_world(bus: Any, args: Any, spec: ObjectSpec, hb: Heartbeat, stop: StopFl
     steps = late = 0
     tcp, speed = np.full(3, np.inf), 0.0  # where the arm's TCP is and how fast it moves (from SIM_ARM)
     truth, holds = world.object_truth(), False
+    exposure = model.sensor.exposure_latency_s
+    contact_queue: deque = deque()
     nxt = time.monotonic()
     cap = DutyCap(max(0.05, min(1.0, args.max_duty)))  # a slow machine runs the physics slow, not a core hot
     meter = SpeedMeter()
     rest_until = 0.0
     if not 0.05 <= args.max_duty <= 1.0:
         log.warning("--max-duty %g out of 0.05..1: using %g", args.max_duty, cap.duty)
-    log.info("object %d %s, seed %d, pty %s", spec.id, spec.name, args.seed, args.pty_link)
+    log.info("object %d %s, seed %d, model %s, pty %s", spec.id, spec.name, args.seed, model.name, args.pty_link)
     hb.set(HB.OK, f"object {spec.id} {spec.name}")
     while not stop:
         now = time.monotonic()
@@ -149,12 +154,18 @@ def run_world(bus: Any, args: Any, spec: ObjectSpec, hb: Heartbeat, stop: StopFl
             holds = world.in_hand and truth.total_force_n > 0 and truth.grip_margin_n > 0
             bus.publish(SIM_OBJECT, sim_object_msg(world, u))
         if op.step(dt, tcp, speed, holds) == "place":
-            world.place_in_hand()
+            world.place_in_hand(handover=True)
         for ev in world.pop_events():
             bus.publish(SIM_EVENT, sim_event_msg(ev, u))
             log.info("event %s %s", ev.kind, ev.detail)
         if contact_tick.due(t):
-            bus.publish(SIM_CONTACT, sim_contact_msg(world, u))
+            if exposure > 0:  # what a camera shows is that old when its frame is read out
+                contact_queue.append((t, sim_contact_msg(world, u)))
+                while len(contact_queue) > 1 and contact_queue[1][0] <= t - exposure + 1e-9:
+                    contact_queue.popleft()
+                bus.publish(SIM_CONTACT, contact_queue[0][1])
+            else:
+                bus.publish(SIM_CONTACT, sim_contact_msg(world, u))
         if marker_tick.due(t):
             mk = msgs.sim_markers_t()
             mk.utime = u
@@ -168,6 +179,7 @@ def run_world(bus: Any, args: Any, spec: ObjectSpec, hb: Heartbeat, stop: StopFl
             arm["used"] = None  # the new world starts from rest: give it the arm's motion at its first step
             for tick in (contact_tick, marker_tick, object_tick):  # the new world's clock starts at 0
                 tick.next = 0.0
+            contact_queue.clear()
             log.info("trial %d: new object offered", trial[0])
         if steps % 250 == 0:
             hb.counters.update(steps=steps, late=late, trial=trial[0], object_state=truth.state,

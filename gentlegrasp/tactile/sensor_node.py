@@ -32,6 +32,7 @@ from gentlegrasp.node.runtime import Heartbeat, StopFlag
 from gentlegrasp.vision.camera import CameraError, FrameSource, OpenCVCamera, OpenCVConfig, Preprocess, PreprocessConfig
 
 from .sensor import HEALTH_DEGRADED, HEALTH_FAULT, HEALTH_OK, HEALTH_STARTING, TactileSensor
+from .shear import ShearSensor, shear_message
 from .ssim import default_backend
 
 log = logging.getLogger("tactile_sensor")
@@ -86,12 +87,15 @@ class SensorNode:
     """One fingertip's sensor on one bus with one frame source."""
 
     def __init__(self, bus: Any, source: FrameSource, sensor: TactileSensor, finger: str, hb: Heartbeat,
-                 stop: StopFlag, *, rate: float, preview_hz: float, preview_size: int) -> None:
+                 stop: StopFlag, *, rate: float, preview_hz: float, preview_size: int,
+                 shear: ShearSensor | None = None) -> None:
         self.bus, self.source, self.sensor, self.hb, self.stop = bus, source, sensor, hb, stop
         self.finger_name = finger
         self.finger = channels.FINGERS.index(finger)
         self.channel = channels.tactile_channel(finger)
         self.rate, self.preview_hz, self.preview_size = rate, preview_hz, preview_size
+        self.shear = shear  # the pins' displacement field from the same frames, when given
+        self.shear_channel = channels.shear_channel(finger)
         self.reref = threading.Event()
         bus.subscribe(channels.TACTILE_REREFERENCE, msgs.tactile_rereference_t, self._on_reref)
 
@@ -151,6 +155,11 @@ class SensorNode:
                         hb.events = seq
                         pub_times.append(now_s)
                         counters["processing_us"] = m.processing_us
+                        if self.shear is not None:
+                            sr = self.shear.on_reading(frame.image, reading.utime, reading.contact,
+                                                       sensor.deformation.reference, reading.reference_utime)
+                            bus.publish(self.shear_channel, shear_message(finger, seq - 1, sr, reading.reference_utime,
+                                                                          now_utime() - reading.utime))
                         if now_s >= next_preview:
                             next_preview = now_s + preview_period
                             bus.publish(channels.preview_channel(finger),
