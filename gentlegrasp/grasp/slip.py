@@ -1,7 +1,7 @@
 """A slip-aware grasp controller: the paper's gentle grasp while nothing slips, a firmer one when the
 load comes onto the fingertips or they feel incipient slip. Pure and deterministic (no I/O, no clock).
 
-The paper's controller (gentlegrasp.control) holds μ = mean Δ at 0.5 with a PI. Δ = 1 − SSIM mixes the
+The paper's controller (gentlegrasp.grasp.control) holds μ = mean Δ at 0.5 with a PI. Δ = 1 − SSIM mixes the
 squeeze with the load: when the hand turns and the weight comes onto the tips, Δ rises and the PI
 opens, exactly when the object needs a firmer grip (the paper's failures on heavy and large items).
 A higher μ setpoint cannot ask for a firmer squeeze either, since the load alone can hold μ above it.

@@ -1,7 +1,7 @@
 """Named simulation models: "ideal" (the hand, skin, contact and sensors as first modelled) and
 "calibrated" (what the real cell has on top, each with its physical reason; docs/physics.md).
 
-A model is the parameter set of every simulated piece: the SoftHand plant (gentlegrasp.plant), the
+A model is the parameter set of every simulated piece: the SoftHand plant (gentlegrasp.sim.plant), the
 world's load and contact model (gentlegrasp.sim.world) and the tactile sensor path (camera, sensor
 computer, network) that batch runs emulate. The live world process takes the same name
 (`procs/sim_world.py --model`); there the sensor path is the real processes' own, except the camera's

@@ -181,7 +181,7 @@ def test_clean_exit_on_signal_without_inputs(procs, sig):
 
 def test_slip_controller_process_records_its_own_state_and_replays(procs, lcm_url):
     """--controller slip: GRASP_SLIP_STATE beside every GRASP_STATE (same seq and utime), the shear
-    readings it used among its inputs, and the recording re-runs exactly (gentlegrasp.replaycheck)."""
+    readings it used among its inputs, and the recording re-runs exactly (gentlegrasp.grasp.replaycheck)."""
     from gentlegrasp.grasp.replaycheck import replay_slip
 
     rig = Rig(lcm_url)
