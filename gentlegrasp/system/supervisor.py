@@ -135,7 +135,7 @@ class Supervisor:
         for spec in profile.processes:
             argv = [expand(a, variables) for a in spec.cmd]
             if argv[0] == "-m":
-                argv = [sys.executable, "-u", *argv]
+                argv = [sys.executable, "-u", *module_argv(argv[1]), *argv[2:]]
             elif argv[0].endswith(".py"):
                 script = Path(argv[0])
                 argv = [sys.executable, "-u", str(script if script.is_absolute() else ROOT / script), *argv[1:]]
@@ -164,9 +164,7 @@ class Supervisor:
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self, mp: ManagedProcess) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **mp.spec.env)
-        if self.bus:
-            env["LCM_DEFAULT_URL"] = self.bus.url
+        env = child_env(mp.spec.env, self.bus.url if self.bus else None)
         nice, rt = mp.spec.nice, mp.spec.rt_priority
 
         def preexec() -> None:
@@ -533,6 +531,27 @@ class Supervisor:
                 _kill_group(mp.popen, signal.SIGKILL)
                 self._died(mp, code if code is not None else -9, time.monotonic())
             mp.state = "stopped"
+
+
+def child_env(extra: dict[str, str], lcm_url: str | None) -> dict[str, str]:
+    """A child's environment: this one, unbuffered output, the process's own variables, the run's LCM URL,
+    and this checkout first on PYTHONPATH (a process run by its file's path imports this checkout's
+    packages, as `-m` from the checkout would, whatever else PYTHONPATH holds)."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **extra)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH", "")])])
+    if lcm_url:
+        env["LCM_DEFAULT_URL"] = lcm_url
+    return env
+
+
+def module_argv(module: str) -> list[str]:
+    """How to run `-m MODULE`: a module of this checkout with a file of its own (procs.NAME, tools.NAME) by
+    that file's path, so that `ps`, `top` and a /proc sampler show which file runs (the child's PYTHONPATH
+    starts with the checkout, which keeps the imports those of `-m`); any other module as `-m MODULE`."""
+    path = ROOT.joinpath(*module.split(".")).with_suffix(".py")
+    if module.split(".")[0] in ("procs", "tools") and path.is_file():
+        return [str(path)]
+    return ["-m", module]
 
 
 def _kill_group(p: subprocess.Popen, sig: int) -> None:

@@ -395,6 +395,33 @@ def test_every_script_imports_its_own_checkout(tmp_path: Path) -> None:
     assert not edits, f"scripts that edit sys.path: {edits}"
 
 
+def test_the_supervisor_runs_a_checkout_module_by_its_path_and_imports_the_checkout(tmp_path: Path) -> None:
+    """`-m procs.NAME` runs ROOT/procs/NAME.py, so that ps and a /proc sampler show the file; the child's
+    PYTHONPATH starts with the checkout, so a decoy gentlegrasp further along PYTHONPATH is not imported."""
+    from gentlegrasp.system.supervisor import child_env, module_argv
+
+    assert module_argv("procs.logger") == [str(ROOT / "procs" / "logger.py")]
+    assert module_argv("tools.foxglove_bridge") == [str(ROOT / "tools" / "foxglove_bridge.py")]
+    assert module_argv("gentlegrasp.sim.ur_emulator") == ["-m", "gentlegrasp.sim.ur_emulator"]
+    assert module_argv("procs.no_such_process") == ["-m", "procs.no_such_process"]
+    decoy = tmp_path / "gentlegrasp"
+    decoy.mkdir()
+    (decoy / "__init__.py").write_text("raise ImportError('the decoy gentlegrasp was imported')\n")
+    os.environ["PYTHONPATH"], before = str(tmp_path), os.environ.get("PYTHONPATH")
+    try:
+        env = child_env({}, "udpm://239.255.76.67:7667?ttl=0")
+    finally:
+        if before is None:
+            del os.environ["PYTHONPATH"]
+        else:
+            os.environ["PYTHONPATH"] = before
+    assert env["PYTHONPATH"].split(os.pathsep)[:2] == [str(ROOT), str(tmp_path)]
+    for mod in ("procs.logger", "procs.grasp_controller"):
+        r = subprocess.run([sys.executable, "-u", *module_argv(mod), "--help"], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and "decoy" not in r.stderr, f"{mod}: {r.stderr[-500:]}"
+
+
 # -- launch.py --check: the device check before the first grasp -------------------------------------------
 
 HW = ROOT / "profiles" / "hardware.toml"
