@@ -89,3 +89,19 @@ def procs(lcm_url: str):
     p = Procs(lcm_url)
     yield p
     p.stop_all()
+
+
+@pytest.fixture
+def fake_v4l2(monkeypatch: pytest.MonkeyPatch):
+    """cv2.VideoCapture is a FakeV4L2Capture, and /dev/video* exist."""
+    import cv2
+    from fakes import FakeV4L2Capture
+
+    FakeV4L2Capture.opened = []
+    monkeypatch.setattr(FakeV4L2Capture, "ignores_auto_exposure", False)
+    monkeypatch.setattr(FakeV4L2Capture, "ignores_auto_wb", False)
+    monkeypatch.setattr(FakeV4L2Capture, "delivers_fps", 0.0)
+    monkeypatch.setattr(cv2, "VideoCapture", FakeV4L2Capture)
+    real_exists = Path.exists
+    monkeypatch.setattr(Path, "exists", lambda p: str(p).startswith("/dev/video") or real_exists(p))
+    return FakeV4L2Capture

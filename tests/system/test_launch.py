@@ -568,7 +568,7 @@ def test_check_refuses_a_hand_with_unknown_limits_and_names_hand_model(tmp_path:
 def test_check_cameras_size_rate_and_locked_exposure(monkeypatch: pytest.MonkeyPatch, lcm_url: str) -> None:
     """In-process with a fake V4L2 camera (no camera on this machine)."""
     import cv2
-    from test_tactile_camera import FakeV4L2Capture
+    from fakes import FakeV4L2Capture
 
     from gentlegrasp.system.devicecheck import run_check
 
