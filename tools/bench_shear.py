@@ -15,17 +15,16 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from gentlegrasp.sim.camera import sim_preprocess_config
 from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
+from gentlegrasp.system.hostinfo import cpu_model
 from gentlegrasp.tactile.shear import ShearConfig, ShearSensor
 from gentlegrasp.tactile.ssim import Deformation
 from gentlegrasp.vision.camera import Preprocess
@@ -81,10 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         return (f"{name:34s} mean {statistics.fmean(v):.3f}  p50 {v[len(v) // 2]:.3f}  "
                 f"p99 {v[int(0.99 * (len(v) - 1))]:.3f} ms")
 
-    cpu_model = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
-                     platform.processor()) if Path("/proc/cpuinfo").exists() else platform.processor()
     print(f"bench_shear: {a.size}x{a.size} sensor image, {a.frames} frames in contact, {len(imgs)} distinct; "
-          f"{os.cpu_count()} cores ({cpu_model}), load average {os.getloadavg()[0]:.1f}")
+          f"{os.cpu_count()} cores ({cpu_model()}), load average {os.getloadavg()[0]:.1f}")
     print(line("pins + shear, frame in contact, CPU", cpu))
     print(line("pins + shear, frame in contact, wall", wall))
     print(line("frame without contact (not measured)", idle))
