@@ -18,6 +18,11 @@ This controller runs that same PI, inside it, and adds what the pins' displaceme
   bit for bit.
 * it acts once the grasp has been stable (the gentle grasp is the no-load reference; while the hand
   closes, the contacts forming are not slips).
+* closure limit: on a small object the hand can close fully (or reach the current cap) with μ still
+  under the band, and the paper's PI then never reports stable (the handover times out). When the
+  command has stayed at the closure limit for `closure_stable_s` with the fingers in contact and the
+  pins still (no incipient slip), the grip is as firm as this controller may make it: the grasp is
+  reported stable (the paper's own remedy, "accounting for degree of hand closure", Sec. V).
 
 Its own bounds: no closing while the motor current is at `current_cap_ma` (under the paper's 350 mA
 gentle-grasp threshold, whatever asks for it), the floor never more than `max_tighten_ticks` above the
@@ -65,9 +70,10 @@ class SlipConfig:
     current_cap_ma: float = 330.0  # no closing at or above this current
     max_tighten_ticks: float = 4000.0  # the floor stays within this of the stable grasp's command
     shear_stale_s: float = 0.100  # a finger in contact with older shear data: blind
+    closure_stable_s: float = 0.5  # at the closure limit this long, in contact, no slip: stable (0 = never)
 
     def validate(self) -> SlipConfig:
-        for name in ("load_ticks_per_pitch", "load_deadband", "slip_ticks", "floor_fall_per_s"):
+        for name in ("load_ticks_per_pitch", "load_deadband", "slip_ticks", "floor_fall_per_s", "closure_stable_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be >= 0, got {v!r}")
@@ -120,6 +126,9 @@ class _SlipState:
     slip_ticks: float = 0.0
     slip_prev: bool = False
     last_utime: int | None = None
+    first_contact_utime: int | None = None  # of this grasp episode
+    limit_since: int | None = None  # the command has been at the closure limit since (utime)
+    limit_settle_s: float = -1.0  # first contact -> closure limit, once it made the grasp stable
 
 
 def _fresh(u: int, now: int, stale_s: float) -> bool:
@@ -196,6 +205,7 @@ class SlipController:
         if active and s.load_ticks + s.slip_ticks > c.max_tighten_ticks:
             guard = max(guard, GUARD_TIGHTEN_CAP)
         y = self.inner.step(replace(x, grip_floor=floor, no_close=no_close))
+        y = self._closure_limit(y, grasping, now, no_close, blind or slip_now, base_sp)
         if grasping and y.stable and s.stable_command is None:
             # the gentle grasp is reached: its shear is the no-load reference, its command the floor's base
             s.stable_command = y.command
@@ -204,6 +214,27 @@ class SlipController:
         self.last = SlipOutput(base_sp, floor if math.isfinite(floor) else -1.0, s.load_ticks if active else 0.0,
                                s.slip_ticks if active else 0.0, load, slip_now, no_close, guard)
         return y
+
+    def _closure_limit(self, y: ControlOutput, grasping: bool, now: int, no_close: bool, unsure: bool,
+                       setpoint: float) -> ControlOutput:
+        """Report stable a grasp the hand can tighten no further (see the module docstring)."""
+        s, hold = self._s, self.slip_cfg.closure_stable_s
+        if grasping and y.epsilon and s.first_contact_utime is None:
+            s.first_contact_utime = now
+        at_limit = (grasping and hold > 0 and y.epsilon == 1 and y.safety == 0 and not unsure
+                    and y.path in ("pi", "hold") and (y.command >= self.cfg.ref_max - 0.5 or no_close)
+                    and y.mu < setpoint * (1.0 - self.cfg.band_frac))
+        if not at_limit:
+            s.limit_since = None
+            return y
+        if s.limit_since is None:
+            s.limit_since = now
+        if y.stable or (now - s.limit_since) * 1e-6 < hold:
+            return y
+        if s.limit_settle_s < 0 and s.first_contact_utime is not None:
+            s.limit_settle_s = (s.limit_since - s.first_contact_utime) * 1e-6
+        settle = y.settle_time_s if y.settle_time_s >= 0 else s.limit_settle_s
+        return replace(y, stable=True, settle_time_s=settle)
 
 
 # -- command-line flags (the process shell and the replay tool) ------------------------------------
