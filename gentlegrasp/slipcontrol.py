@@ -205,7 +205,7 @@ class SlipController:
         if active and s.load_ticks + s.slip_ticks > c.max_tighten_ticks:
             guard = max(guard, GUARD_TIGHTEN_CAP)
         y = self.inner.step(replace(x, grip_floor=floor, no_close=no_close))
-        y = self._closure_limit(y, grasping, now, no_close, blind or slip_now, base_sp)
+        y = self._closure_limit(y, grasping, now, abs(x.current_ma), blind or slip_now, base_sp)
         if grasping and y.stable and s.stable_command is None:
             # the gentle grasp is reached: its shear is the no-load reference, its command the floor's base
             s.stable_command = y.command
@@ -215,14 +215,16 @@ class SlipController:
                                s.slip_ticks if active else 0.0, load, slip_now, no_close, guard)
         return y
 
-    def _closure_limit(self, y: ControlOutput, grasping: bool, now: int, no_close: bool, unsure: bool,
+    def _closure_limit(self, y: ControlOutput, grasping: bool, now: int, current_ma: float, unsure: bool,
                        setpoint: float) -> ControlOutput:
-        """Report stable a grasp the hand can tighten no further (see the module docstring)."""
+        """Report stable a grasp the hand can tighten no further (see the module docstring). At the current
+        cap the current wanders a little under it while closing is held (the tendon's friction): within
+        5 % of the cap counts as at it."""
         s, hold = self._s, self.slip_cfg.closure_stable_s
         if grasping and y.epsilon and s.first_contact_utime is None:
             s.first_contact_utime = now
         at_limit = (grasping and hold > 0 and y.epsilon == 1 and y.safety == 0 and not unsure
-                    and y.path in ("pi", "hold") and (y.command >= self.cfg.ref_max - 0.5 or no_close)
+                    and y.path in ("pi", "hold") and (y.command >= self.cfg.ref_max - 0.5 or current_ma >= 0.95 * self.slip_cfg.current_cap_ma)
                     and y.mu < setpoint * (1.0 - self.cfg.band_frac))
         if not at_limit:
             s.limit_since = None
