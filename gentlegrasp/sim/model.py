@@ -71,7 +71,7 @@ CALIBRATED = SimModel(
         skin_viscoelastic_gain=1.0,  # printed rubber-like skin over silicone gel: strongly rate-dependent
         skin_viscoelastic_tau_s=2.5,
         kinetic_friction_ratio=0.9,
-        kinetic_friction_per_decade=0.12,  # rubber friction rises with the log of the sliding speed
+        kinetic_friction_per_decade=0.2,  # rubber friction rises with the log of the sliding speed (Grosch)
         slip_ref_speed_mm_s=1.0,
         mindlin_shear=True,
         skin_shear_modulus_kpa=24.0,  # E* = 95 kPa of the skin's normal calibration, nu = 0.5: G = E / 3
