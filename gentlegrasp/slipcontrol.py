@@ -224,7 +224,8 @@ class SlipController:
         if grasping and y.epsilon and s.first_contact_utime is None:
             s.first_contact_utime = now
         at_limit = (grasping and hold > 0 and y.epsilon == 1 and y.safety == 0 and not unsure
-                    and y.path in ("pi", "hold") and (y.command >= self.cfg.ref_max - 0.5 or current_ma >= 0.95 * self.slip_cfg.current_cap_ma)
+                    and y.path in ("pi", "hold")
+                    and (y.command >= self.cfg.ref_max - 0.5 or current_ma >= 0.95 * self.slip_cfg.current_cap_ma)
                     and y.mu < setpoint * (1.0 - self.cfg.band_frac))
         if not at_limit:
             s.limit_since = None
