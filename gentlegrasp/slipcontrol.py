@@ -10,7 +10,8 @@ This controller runs that same PI, inside it, and adds what the pins' displaceme
 
 * load: how far each finger's shear has moved since the grasp became stable (the largest finger,
   beyond a dead band). The grip follows it, as a person's grip force follows the load force (Johansson
-  & Westling 1984): the floor rises `load_ticks_per_pitch` above the stable grasp's command per pitch.
+  & Westling 1984): the floor rises `load_ticks_per_pitch` per pitch above the grip the hand had when
+  the load began (while nothing raises the floor, its base follows the PI's command).
 * incipient slip: each onset of a finger's slip flag adds `slip_ticks` to the floor, for the rest of the
   grasp (a ratchet).
 * the PI may close above the floor, never open below it; the floor comes down slowly
@@ -26,7 +27,7 @@ This controller runs that same PI, inside it, and adds what the pins' displaceme
 
 Its own bounds: no closing while the motor current is at `current_cap_ma` (under the paper's 350 mA
 gentle-grasp threshold, whatever asks for it), the floor never more than `max_tighten_ticks` above the
-stable grasp's command; shear readings older than `shear_stale_s` from a finger in contact leave it
+floor's base; shear readings older than `shear_stale_s` from a finger in contact leave it
 blind: the floor is dropped and the PI may open again (the paper's behaviour). Every safety rule of the
 paper's controller (stale data, current limit, E-stop) stays in force.
 
@@ -64,11 +65,12 @@ class SlipConfig:
     """The slip-aware layer's settings (the inner PI keeps ControllerConfig)."""
 
     load_ticks_per_pitch: float = 1500.0  # grip floor per pin pitch of load shear (grip follows load)
-    load_deadband: float = 0.05  # shear change (pitches) from the stable grasp's that is not yet load
+    load_deadband: float = 0.2  # shear change (pitches) from the stable grasp's that is not yet load: the
+    # squeeze alone moves the measured shear by up to ~0.15 pitch while the skin creeps in a steady hold
     slip_ticks: float = 300.0  # floor raise per incipient-slip onset (kept for the rest of the grasp)
     floor_fall_per_s: float = 500.0  # how fast the load part of the floor comes down once the load goes
     current_cap_ma: float = 330.0  # no closing at or above this current
-    max_tighten_ticks: float = 4000.0  # the floor stays within this of the stable grasp's command
+    max_tighten_ticks: float = 4000.0  # the floor stays within this of its base
     shear_stale_s: float = 0.100  # a finger in contact with older shear data: blind
     closure_stable_s: float = 0.5  # at the closure limit this long, in contact, no slip: stable (0 = never)
 
@@ -109,7 +111,7 @@ NO_SHEAR_INPUTS: tuple[ShearInput, ...] = (ShearInput(),) * N_FINGERS
 class SlipOutput:
     base_setpoint: float  # μ setpoint in force (the request's or the configured one; this layer keeps it)
     floor: float  # grip floor under the PI's command, ticks (-1: none)
-    load_ticks: float  # its load part above the stable grasp's command
+    load_ticks: float  # its load part above the floor's base
     slip_ticks: float  # its ratchet part (incipient slips)
     load: float  # load indicator, pitches beyond the dead band (largest finger)
     slip: bool  # a fresh finger in contact flags incipient slip this cycle
@@ -121,7 +123,8 @@ class SlipOutput:
 class _SlipState:
     episode: bool = False  # a GRASP episode is under way
     base: list[tuple[float, float] | None] = field(default_factory=lambda: [None] * N_FINGERS)
-    stable_command: float | None = None
+    stable_command: float | None = None  # the floor's base: the command when the load or a slip began
+    last_command: float = 0.0
     load_ticks: float = 0.0
     slip_ticks: float = 0.0
     slip_prev: bool = False
@@ -198,6 +201,8 @@ class SlipController:
             raise_ = min(s.load_ticks + s.slip_ticks, c.max_tighten_ticks)
             if raise_ > 0.0:
                 floor = s.stable_command + raise_
+            else:  # nothing raises the floor: its base follows the grasp (the PI eases off as the skin creeps)
+                s.stable_command = s.last_command
         s.slip_prev = slip_now
         no_close = grasping and abs(x.current_ma) >= c.current_cap_ma
         if no_close:
@@ -205,6 +210,7 @@ class SlipController:
         if active and s.load_ticks + s.slip_ticks > c.max_tighten_ticks:
             guard = max(guard, GUARD_TIGHTEN_CAP)
         y = self.inner.step(replace(x, grip_floor=floor, no_close=no_close))
+        s.last_command = y.command
         y = self._closure_limit(y, grasping, now, abs(x.current_ma), blind or slip_now, base_sp)
         if grasping and y.stable and s.stable_command is None:
             # the gentle grasp is reached: its shear is the no-load reference, its command the floor's base

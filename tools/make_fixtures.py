@@ -135,7 +135,7 @@ def simulate_offline(cfg: ControllerConfig, seconds: float = DURATION_S, t0: int
 
 # The slip scenario: GRASP at 0.3 s, settled by ~1.5 s; then (s, what) ...
 SLIP_DURATION_S = 4.6
-SLIP_LOAD = (2.7, 3.3, 0.40)  # a load comes on from 2.7 s, its shear reaching 0.4 pitch at 3.3 s, then held
+SLIP_LOAD = (2.7, 3.3, 0.70)  # a load comes on from 2.7 s, its shear reaching 0.7 pitch at 3.3 s, then held
 SLIP_FLAG = (3.0, 3.1, 1)  # the index finger flags incipient slip
 SLIP_STALE = (3.5, 3.65, 3)  # the ring finger's shear readings stop coming (the layer goes blind)
 SLIP_RELEASE_S = 3.9
