@@ -392,20 +392,32 @@ class GraspController:
 
 
 # -- command-line flags (shared by the process shell and the replay tool) --------------------------
+def add_dataclass_flags(ap: Any, cls: type, title: str, flag_prefix: str, dest_prefix: str) -> None:
+    """One argparse flag per field of the settings dataclass cls (--<flag_prefix><field>), default None = the
+    dataclass's own value; dataclass_from_flags reads them back."""
+    g = ap.add_argument_group(title)
+    defaults = cls()
+    for f in fields(cls):
+        d = getattr(defaults, f.name)
+        g.add_argument("--" + flag_prefix + f.name.replace("_", "-"), dest=f"{dest_prefix}{f.name}", type=type(d),
+                       default=None, metavar=type(d).__name__.upper(), help=f"default {d}")
+
+
+def dataclass_from_flags(args: Any, cls: type, dest_prefix: str) -> Any:
+    """The settings the flags of add_dataclass_flags ask for, through cls().with_overrides (validated)."""
+    kw = {f.name: getattr(args, f"{dest_prefix}{f.name}", None) for f in fields(cls)}
+    return cls().with_overrides(**{k: v for k, v in kw.items() if v is not None})
+
+
 def add_config_flags(ap: Any) -> None:
     """One argparse flag per ControllerConfig field (--kp-mu ...), default None = the config's value."""
-    g = ap.add_argument_group("controller settings (gentlegrasp.grasp.control.ControllerConfig)")
-    defaults = ControllerConfig()
-    for f in fields(ControllerConfig):
-        d = getattr(defaults, f.name)
-        g.add_argument("--" + f.name.replace("_", "-"), dest=f"cfg_{f.name}", type=type(d), default=None,
-                       metavar=type(d).__name__.upper(), help=f"default {d}")
+    add_dataclass_flags(ap, ControllerConfig, "controller settings (gentlegrasp.grasp.control.ControllerConfig)",
+                        "", "cfg_")
 
 
 def config_from_args(args: Any) -> ControllerConfig:
     """The ControllerConfig the flags of add_config_flags ask for (validated; ConfigError if not)."""
-    kw = {f.name: getattr(args, f"cfg_{f.name}", None) for f in fields(ControllerConfig)}
-    return ControllerConfig().with_overrides(**{k: v for k, v in kw.items() if v is not None})
+    return dataclass_from_flags(args, ControllerConfig, "cfg_")
 
 
 # -- grasp_state_t <-> inputs/outputs (for the process shell and replay) --------------------------

@@ -53,6 +53,8 @@ from .control import (
     ControllerConfig,
     ControlOutput,
     GraspController,
+    add_dataclass_flags,
+    dataclass_from_flags,
 )
 
 GUARD_OK, GUARD_STALE_SHEAR, GUARD_CURRENT_CAP, GUARD_TIGHTEN_CAP = 0, 1, 2, 3
@@ -249,17 +251,12 @@ class SlipController:
 # -- command-line flags (the process shell and the replay tool) ------------------------------------
 def add_slip_flags(ap: Any) -> None:
     """One argparse flag per SlipConfig field (--slip-load-gain ...), default None = the config's value."""
-    g = ap.add_argument_group("slip-aware controller settings (gentlegrasp.grasp.slip.SlipConfig)")
-    defaults = SlipConfig()
-    for f in fields(SlipConfig):
-        d = getattr(defaults, f.name)
-        g.add_argument("--slip-" + f.name.replace("_", "-"), dest=f"slip_{f.name}", type=type(d), default=None,
-                       metavar=type(d).__name__.upper(), help=f"default {d}")
+    add_dataclass_flags(ap, SlipConfig, "slip-aware controller settings (gentlegrasp.grasp.slip.SlipConfig)",
+                        "slip-", "slip_")
 
 
 def slip_config_from_args(args: Any) -> SlipConfig:
-    kw = {f.name: getattr(args, f"slip_{f.name}", None) for f in fields(SlipConfig)}
-    return SlipConfig().with_overrides(**{k: v for k, v in kw.items() if v is not None})
+    return dataclass_from_flags(args, SlipConfig, "slip_")
 
 
 # -- grasp_slip_state_t <-> inputs/outputs ----------------------------------------------------------
