@@ -7,6 +7,10 @@ import time
 import cv2
 import numpy as np
 
+import gentlegrasp_msgs as msgs
+from gentlegrasp.comms import channels as C
+from gentlegrasp.comms.bus import Bus, now_utime
+
 
 class FakeV4L2Capture:
     """A cv2.VideoCapture standing in for a UVC camera behind OpenCV's V4L2 backend: auto_exposure is the
@@ -75,3 +79,72 @@ class FakeV4L2Capture:
 
     def release(self) -> None:
         pass
+
+
+def tactile(finger: int, utime: int, d: float) -> msgs.tactile_state_t:
+    m = msgs.tactile_state_t()
+    m.utime, m.finger, m.deformation, m.contact = utime, finger, d, d > 0.05
+    return m
+
+
+class ControllerRig:
+    """Plays the hand driver (HAND_STATE at 500 Hz) and the five tactile sensors (30 Hz) to a grasp controller
+    on the bus; collects its GRASP_STATE, HAND_COMMAND and heartbeats."""
+
+    def __init__(self, url: str, position: int = 3000, deformation: float = 0.0) -> None:
+        self.bus = Bus(url)
+        self.states: list = []
+        self.commands: list = []
+        self.heartbeats: list = []
+        self.position = position
+        self.defs = [deformation] * 5
+        self.tactile_on = True
+        self.bus.subscribe(C.GRASP_STATE, msgs.grasp_state_t, lambda m, c, r: self.states.append(m),
+                           queue=5000)
+        self.bus.subscribe(C.HAND_COMMAND, msgs.hand_command_t, lambda m, c, r: self.commands.append(m),
+                           queue=5000)
+        self.bus.subscribe(C.HEARTBEAT, msgs.heartbeat_t, lambda m, c, r: self.heartbeats.append(m))
+        self._next_hand = self._next_tactile = 0
+        self.last_tactile_utime = 0
+
+    def pump(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            now = now_utime()
+            if now >= self._next_hand:
+                h = msgs.hand_state_t()
+                h.utime, h.position, h.current_ma, h.active = now, [self.position] * 3, [40, 40], True
+                self.bus.publish(C.HAND_STATE, h)
+                self._next_hand = now + 2000
+            if now >= self._next_tactile and self.tactile_on:
+                for i, ch in enumerate(C.TACTILE_CHANNELS):
+                    self.bus.publish(ch, tactile(i, now, self.defs[i]))
+                self.last_tactile_utime = now
+                self._next_tactile = now + 33_333
+            self.bus.handle(0.0005)
+
+    def request(self, mode: int, setpoint: float | None = None) -> None:
+        r = msgs.grasp_request_t()
+        r.utime, r.mode, r.source = now_utime(), mode, "test"
+        r.has_setpoint, r.setpoint = setpoint is not None, setpoint or 0.0
+        self.bus.publish(C.GRASP_REQUEST, r)
+
+    def estop(self, engaged: bool) -> None:
+        e = msgs.estop_t()
+        e.utime, e.engaged, e.source, e.reason = now_utime(), engaged, "test", "test"
+        self.bus.publish(C.ESTOP, e)
+
+    def wait_for(self, pred, timeout: float = 3.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.pump(0.02)
+            if self.states and pred(self.states[-1]):
+                return self.states[-1]
+        raise AssertionError(f"timed out; last state {self.states[-1] if self.states else None}")
+
+    def wait_first_state(self, timeout_s: float = 20.0) -> None:
+        """Until a GRASP_STATE that has seen a hand state."""
+        end = time.monotonic() + timeout_s
+        while not any(s.hand_utime for s in self.states) and time.monotonic() < end:
+            self.pump(0.02)
+        assert self.states, "no GRASP_STATE from the controller"

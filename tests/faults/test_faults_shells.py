@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import rtde_control
 import rtde_receive
+from fakes import ControllerRig
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels as C
@@ -51,50 +52,11 @@ def test_sim_world_keeps_publishing_truth_after_offering_the_next_object(tmp_pat
         assert max(gaps) < 1.5, f"{ch}: silent for {max(gaps):.2f} s after the next object was offered"
 
 
-class HandRig:
-    """Stands in for the hand driver and the five sensors: HAND_STATE at 500 Hz, tactile at 30 Hz."""
-
-    def __init__(self, url: str, position: int) -> None:
-        self.bus = Bus(url)
-        self.position = position
-        self.states: list = []
-        self.bus.subscribe(C.GRASP_STATE, msgs.grasp_state_t, lambda m, c, r: self.states.append(m), queue=5000)
-        self._next_hand = self._next_tactile = 0
-
-    def pump(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            now = now_utime()
-            if now >= self._next_hand:
-                h = msgs.hand_state_t()
-                h.utime, h.position, h.current_ma, h.active = now, [self.position] * 3, [40, 40], True
-                self.bus.publish(C.HAND_STATE, h)
-                self._next_hand = now + 2000
-            if now >= self._next_tactile:
-                for i, ch in enumerate(C.TACTILE_CHANNELS):
-                    t = msgs.tactile_state_t()
-                    t.utime, t.finger, t.deformation, t.ssim = now, i, 0.4, 0.6
-                    self.bus.publish(ch, t)
-                self._next_tactile = now + 33_333
-            self.bus.handle(0.0005)
-
-    def request(self, mode: int) -> None:
-        r = msgs.grasp_request_t()
-        r.utime, r.mode, r.source = now_utime(), mode, "test"
-        self.bus.publish(C.GRASP_REQUEST, r)
-
-    def wait_first_state(self, timeout_s: float = 20.0) -> None:
-        end = time.monotonic() + timeout_s
-        while not any(s.hand_utime for s in self.states) and time.monotonic() < end:
-            self.pump(0.02)
-        assert self.states, "no GRASP_STATE from the controller"
-
-
 @pytest.mark.timeout(60)
 def test_restarted_controller_holds_until_the_request_instead_of_opening(lcm_url: str, procs) -> None:
     """A controller (re)started while the hand holds an object at 8000 ticks must not open it before the
     executive's next repeated request (every 0.1 s): it holds where the hand is, then takes the request."""
-    rig = HandRig(lcm_url, 8000)
+    rig = ControllerRig(lcm_url, position=8000, deformation=0.4)
     procs.start("-m", "procs.grasp_controller", "--rate", "500", "--log-level", "WARNING")
     rig.wait_first_state()
     rig.pump(0.15)  # the executive's request comes within its 0.1 s repeat period
@@ -108,7 +70,7 @@ def test_restarted_controller_holds_until_the_request_instead_of_opening(lcm_url
 
 @pytest.mark.timeout(60)
 def test_controller_without_any_request_opens_after_the_wait(lcm_url: str, procs) -> None:
-    rig = HandRig(lcm_url, 8000)
+    rig = ControllerRig(lcm_url, position=8000, deformation=0.4)
     procs.start("-m", "procs.grasp_controller", "--rate", "500", "--request-wait-s", "0.3", "--log-level", "WARNING")
     rig.wait_first_state()
     end = time.monotonic() + 10

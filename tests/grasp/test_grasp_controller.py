@@ -10,21 +10,15 @@ import time
 from pathlib import Path
 
 import pytest
+from fakes import ControllerRig, tactile
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
-from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.grasp.control import GRASP, HOLD, OPEN, SAFE_ESTOP, SAFE_OK, SAFE_STALE_TACTILE
 from gentlegrasp.grasp.inputs import InputCache
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ("-m", "procs.grasp_controller")
-
-
-def tactile(finger: int, utime: int, d: float) -> msgs.tactile_state_t:
-    m = msgs.tactile_state_t()
-    m.utime, m.finger, m.deformation, m.contact = utime, finger, d, d > 0.05
-    return m
 
 
 # -- the input cache (no bus) -----------------------------------------------------------------------
@@ -72,63 +66,8 @@ def test_bad_config_is_a_clear_error(lcm_url):
 
 
 # -- the running process -------------------------------------------------------------------------------
-class Rig:
-    """Plays hand driver (500 Hz) and five tactile sensors (30 Hz) on the bus; collects outputs."""
-
-    def __init__(self, url: str) -> None:
-        self.bus = Bus(url)
-        self.states: list = []
-        self.commands: list = []
-        self.heartbeats: list = []
-        self.position = 3000
-        self.defs = [0.0] * 5
-        self.tactile_on = True
-        self.bus.subscribe(channels.GRASP_STATE, msgs.grasp_state_t, lambda m, c, r: self.states.append(m),
-                           queue=5000)
-        self.bus.subscribe(channels.HAND_COMMAND, msgs.hand_command_t, lambda m, c, r: self.commands.append(m),
-                           queue=5000)
-        self.bus.subscribe(channels.HEARTBEAT, msgs.heartbeat_t, lambda m, c, r: self.heartbeats.append(m))
-        self._next_hand = self._next_tactile = 0
-        self.last_tactile_utime = 0
-
-    def pump(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            now = now_utime()
-            if now >= self._next_hand:
-                h = msgs.hand_state_t()
-                h.utime, h.position, h.current_ma, h.active = now, [self.position] * 3, [40, 40], True
-                self.bus.publish(channels.HAND_STATE, h)
-                self._next_hand = now + 2000
-            if now >= self._next_tactile and self.tactile_on:
-                for i, ch in enumerate(channels.TACTILE_CHANNELS):
-                    self.bus.publish(ch, tactile(i, now, self.defs[i]))
-                self.last_tactile_utime = now
-                self._next_tactile = now + 33_333
-            self.bus.handle(0.0005)
-
-    def request(self, mode: int, setpoint: float | None = None) -> None:
-        r = msgs.grasp_request_t()
-        r.utime, r.mode, r.source = now_utime(), mode, "test"
-        r.has_setpoint, r.setpoint = setpoint is not None, setpoint or 0.0
-        self.bus.publish(channels.GRASP_REQUEST, r)
-
-    def estop(self, engaged: bool) -> None:
-        e = msgs.estop_t()
-        e.utime, e.engaged, e.source, e.reason = now_utime(), engaged, "test", "test"
-        self.bus.publish(channels.ESTOP, e)
-
-    def wait_for(self, pred, timeout: float = 3.0):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            self.pump(0.02)
-            if self.states and pred(self.states[-1]):
-                return self.states[-1]
-        raise AssertionError(f"timed out; last state {self.states[-1] if self.states else None}")
-
-
 def test_process_runs_modes_safety_and_heartbeat(procs, lcm_url):
-    rig = Rig(lcm_url)
+    rig = ControllerRig(lcm_url)
     p = procs.start(*SCRIPT, "--rate", "500", "--tactile-stale-s", "0.1", "--log-level", "WARNING")
     # starts in OPEN: opens from where the hand is
     s = rig.wait_for(lambda s: s.safety == SAFE_OK and s.command == 0.0, timeout=10.0)
@@ -184,7 +123,7 @@ def test_slip_controller_process_records_its_own_state_and_replays(procs, lcm_ur
     readings it used among its inputs, and the recording re-runs exactly (gentlegrasp.grasp.replaycheck)."""
     from gentlegrasp.grasp.replaycheck import replay_slip
 
-    rig = Rig(lcm_url)
+    rig = ControllerRig(lcm_url)
     slips: list = []
     rig.bus.subscribe(channels.GRASP_SLIP_STATE, msgs.grasp_slip_state_t, lambda m, c, r: slips.append(m),
                       queue=5000)
