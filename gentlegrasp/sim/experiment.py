@@ -694,8 +694,11 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
             for act in exe.step(x):
                 if isinstance(act, Move):
                     arm.move(t, act.pose, act.speed, act.accel)
-                elif isinstance(act, MoveJ):  # home and the bin, in joint space as on the UR
-                    arm.move_joints(t, act.q, act.speed, act.accel)
+                elif isinstance(act, MoveJ):  # home, in joint space: the joints nearest the present ones, as
+                    q = None if arm.q is None else ur5_ik(pose_to_matrix(act.pose), arm.q)  # as the UR's own IK
+                    if q is None:
+                        raise ValueError(f"moveJ to {act.pose}: no inverse kinematics")
+                    arm.move_joints(t, q, act.speed, act.accel)
                 elif isinstance(act, Stop):
                     arm.stop(t, 2.0)  # procs/executive.py --stop-decel
                 elif isinstance(act, Grasp):

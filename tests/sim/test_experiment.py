@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gentlegrasp.grasp.control import ControllerConfig
 from gentlegrasp.sim import experiment as ex
 from gentlegrasp.sim.objects import object_by_id
 from gentlegrasp.sim.world import DEPOSITED, DROPPED, World
@@ -203,6 +204,14 @@ def test_exp2_handover_of_a_light_object_deposits_it():
     assert math.isfinite(r.settle_time_s) and r.pmc_ma < 350
     assert math.isfinite(r.pmc_carry_ma) and 0.4 < r.carry_mu_min <= r.carry_mu_max < 0.7
     assert r.placement.startswith("x=")
+
+
+def test_exp2_grasp_that_never_settles_releases_and_returns_home():
+    # The executive's timeout path: release, then a joint move home (its joints from the inverse kinematics
+    # nearest the present ones, as the UR's controller solves them) to the end of the handover.
+    cfg = ex.TrialConfig(controller=ControllerConfig(stable_hold_s=1000.0))
+    r = ex.run_exp2(object_by_id(28), ex.trial_seed(1, 28, 0), cfg=cfg)
+    assert r.score == 0.0 and r.exec_phase == "done", (r.exec_phase, r.exec_detail)
 
 
 def test_exp2_heavy_object_slips_out_in_the_turn():
