@@ -86,9 +86,8 @@ def with_recv_buffer(url: str, size: int) -> str:
 
 def group_url(url: str, group: str) -> str:
     """The URL of one channel group (channels.GROUPS): a udpm URL with its port raised by the group's
-    index, i.e. LCM's default 7667 for main, 7668 hand_state, 7669 safety, 7670 hand_command, 7671
-    grasp_state, same address, ttl
-    and options. The port, not the address, must differ: on Linux a socket bound to a port receives
+    index (LCM's default 7667 for main, 7668 hand_state, ... 7678 views), same address, ttl and
+    options. The port, not the address, must differ: on Linux a socket bound to a port receives
     that port's datagrams of every group joined on the host. Other providers (memq://, file://) carry
     every group in one instance."""
     parts = urlsplit(url)
@@ -102,7 +101,7 @@ def group_url(url: str, group: str) -> str:
     except ValueError:
         raise BusError(f"cannot read the port of LCM URL {url!r}") from None
     if p > 65535:
-        raise BusError(f"LCM URL {url!r}: the {group} group needs port {p}; choose a port below {65535 - 2}")
+        raise BusError(f"LCM URL {url!r}: the {group} group needs port {p}; choose a port below {65536 - len(GROUPS)}")
     return urlunsplit(parts._replace(netloc=f"{host}:{p}"))
 
 
@@ -508,15 +507,33 @@ class Bus:
 
 
 class Latest:
-    """Keeps the newest message of each subscribed channel with its receive time (thread-safe)."""
+    """Keeps the newest message of each subscribed channel with its receive time (thread-safe).
+
+    A channel tracked with ``lazy=True`` keeps the newest message's bytes and decodes them only when
+    get() asks: a reader that looks at a 1 kHz channel 100 times a second decodes 100 messages, not
+    1,000. An undecodable newest message is counted and logged as the bus does, and get() then gives
+    the newest message that did decode.
+    """
 
     def __init__(self, bus: Bus) -> None:
         self.bus = bus
         self._lock = threading.Lock()
         self._msgs: dict[str, tuple[Any, int]] = {}
+        self._raw: dict[str, tuple[type, bytes, int]] = {}  # lazy channels: newest bytes not yet decoded
         self.counts: dict[str, int] = {}
 
-    def track(self, channel: str, msg_type: type) -> Latest:
+    def track(self, channel: str, msg_type: type, lazy: bool = False) -> Latest:
+        if lazy:
+            def on_bytes(ch: str, data: bytes) -> None:
+                recv = now_utime()
+                self.bus.stats.setdefault(ch, ChannelStats()).received += 1
+                with self._lock:
+                    self._raw[ch] = (msg_type, data, recv)
+                    self.counts[ch] = self.counts.get(ch, 0) + 1
+
+            self.bus.subscribe_bytes(re.escape(channel), on_bytes, 1000)
+            return self
+
         def cb(msg: Any, ch: str, recv: int) -> None:
             with self._lock:
                 self._msgs[ch] = (msg, recv)
@@ -527,4 +544,11 @@ class Latest:
 
     def get(self, channel: str) -> tuple[Any, int] | tuple[None, None]:
         with self._lock:
+            raw = self._raw.pop(channel, None)
+            if raw is not None:
+                msg_type, data, recv = raw
+                try:
+                    self._msgs[channel] = (decode(msg_type, data), recv)
+                except ValueError as exc:
+                    self.bus._undecodable(channel, self.bus.stats.setdefault(channel, ChannelStats()), str(exc))
             return self._msgs.get(channel, (None, None))

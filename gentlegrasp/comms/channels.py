@@ -3,13 +3,15 @@
 The logger, monitor, replay, staleness checks and docs/channels.md all read this table, so a
 channel is named in exactly one place. `python -m gentlegrasp.comms.channels` prints the markdown table.
 
-Groups: the channels travel in five LCM multicast groups (same address, consecutive UDP ports; see
+Groups: the channels travel in twelve LCM multicast groups (same address, consecutive UDP ports; see
 gentlegrasp.comms.bus.group_url). A socket receives every datagram of the groups it joined, wanted or not
-(~14 us of CPU each here, tools/bench_bus.py), and the sender pays for each delivery. The 1 kHz hand
-loop is three groups, one per channel, so that each process of the loop receives only what it reads:
-the driver HAND_COMMAND, the controller HAND_STATE, the logger and the executive GRASP_STATE; the
-sensors, the tracker and the simulated world (on a LAN: their computers) never receive any of them.
-ESTOP has its own group, so that an actuator learns of it before anything else waiting.
+(~14 us of CPU each here, tools/bench_bus.py), and the sender pays for each delivery. So each kind of
+traffic has its own group and each process joins only the groups of what it reads: the 1 kHz hand loop
+is three groups, one per channel (the driver reads HAND_COMMAND, the controller HAND_STATE, the
+executive GRASP_STATE); the tactile frames, their shear fields, the arm and tracker channels and each
+simulation truth channel travel apart, so that a sensor (on a LAN: its own computer) receives only the
+main group's few events and, in simulation, SIM_CONTACT. ESTOP has its own group, so that an actuator
+learns of it before anything else waiting. docs/channels.md has the table of groups and readers.
 """
 
 from __future__ import annotations
@@ -81,15 +83,22 @@ SIM_ARM = "SIM_ARM"
 
 MAIN, HAND_STATE_GROUP, SAFETY = "main", "hand_state", "safety"
 HAND_COMMAND_GROUP, GRASP_STATE_GROUP = "hand_command", "grasp_state"
+TACTILE_GROUP, SHEAR_GROUP, HANDOVER_GROUP = "tactile", "tactile_shear", "handover"
+SIM_CONTACT_GROUP, SIM_MARKERS_GROUP, SIM_ARM_GROUP, VIEWS_GROUP = "sim_contact", "sim_markers", "sim_arm", "views"
 # The order is the UDP port offset (bus.group_url): main +0, hand_state +1, safety +2, hand_command +3,
-# grasp_state +4.
-GROUPS: tuple[str, ...] = (MAIN, HAND_STATE_GROUP, SAFETY, HAND_COMMAND_GROUP, GRASP_STATE_GROUP)
-SERVE_ORDER: tuple[str, ...] = (SAFETY, HAND_STATE_GROUP, HAND_COMMAND_GROUP, GRASP_STATE_GROUP, MAIN)  # first
+# grasp_state +4, tactile +5, tactile_shear +6, handover +7, sim_contact +8, sim_markers +9, sim_arm +10,
+# views +11. New groups go at the end, so that the ports of the others stay where they are.
+GROUPS: tuple[str, ...] = (MAIN, HAND_STATE_GROUP, SAFETY, HAND_COMMAND_GROUP, GRASP_STATE_GROUP, TACTILE_GROUP,
+                           SHEAR_GROUP, HANDOVER_GROUP, SIM_CONTACT_GROUP, SIM_MARKERS_GROUP, SIM_ARM_GROUP,
+                           VIEWS_GROUP)
+SERVE_ORDER: tuple[str, ...] = (SAFETY, HAND_STATE_GROUP, HAND_COMMAND_GROUP, GRASP_STATE_GROUP, TACTILE_GROUP,
+                                SHEAR_GROUP, SIM_ARM_GROUP, SIM_CONTACT_GROUP, HANDOVER_GROUP, SIM_MARKERS_GROUP,
+                                MAIN, VIEWS_GROUP)  # first
 
 _TABLE: list[Channel] = [
-    *(Channel(tactile_channel(f), msgs.tactile_state_t, f"tactile_{f}", 30.0) for f in FINGERS),
-    *(Channel(preview_channel(f), msgs.tactile_preview_t, f"tactile_{f}", 2.0) for f in FINGERS),
-    *(Channel(shear_channel(f), msgs.tactile_shear_t, f"tactile_{f}", 30.0) for f in FINGERS),
+    *(Channel(tactile_channel(f), msgs.tactile_state_t, f"tactile_{f}", 30.0, group=TACTILE_GROUP) for f in FINGERS),
+    *(Channel(preview_channel(f), msgs.tactile_preview_t, f"tactile_{f}", 2.0, group=VIEWS_GROUP) for f in FINGERS),
+    *(Channel(shear_channel(f), msgs.tactile_shear_t, f"tactile_{f}", 30.0, group=SHEAR_GROUP) for f in FINGERS),
     Channel(TACTILE_REREFERENCE, msgs.tactile_rereference_t, "any (operator, executive)", 0),
     Channel(HAND_STATE, msgs.hand_state_t, "hand_driver", 1000.0, group=HAND_STATE_GROUP),
     Channel(HAND_COMMAND, msgs.hand_command_t, "grasp_controller", 1000.0, group=HAND_COMMAND_GROUP),
@@ -97,18 +106,18 @@ _TABLE: list[Channel] = [
     Channel(GRASP_SLIP_STATE, msgs.grasp_slip_state_t, "grasp_controller (--controller slip)", 1000.0,
             group=GRASP_STATE_GROUP),
     Channel(GRASP_REQUEST, msgs.grasp_request_t, "executive (or operator)", 0),
-    Channel(ARUCO_MARKERS, msgs.aruco_markers_t, "aruco_tracker", 30.0),
-    Channel(HANDOVER_TARGET, msgs.handover_target_t, "aruco_tracker", 30.0),
-    Channel(ARM_STATE, msgs.arm_state_t, "executive", 100.0),
+    Channel(ARUCO_MARKERS, msgs.aruco_markers_t, "aruco_tracker", 30.0, group=HANDOVER_GROUP),
+    Channel(HANDOVER_TARGET, msgs.handover_target_t, "aruco_tracker", 30.0, group=HANDOVER_GROUP),
+    Channel(ARM_STATE, msgs.arm_state_t, "executive", 100.0, group=HANDOVER_GROUP),
     Channel(HANDOVER_STATUS, msgs.handover_status_t, "executive", 10.0),
     Channel(HEARTBEAT, msgs.heartbeat_t, "every process", 2.0),
     Channel(ESTOP, msgs.estop_t, "any (operator, supervisor)", 0, group=SAFETY),
     Channel(PROCESS_TABLE, msgs.process_table_t, "launch.py", 1.0),
-    Channel(SIM_CONTACT, msgs.sim_contact_t, "sim_world", 100.0, sim_only=True),
-    Channel(SIM_OBJECT, msgs.sim_object_t, "sim_world", 50.0, sim_only=True),
+    Channel(SIM_CONTACT, msgs.sim_contact_t, "sim_world", 100.0, sim_only=True, group=SIM_CONTACT_GROUP),
+    Channel(SIM_OBJECT, msgs.sim_object_t, "sim_world", 50.0, sim_only=True, group=VIEWS_GROUP),
     Channel(SIM_EVENT, msgs.sim_event_t, "sim_world", 0, sim_only=True),
-    Channel(SIM_MARKERS, msgs.sim_markers_t, "sim_world", 30.0, sim_only=True),
-    Channel(SIM_ARM, msgs.sim_arm_t, "ur_emulator (sim)", 125.0, sim_only=True),
+    Channel(SIM_MARKERS, msgs.sim_markers_t, "sim_world", 30.0, sim_only=True, group=SIM_MARKERS_GROUP),
+    Channel(SIM_ARM, msgs.sim_arm_t, "ur_emulator (sim)", 125.0, sim_only=True, group=SIM_ARM_GROUP),
 ]
 
 CHANNELS: dict[str, Channel] = {c.name: c for c in _TABLE}

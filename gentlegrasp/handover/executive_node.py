@@ -55,8 +55,9 @@ class ExecutiveNode:
     def __init__(self, bus: Any, args: Any, tcp: list[float] | None, hb: Heartbeat, stop: StopFlag) -> None:
         self.bus, self.args, self.tcp, self.hb, self.stop = bus, args, tcp, hb, stop
         self.latest = Latest(bus)
-        self.latest.track(HANDOVER_TARGET, msgs.handover_target_t).track(GRASP_STATE, msgs.grasp_state_t)
-        self.latest.track(HAND_STATE, msgs.hand_state_t)
+        # The hand loop's two channels come at 1 kHz and are read at the executive's rate: decoded when read.
+        self.latest.track(HANDOVER_TARGET, msgs.handover_target_t).track(GRASP_STATE, msgs.grasp_state_t, lazy=True)
+        self.latest.track(HAND_STATE, msgs.hand_state_t, lazy=True)
         self.latch = EstopLatch()
         self.released = time.monotonic()  # when the ESTOP was last released (the next handover waits after it)
         self.ctl: Any = None  # the RTDE control interface, once connected

@@ -12,8 +12,8 @@ import pytest
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms.bus import Bus, BusError, Latest, age_s, decode, group_url, now_utime, resolve_url
 from gentlegrasp.comms.channels import (
+    CHANNELS,
     ESTOP,
-    GRASP_STATE,
     GRASP_STATE_GROUP,
     GROUPS,
     HAND_COMMAND,
@@ -23,6 +23,7 @@ from gentlegrasp.comms.channels import (
     HEARTBEAT,
     MAIN,
     SAFETY,
+    VIEWS_GROUP,
     channel,
     groups_for_pattern,
     tactile_channel,
@@ -69,6 +70,38 @@ def test_latest_keeps_newest(lcm_url: str) -> None:
     assert msg.reference == 3 and abs(age_s(recv)) < 5
 
 
+def test_lazy_latest_decodes_only_what_is_read(lcm_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    bus = Bus(lcm_url)
+    latest = Latest(bus).track(HAND_COMMAND, msgs.hand_command_t, lazy=True)
+    decoded: list[int] = []
+    real = msgs.hand_command_t.decode
+    monkeypatch.setattr(msgs.hand_command_t, "decode", staticmethod(lambda d: decoded.append(1) or real(d)))
+
+    def publish_and_wait(refs: tuple[float, ...], raw: bytes | None = None) -> None:
+        want = latest.counts.get(HAND_COMMAND, 0) + len(refs) + (raw is not None)
+        for r in refs:
+            c = msgs.hand_command_t()
+            c.reference = r
+            bus.publish(HAND_COMMAND, c)
+        if raw is not None:
+            bus.publish_raw(HAND_COMMAND, raw)
+        end = time.monotonic() + 2
+        while latest.counts.get(HAND_COMMAND, 0) < want and time.monotonic() < end:
+            bus.handle(0.05)
+            bus.drain()
+
+    publish_and_wait((1, 2, 3))
+    assert decoded == []  # nothing decoded until read
+    msg, recv = latest.get(HAND_COMMAND)
+    assert msg.reference == 3 and abs(age_s(recv)) < 5 and decoded == [1]
+    assert latest.get(HAND_COMMAND)[0] is msg and decoded == [1]  # read again: not decoded again
+    assert bus.stats[HAND_COMMAND].received == 3
+    publish_and_wait((4,), raw=msgs.hand_state_t().encode())  # the newest is undecodable
+    msg2, _ = latest.get(HAND_COMMAND)
+    assert msg2 is msg  # the newest that decoded stays
+    assert bus.stats[HAND_COMMAND].undecodable == 1
+
+
 def test_decode_errors_are_value_errors() -> None:
     with pytest.raises(ValueError):
         decode(msgs.hand_state_t, msgs.hand_command_t().encode())
@@ -107,10 +140,11 @@ def test_group_urls_are_the_same_address_on_consecutive_ports() -> None:
     assert group_url(base, SAFETY) == "udpm://239.255.76.67:7669?ttl=1"
     assert group_url(base, HAND_COMMAND_GROUP) == "udpm://239.255.76.67:7670?ttl=1"
     assert group_url(base, GRASP_STATE_GROUP) == "udpm://239.255.76.67:7671?ttl=1"
+    assert group_url(base, VIEWS_GROUP) == "udpm://239.255.76.67:7678?ttl=1"  # the last of twelve
     assert group_url("udpm://?ttl=0", SAFETY) == "udpm://239.255.76.67:7669?ttl=0"  # LCM's default address
     assert group_url("memq://", SAFETY) == "memq://"  # one instance carries every group
     with pytest.raises(BusError, match="port"):
-        group_url("udpm://239.255.76.67:65534?ttl=0", GRASP_STATE_GROUP)
+        group_url("udpm://239.255.76.67:65530?ttl=0", VIEWS_GROUP)
 
 
 def test_groups_for_pattern() -> None:
@@ -139,29 +173,28 @@ class _Raw:
 
 
 def test_each_channel_travels_in_its_group_and_a_bus_hears_them_all(lcm_url: str) -> None:
+    """Every channel of the table reaches its own group's socket and no other (what lcm-spy on that group's
+    URL sees), and a Bus subscribed to everything hears them all."""
     raws = {g: _Raw(group_url(lcm_url, g)) for g in GROUPS}
     rx = Bus(lcm_url)
     heard: list[str] = []
     rx.subscribe_raw(".*", lambda ch, _d, _t: heard.append(ch))
     tx = Bus(lcm_url)
-    tx.publish(HEARTBEAT, msgs.heartbeat_t())
-    tx.publish(HAND_STATE, msgs.hand_state_t())
-    tx.publish(HAND_COMMAND, msgs.hand_command_t())
-    tx.publish(GRASP_STATE, msgs.grasp_state_t())
-    tx.publish(ESTOP, msgs.estop_t())
+    sent = [*CHANNELS, "NOT_IN_THE_TABLE"]
+    for name, c in CHANNELS.items():
+        tx.publish(name, c.type())
     tx.publish_raw("NOT_IN_THE_TABLE", b"x")
-    end = time.monotonic() + 2
-    while len(heard) < 6 and time.monotonic() < end:
+    end = time.monotonic() + 3
+    while len(heard) < len(sent) and time.monotonic() < end:
         if rx.handle(0.05):
             rx.drain()
     for r in raws.values():
         r.pump(0.1)
-    assert sorted(heard) == sorted([HEARTBEAT, HAND_STATE, HAND_COMMAND, GRASP_STATE, ESTOP, "NOT_IN_THE_TABLE"])
-    assert sorted(c for c in raws[MAIN].seen if c != "LCM_SELF_TEST") == [HEARTBEAT, "NOT_IN_THE_TABLE"]
-    assert [c for c in raws[HAND_STATE_GROUP].seen if c != "LCM_SELF_TEST"] == [HAND_STATE]
-    assert [c for c in raws[HAND_COMMAND_GROUP].seen if c != "LCM_SELF_TEST"] == [HAND_COMMAND]
-    assert [c for c in raws[GRASP_STATE_GROUP].seen if c != "LCM_SELF_TEST"] == [GRASP_STATE]
-    assert [c for c in raws[SAFETY].seen if c != "LCM_SELF_TEST"] == [ESTOP]
+    assert sorted(heard) == sorted(sent)
+    for g, r in raws.items():
+        want = [n for n, c in CHANNELS.items() if c.group == g] + (["NOT_IN_THE_TABLE"] if g == MAIN else [])
+        assert sorted(c for c in r.seen if c != "LCM_SELF_TEST") == sorted(want), g
+    assert {c.group for c in CHANNELS.values()} == set(GROUPS)  # no group without a channel
 
 
 def test_handle_serves_the_safety_group_first(lcm_url: str) -> None:
