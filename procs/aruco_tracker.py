@@ -33,6 +33,7 @@ from gentlegrasp.handover.tracker_node import TrackerNode, tracker_from_args
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
 from gentlegrasp.sim.aruco_render import MarkerRenderer
 from gentlegrasp.sim.marker_source import SimSource
+from gentlegrasp.vision.aruco import OPENCV_THRESHOLD_WINDOWS, parse_threshold_windows
 from gentlegrasp.vision.camera import Grey, OpenCVCamera, OpenCVConfig
 from gentlegrasp.vision.realsense import RealSenseCamera
 
@@ -51,6 +52,13 @@ def _floats(n: int):
     return parse
 
 
+def _windows(text: str) -> tuple[int, int, int]:
+    return parse_threshold_windows(text)
+
+
+_windows.__name__ = "N or MIN,MAX,STEP"
+
+
 def build_parser() -> Any:
     ap = base_parser("ArUco tracker: markers A and C -> ARUCO_MARKERS, HANDOVER_TARGET", "aruco_tracker")
     ap.add_argument("--source", choices=("sim", "opencv", "realsense"), default="sim")
@@ -60,6 +68,9 @@ def build_parser() -> Any:
     ap.add_argument("--marker-c", type=int, default=ho.MARKER_C_ID, help="glove marker id")
     ap.add_argument("--marker-length", type=float, default=ho.MARKER_LENGTH_M, help="black square side, m")
     ap.add_argument("--dictionary", default=ho.DICTIONARY)
+    ap.add_argument("--threshold-windows", type=_windows, default=OPENCV_THRESHOLD_WINDOWS, metavar="N|MIN,MAX,STEP",
+                    help="adaptive threshold window sizes, px (default OpenCV's 3,23,10: three passes; one window, "
+                         "e.g. 7, is enough for an evenly lit sharp image such as the simulated camera's)")
     ap.add_argument("--rate", type=float, default=30.0, help="frames processed per second (at most)")
     ap.add_argument("--cv-threads", type=int, default=1,
                     help="OpenCV worker threads for detection (1: the same result for a third less CPU than 2)")

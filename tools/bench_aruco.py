@@ -23,7 +23,7 @@ from gentlegrasp.handover import geometry as ho
 from gentlegrasp.handover.tracker import Tracker
 from gentlegrasp.sim.aruco_render import MarkerRenderer
 from gentlegrasp.system.hostinfo import cpu_model
-from gentlegrasp.vision.aruco import CameraModel
+from gentlegrasp.vision.aruco import OPENCV_THRESHOLD_WINDOWS, CameraModel, parse_threshold_windows
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -42,10 +42,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--supersample", type=int, default=3, help="the renderer's supersampling (the sim profile uses 2)")
+    ap.add_argument("--threshold-windows", type=parse_threshold_windows, default=OPENCV_THRESHOLD_WINDOWS,
+                    metavar="N|MIN,MAX,STEP", help="the detector's adaptive threshold windows (the sim profile uses 7)")
     args = ap.parse_args()
     cam = CameraModel()
     r = MarkerRenderer(cam, supersample=args.supersample, noise_sigma=2.0, seed=0)
-    tr = Tracker(cam.K, cam.dist)
+    tr = Tracker(cam.K, cam.dist, threshold_windows=args.threshold_windows)
     side = tr.length  # markers as large as the tracker expects them
     rng = np.random.default_rng(0)
     render_ms, proc_ms = [], []
@@ -65,10 +67,11 @@ def main() -> int:
         proc_ms.append(1e3 * (t2 - t1))
     print(f"render 640x480 (x{args.supersample} supersampled, 2 markers): "
           f"median {statistics.median(render_ms):.1f} ms, max {max(render_ms):.1f} ms")
+    print(f"threshold windows (min, max, step) {args.threshold_windows}")
     print(f"tracker.process (detect + 2 poses + BD + filter): median {statistics.median(proc_ms):.1f} ms, "
           f"max {max(proc_ms):.1f} ms")
     print(f"pose error of one {side * 100:g} cm marker, tilt 15-45 deg, noise sigma 2 (translation mm / rotation deg):")
-    for lo, hi in ((0.3, 0.5), (0.5, 0.7), (0.7, 0.9), (0.9, 1.1)):
+    for lo, hi in ((0.3, 0.5), (0.5, 0.7), (0.7, 0.9), (0.9, 1.1), (1.1, 1.5), (1.5, 2.0)):
         te, re = [], []
         for _ in range(40):
             T = facing(rng, rng.uniform(lo, hi), rng.uniform(15, 45))

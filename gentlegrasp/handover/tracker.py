@@ -9,7 +9,7 @@ import numpy as np
 import gentlegrasp_msgs as msgs
 from gentlegrasp import ConfigError
 from gentlegrasp.comms.bus import now_utime
-from gentlegrasp.vision.aruco import make_detector
+from gentlegrasp.vision.aruco import OPENCV_THRESHOLD_WINDOWS, make_detector
 
 from . import geometry as ho
 
@@ -34,6 +34,7 @@ class Tracker:
         dictionary: str = ho.DICTIONARY,
         filter_config: ho.PlausibilityConfig | None = None,
         arm: ho.ArmWitness | None = None,
+        threshold_windows: tuple[int, int, int] = OPENCV_THRESHOLD_WINDOWS,
     ) -> None:
         if marker_a == marker_c:
             raise ConfigError("--marker-a and --marker-c must differ")
@@ -46,7 +47,7 @@ class Tracker:
         self.T_base_camera = ho.validate_transform(
             ho.DEFAULT_T_BASE_CAMERA if T_base_camera is None else T_base_camera, "camera-to-base extrinsic"
         )
-        self.detector = make_detector(dictionary)
+        self.detector = make_detector(dictionary, threshold_windows)
         self.filter = ho.PlausibilityFilter(filter_config)
         self.arm = arm  # None: no check against the arm (a camera test bench without a robot)
         self.seq = 0

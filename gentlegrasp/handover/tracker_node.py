@@ -52,7 +52,7 @@ def tracker_from_args(args: Any) -> tuple[Tracker, CameraModel]:
                                  max_reproj_px=args.max_reproj)
     arm = ho.ArmWitness(args.arm_check) if args.arm_check > 0 else None
     tracker = Tracker(K, dist, args.marker_a, args.marker_c, args.marker_length, args.dy_ab, args.dz_ab,
-                      args.dz_cd, T_bc, args.dictionary, fcfg, arm)
+                      args.dz_cd, T_bc, args.dictionary, fcfg, arm, args.threshold_windows)
     return tracker, cam_model
 
 

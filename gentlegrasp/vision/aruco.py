@@ -37,8 +37,32 @@ def get_dictionary(name: str) -> cv2.aruco.Dictionary:
         raise ValueError(f"unknown ArUco dictionary {name!r} (e.g. DICT_4X4_50, DICT_5X5_100)") from None
 
 
-def make_detector(dictionary: str = "DICT_4X4_50") -> cv2.aruco.ArucoDetector:
-    """The detector the tracker uses: sub-pixel corner refinement for accurate poses."""
+OPENCV_THRESHOLD_WINDOWS = (3, 23, 10)  # OpenCV's defaults: adaptive threshold windows of 3, 13 and 23 px
+
+
+def parse_threshold_windows(text: str) -> tuple[int, int, int]:
+    """'7' -> (7, 7, 10): one window; '3,23,10' -> min, max, step (px), as OpenCV's DetectorParameters."""
+    try:
+        vals = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"threshold windows must be N or MIN,MAX,STEP (odd pixel sizes), got {text!r}") from None
+    if len(vals) == 1:
+        vals = [vals[0], vals[0], 10]
+    if len(vals) != 3 or not 3 <= vals[0] <= vals[1] or vals[2] < 1 or vals[0] % 2 == 0 or vals[1] % 2 == 0:
+        raise ValueError(f"threshold windows must be N or MIN,MAX,STEP with odd sizes >= 3, got {text!r}")
+    return vals[0], vals[1], vals[2]
+
+
+def make_detector(dictionary: str = "DICT_4X4_50",
+                  threshold_windows: tuple[int, int, int] = OPENCV_THRESHOLD_WINDOWS) -> cv2.aruco.ArucoDetector:
+    """The detector the tracker uses: sub-pixel corner refinement for accurate poses.
+
+    threshold_windows (min, max, step, px) are the adaptive threshold's window sizes: each is a pass over
+    the frame. OpenCV's three suit any camera; an evenly lit, sharp image (the simulated camera) needs one
+    (`tools/bench_aruco.py --threshold-windows`: the same markers found, the same pose errors, 3-6x faster).
+    """
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    lo, hi, step = threshold_windows
+    params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax, params.adaptiveThreshWinSizeStep = lo, hi, step
     return cv2.aruco.ArucoDetector(get_dictionary(dictionary), params)

@@ -20,7 +20,7 @@ from gentlegrasp.comms.channels import ARM_STATE, ARUCO_MARKERS, HANDOVER_TARGET
 from gentlegrasp.handover import geometry as ho
 from gentlegrasp.handover.tracker import Tracker
 from gentlegrasp.sim.aruco_render import MarkerRenderer
-from gentlegrasp.vision.aruco import CameraModel, make_detector
+from gentlegrasp.vision.aruco import OPENCV_THRESHOLD_WINDOWS, CameraModel, make_detector, parse_threshold_windows
 from gentlegrasp.vision.calibration import load_calibration
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -40,10 +40,12 @@ def _facing_pose(rng: np.random.Generator, z: float, tilt_deg: float) -> np.ndar
     return ur5.transform(R, t)
 
 
-def test_pose_accuracy_on_rendered_frames():
-    """30 random poses, 0.3-0.7 m, tilted 15-45 deg, camera noise: within 1 cm and 2 deg."""
+@pytest.mark.parametrize("windows", [OPENCV_THRESHOLD_WINDOWS, parse_threshold_windows("7")])
+def test_pose_accuracy_on_rendered_frames(windows: tuple[int, int, int]):
+    """30 random poses, 0.3-0.7 m, tilted 15-45 deg, camera noise: within 1 cm and 2 deg, with OpenCV's three
+    threshold windows and with the one the simulated profile uses."""
     r = MarkerRenderer(CameraModel(), supersample=3, noise_sigma=2.0, seed=1)
-    det = make_detector()
+    det = make_detector(threshold_windows=windows)
     rng = np.random.default_rng(11)
     t_err, r_err = [], []
     for _ in range(30):
@@ -58,6 +60,16 @@ def test_pose_accuracy_on_rendered_frames():
     assert max(t_err) < 0.01, max(t_err)
     assert max(r_err) < 2.0, max(r_err)
     assert np.median(t_err) < 0.004
+
+
+def test_threshold_windows_parse_and_reach_the_detector():
+    assert parse_threshold_windows("7") == (7, 7, 10)
+    assert parse_threshold_windows("3,23,10") == OPENCV_THRESHOLD_WINDOWS
+    for bad in ("6", "3,4,1", "x", "9,7,2", "1"):
+        with pytest.raises(ValueError, match="threshold windows"):
+            parse_threshold_windows(bad)
+    p = make_detector(threshold_windows=(5, 15, 5)).getDetectorParameters()
+    assert (p.adaptiveThreshWinSizeMin, p.adaptiveThreshWinSizeMax, p.adaptiveThreshWinSizeStep) == (5, 15, 5)
 
 
 def test_renderer_skips_markers_facing_away_or_behind():
