@@ -1,7 +1,7 @@
 """MCAP logger: records every LCM channel (raw bytes, receive time, sender utime) to a rotating MCAP series.
 
-    python -m procs.logger --out logs/run.mcap [--json] [--foxglove] [--rotate-mb N] [--rotate-s S] [--chunk-kb K]
-                           [--flush-s S] [--channels REGEX] [--exclude REGEX]
+    python -m procs.logger --out logs/run.mcap [--json] [--foxglove] [--copies-after] [--rotate-mb N]
+                           [--rotate-s S] [--chunk-kb K] [--flush-s S] [--channels REGEX] [--exclude REGEX]
 
 Receive thread -> in-memory queue -> writer thread: the receive path never waits on the disk; if the
 writer falls behind, JSON copies are skipped first, then whole messages are dropped and counted.
@@ -23,6 +23,7 @@ from pathlib import Path
 import gentlegrasp_msgs as msgs
 from gentlegrasp import logs
 from gentlegrasp.comms.bus import Bus, BusError, resolve_url, with_recv_buffer
+from gentlegrasp.logs.copies import CopyPolicy, add_copies
 from gentlegrasp.logs.recorder import Recorder
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
 
@@ -41,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also write the Foxglove views (/viz/*: scene, transforms, fingertip images, plots, "
                          "health; gentlegrasp/viz/views.py, docs/foxglove.md), so that Foxglove shows the cell "
                          "from the log alone (default off; the profiles turn it on)")
+    ap.add_argument("--copies-after", action="store_true",
+                    help="record only the raw messages while running and add the --json copies and --foxglove views "
+                         "when the recording stops (each file rewritten, its raw messages unchanged): the run's CPU "
+                         "goes to the system, the copies cost a few seconds at the end (the simulated profiles)")
     ap.add_argument("--json-exclude", default=None, metavar="REGEX",
                     help="channels recorded raw only, without a JSON copy (e.g. 'TACTILE_PREVIEW_.*')")
     ap.add_argument("--json-max-hz", type=float, default=50.0, metavar="HZ",
@@ -90,7 +95,8 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     info = {"logger": args.name, "lcm_url": url, "channels": args.channels, "exclude": args.exclude or ""}
     try:
         writer = logs.LogWriter(
-            args.out, json=args.json, views=args.foxglove, chunk_kb=args.chunk_kb, compression=args.compression,
+            args.out, json=args.json and not args.copies_after, views=args.foxglove and not args.copies_after,
+            chunk_kb=args.chunk_kb, compression=args.compression,
             rotate_mb=args.rotate_mb, rotate_s=args.rotate_s, fsync=args.fsync, info=info,
         )
     except logs.LogWriteError as exc:
@@ -143,6 +149,8 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
         print(f"{args.name}: error: {exc}", file=sys.stderr)
         code = 1
     c = rec.counters()
+    if args.copies_after and (args.json or args.foxglove) and not code:
+        code = _add_copies(args, writer.files, c)
     print(
         f"{args.name}: wrote {c['written']} messages ({c['json_written']} JSON copies, {c['views_written']} "
         f"Foxglove view messages) to "
@@ -154,6 +162,24 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     hb.counters.update(c)
     hb.send()
     return 1 if (code or rec.error_count) else 0
+
+
+def _add_copies(args: argparse.Namespace, files: list[Path], counters: dict) -> int:
+    """--copies-after: the JSON copies and Foxglove views, file by file, once the recording has stopped."""
+    t0 = time.monotonic()
+    policy = CopyPolicy(args.json_exclude, args.json_max_hz)  # one policy across the series, as live
+    for path in files:
+        try:
+            _, n_json, n_views = add_copies(path, json=args.json, views=args.foxglove, policy=policy,
+                                            compression=args.compression, chunk_kb=args.chunk_kb)
+        except (OSError, ValueError, logs.LogWriteError) as exc:
+            print(f"{args.name}: error: cannot add the copies to {path} (the raw recording is kept): {exc}",
+                  file=sys.stderr)
+            return 1
+        counters["json_written"] += n_json
+        counters["views_written"] += n_views
+    log.info("JSON copies and Foxglove views added in %.1f s", time.monotonic() - t0)
+    return 0
 
 
 if __name__ == "__main__":

@@ -15,12 +15,13 @@ import time
 from gentlegrasp.comms.bus import Bus, BusError
 from gentlegrasp.comms.channels import type_for_data
 
+from .copies import CopyPolicy
 from .writer import LogWriteError, LogWriter
 
 log = logging.getLogger("logger")
 
 
-BATCH_S = 0.005  # the receive thread's pause between batches
+BATCH_S = 0.02  # the receive thread's pause between batches (the kernel stamps each datagram's arrival)
 
 
 class Recorder:
@@ -34,10 +35,7 @@ class Recorder:
         self.bus = bus
         self.writer = writer
         self.exclude = re.compile(exclude) if exclude else None
-        self._json_rx = re.compile(json_exclude) if json_exclude else None
-        self._json_ok: dict[str, bool] = {}  # per channel: write a JSON copy?
-        self._json_period_ns = int(1e9 / json_max_hz) if json_max_hz > 0 else 0
-        self._json_next: dict[str, int] = {}  # per channel: log time of the next JSON copy due
+        self.copies = CopyPolicy(json_exclude, json_max_hz)  # which messages get a JSON copy
         self.flush_s = flush_s
         self.max_queue_bytes = max_queue_bytes
         self.json_high_water = max_queue_bytes // 8  # above this backlog, skip JSON copies
@@ -156,7 +154,7 @@ class Recorder:
                 if now >= retry_at:
                     retry_at = self._retry(now)
                 continue
-            want_json = w.json and self._json_wanted(channel) and self._json_due(channel, t)
+            want_json = w.json and self.copies.wanted(channel) and self.copies.due(channel, t)
             if want_json and (self.bytes_in - self.bytes_out) >= self.json_high_water:
                 want_json = False
                 self.json_skipped += 1
@@ -191,25 +189,6 @@ class Recorder:
         if (self.bytes_in - self.bytes_out) >= self.json_high_water:
             self.views_skipped += 1
             return False
-        return True
-
-    def _json_wanted(self, channel: str) -> bool:
-        ok = self._json_ok.get(channel)
-        if ok is None:
-            ok = self._json_ok[channel] = self._json_rx is None or self._json_rx.fullmatch(channel) is None
-        return ok
-
-    def _json_due(self, channel: str, t: int) -> bool:
-        """At most json_max_hz JSON copies a channel: a copy is for looking at (plots, Foxglove), the raw
-        message at full rate is what replay reads, and decoding the 1 kHz hand loop to JSON costs more than
-        recording it."""
-        if not self._json_period_ns:
-            return True
-        due = self._json_next.get(channel, 0)
-        if t < due:
-            return False
-        period = self._json_period_ns
-        self._json_next[channel] = due + period if t - due < period else t + period  # no burst after a gap
         return True
 
     def _flush(self) -> None:

@@ -408,6 +408,16 @@ class LogWriter:
         cid = self._view_ids[topic] = w.register_channel(topic, JSON_ENCODING, sid, {"foxglove_view": "true"})
         return cid
 
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """One more metadata record in the open file (a conversion copies its source's)."""
+        if self.broken is not None:
+            raise self.broken
+        assert self._w is not None
+        try:
+            self._w.add_metadata(name, data)
+        except OSError as exc:
+            raise self._fail(exc, "write to") from exc
+
     def flush(self) -> None:
         """Close the open chunk and hand everything to the OS (fsync too if asked): after this a
         SIGKILL loses nothing written so far."""

@@ -348,3 +348,45 @@ def test_json_copies_are_decimated_raw_messages_are_not(procs, lcm_url, watch, t
     span_s = (raw[-1].log_time_ns - raw[0].log_time_ns) * 1e-9
     assert 2 <= len(js) <= span_s * 20 + 2, (len(js), span_s)
     assert js[0].msg["seq"] == 0  # the first message of a channel always gets its copy
+
+
+def test_copies_after_the_run_equal_the_live_ones(procs, lcm_url, watch, tmp_path):
+    """--copies-after records raw while running and adds the JSON copies and Foxglove views at the stop:
+    the same copies (after --json-exclude and --json-max-hz) as a logger writing them live, the raw
+    messages unchanged, the metadata saying what the file holds."""
+    live, after = tmp_path / "live.mcap", tmp_path / "after.mcap"
+    flags = ("--json", "--json-exclude", "TACTILE_PREVIEW_.*", "--json-max-hz", "20", "--foxglove")
+    p_live = start_logger(procs, live, *flags, "--name", "logger")
+    watch.wait_state(msgs.heartbeat_t.OK, proc=p_live)
+    p_after = start_logger(procs, after, *flags, "--copies-after", "--name", "logger_after")
+    after_watch = Watch(lcm_url, "logger_after")
+    try:
+        after_watch.wait_state(msgs.heartbeat_t.OK, proc=p_after)
+        pub = Bus(lcm_url)
+        for i in range(200):
+            pub.publish_raw(HAND_STATE, hand_state(i))
+            if i % 20 == 0:
+                pub.publish("TACTILE_PREVIEW_THUMB", msgs.tactile_preview_t())
+            time.sleep(0.002)
+        time.sleep(0.3)
+    finally:
+        after_watch.close()
+    for p in (p_live, p_after):
+        code, err = stop_logger(p)
+        assert code == 0, err
+
+    def content(path: Path, json: bool) -> list[tuple]:
+        return [(m.channel, m.sequence, m.data if m.encoding == "lcm" else m.msg)
+                for m in ml.iter_messages(path, include_json=json, on_problem=None)
+                if m.channel.startswith(HAND_STATE)]
+
+    assert content(after, False) == content(live, False) and len(content(after, False)) == 200  # same raw
+    js_live = [c for c in content(live, True) if c[0].endswith(ml.JSON_SUFFIX)]
+    js_after = [c for c in content(after, True) if c[0].endswith(ml.JSON_SUFFIX)]
+    assert 2 <= len(js_after) < 200 and len(js_after) == pytest.approx(len(js_live), abs=1)
+    topics = {m.channel for m in ml.iter_messages(after, include_json=True, on_problem=None)}
+    assert "TACTILE_PREVIEW_THUMB" in topics and "TACTILE_PREVIEW_THUMB/json" not in topics
+    assert any(t.startswith("/viz/") for t in topics)  # the Foxglove views were added
+    meta = dict(ml.read_metadata(after))[ml.META_LOG]
+    assert meta["json"] == "true" and meta["foxglove_views"] == "true" and meta["series"] == "after.mcap"
+    assert not list(tmp_path.glob(".*.copies"))  # no partial copy left behind
