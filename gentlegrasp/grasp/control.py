@@ -185,6 +185,7 @@ class _State:
     last_mode: int = OPEN
     first_contact_utime: int | None = None
     band_enter_utime: int | None = None
+    tactile_gap_utime: int | None = None  # when the tactile data went stale or missing (None: fresh)
     settle_time_s: float = -1.0
     flags: set[int] = field(default_factory=set)
     hand_lost: bool = False  # the previous cycle had no fresh hand state
@@ -358,12 +359,18 @@ class GraspController:
             if eps and s.first_contact_utime is None and x.mode == GRASP and tactile_ok:
                 s.first_contact_utime = now
             if s.first_contact_utime is not None:
-                in_band = abs(mu - sp) <= c.band_frac * sp
-                if in_band and tactile_ok:
-                    if s.band_enter_utime is None:
-                        s.band_enter_utime = now
-                else:
-                    s.band_enter_utime = None
+                if tactile_ok:  # fresh frames: mu in band starts or keeps the band timer, out of band resets it
+                    s.tactile_gap_utime = None
+                    if abs(mu - sp) <= c.band_frac * sp:
+                        if s.band_enter_utime is None:
+                            s.band_enter_utime = now
+                    else:
+                        s.band_enter_utime = None
+                else:  # stale or missing frames bring no evidence either way: a late frame keeps the timer
+                    if s.tactile_gap_utime is None:
+                        s.tactile_gap_utime = now
+                    if (now - s.tactile_gap_utime) * 1e-6 > c.tactile_stale_s:  # a real gap: start again
+                        s.band_enter_utime = None
                 held = s.band_enter_utime is not None and (now - s.band_enter_utime) * 1e-6 >= c.stable_hold_s
                 if held and s.settle_time_s < 0:
                     s.settle_time_s = (s.band_enter_utime - s.first_contact_utime) * 1e-6

@@ -326,6 +326,48 @@ def test_stable_after_hold_time_and_settle_time_from_first_contact():
     assert ctl.step(inp(4002, defs=contact_defs(0.5))).settle_time_s == -1
 
 
+def _frames_every(period_ms: int, latency_ms: int):
+    """tactile_utimes of cycle k when every camera delivers a frame every period_ms, latency_ms after it."""
+    def utimes(k: int) -> tuple[int, ...]:
+        t_cap = ((k - latency_ms) // period_ms) * period_ms  # the newest frame that has arrived, in ms
+        return (T0 + t_cap * DT_US,) * 5
+    return utimes
+
+
+def test_late_frames_do_not_restart_the_settle_but_a_gap_does():
+    """Frames at ~11 Hz (a busy machine): each frame's age crosses tactile_stale_s (0.1 s) before the next
+    comes, so stale cycles (safety 1) come between fresh ones. mu in band on every fresh frame settles the
+    grasp, stable reported on a fresh cycle only; a gap of more than 0.2 s without frames starts it again."""
+    cfg = ControllerConfig(stable_hold_s=0.5)
+    ctl = GraspController(cfg)
+    utimes = _frames_every(90, 15)  # ages 15..105 ms
+    outs = {}
+    for k in range(200, 2000):
+        outs[k] = ctl.step(inp(k, defs=contact_defs(0.5), tactile_utimes=utimes(k)))
+    stale = [k for k in outs if outs[k].safety == SAFE_STALE_TACTILE]
+    assert stale, "the frames must go stale between arrivals for this test to mean anything"
+    first_stable = next(k for k in outs if outs[k].stable)
+    assert first_stable - 200 == pytest.approx(500, abs=2)  # 0.5 s after the first fresh cycle in band
+    assert all(outs[k].safety == SAFE_OK for k in outs if outs[k].stable)  # never claimed on stale data
+    settle = outs[first_stable].settle_time_s
+    # a 0.25 s gap without frames (older than 2 x tactile_stale_s): the settle timer starts again
+    for k in range(2000, 2250):
+        ctl.step(inp(k, defs=contact_defs(0.5), tactile_utimes=utimes(1990)))
+    ys = {k: ctl.step(inp(k, defs=contact_defs(0.5), tactile_utimes=(T0 + (k - 10) * DT_US,) * 5))
+          for k in range(2250, 2800)}
+    again = next(k for k in ys if ys[k].stable)
+    assert again - 2250 == pytest.approx(500, abs=2)
+    assert ys[again].settle_time_s == settle  # the episode's settle time stays the first one
+
+
+def test_stale_cycles_reset_the_band_timer_when_longer_than_the_stale_limit():
+    """Every frame late by more than 2 x tactile_stale_s (frames 4 Hz): stable is never reported."""
+    ctl = GraspController(ControllerConfig(stable_hold_s=0.5))
+    utimes = _frames_every(250, 15)
+    ys = [ctl.step(inp(k, defs=contact_defs(0.5), tactile_utimes=utimes(k))) for k in range(300, 3000)]
+    assert not any(y.stable for y in ys)
+
+
 # -- replay helpers --------------------------------------------------------------------------------
 def test_state_message_round_trip_replays_exactly():
     ctl_a = GraspController()
