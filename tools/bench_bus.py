@@ -12,7 +12,7 @@ core and in microseconds per message:
 - thread, handled: subscribed, a loop handling each message as it arrives (LCM's usual pattern);
 - poll, 1 ms loop: Bus(receive="poll") drained by a 1 kHz loop (the controller's and driver's pattern;
   the loop's own wake-ups are included);
-- poll, 5 ms batches: drained every 5 ms (the logger's pattern).
+- poll, 5 ms batches: drained every 5 ms (a reader that batches, as the logger does every 20 ms).
 """
 
 from __future__ import annotations

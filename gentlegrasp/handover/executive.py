@@ -95,6 +95,7 @@ class Inputs:
     current_ma: int = 0
     estop: bool = False
     grasp_mode: int = -1  # GRASP_STATE.mode: the mode the controller is in (-1 = unknown)
+    grasp_held: bool = False  # GRASP_STATE.safety: the controller holds on stale or missing data
 
 
 @dataclass
@@ -141,6 +142,8 @@ class Executive:
     target_utime_used: int = 0
     _no_contact_since: int = 0
     _lost: bool = False
+    _held_s: float = 0.0  # time in this grasp phase the controller held on stale data (a busy machine)
+    _last_now: int = 0
     _homing: bool = False
     _move_what: str = ""  # the move being supervised ("" = none)
     _move_since: int = 0  # utime of the call
@@ -149,6 +152,7 @@ class Executive:
 
     def _enter(self, phase: int, now: int, detail: str = "") -> None:
         self.phase, self.phase_since, self.detail = phase, now, detail or self.detail
+        self._held_s = 0.0
 
     def _elapsed(self, now: int) -> float:
         return (now - self.phase_since) * 1e-6
@@ -221,6 +225,8 @@ class Executive:
     def step(self, x: Inputs) -> list:
         """Advance the task by one tick; returns the actions to carry out now."""
         cfg, now = self.cfg, x.now
+        tick_s = (now - self._last_now) * 1e-6 if self._last_now else 0.0
+        self._last_now = now
         if self.started == 0:
             self.started = now
             self.phase_since = now
@@ -297,9 +303,16 @@ class Executive:
                 self._enter(S.CARRY, now, "carrying to the bin")
                 self._no_contact_since = 0
                 return self._move(now, cfg.bin, cfg.fast_speed, "carry", x)
+            # A busy machine delivers frames late and the controller holds (no closing) until they are fresh:
+            # the status says so while it happens, and a timeout says how much of the grasp it took.
+            if x.grasp_held:
+                self._held_s += min(max(tick_s, 0.0), 0.5)
+                self.detail = f"grasping; held {self._held_s:.1f} s on stale frames (machine busy)"
             if self._elapsed(now) > cfg.grasp_timeout_s:
                 self.outcome = S.OUTCOME_FAILURE
-                self._enter(S.RELEASE, now, "grasp did not stabilise")
+                held = (f" ({self._held_s:.1f} s of it held on stale frames: machine busy)"
+                        if self._held_s >= 0.5 else "")
+                self._enter(S.RELEASE, now, f"grasp did not stabilise{held}")
                 return [Grasp(msgs.grasp_request_t.RELEASE)]
             return []
         if self.phase == S.CARRY:

@@ -275,3 +275,22 @@ def test_async_motion_is_done_only_after_it_was_seen_started() -> None:
     assert not over.started and not over.done
     over.update(8, True)
     assert over.started
+
+
+def test_grasp_timeout_releases_and_says_how_long_the_controller_held_on_stale_data() -> None:
+    w, exe = World(), Executive()
+    w.run(exe, 60)
+    w.contact = True
+    w.run(exe, 1)
+    assert exe.phase == S.GRASP
+    w.run(exe, 300, grasp_held=True)  # 3 s held on stale frames (a busy machine): the status says so
+    assert exe.phase == S.GRASP and "held 3.0 s on stale frames" in exe.detail
+    acts = w.run(exe, 510)  # the timeout (8 s) counts every second of the phase
+    assert exe.phase == S.RELEASE and any(isinstance(a, Grasp) and a.mode == R.RELEASE for a in acts)
+    assert exe.outcome == S.OUTCOME_FAILURE
+    assert exe.detail == "grasp did not stabilise (3.0 s of it held on stale frames: machine busy)"
+    w2, exe2 = World(), Executive()  # a grasp that never held: the plain reason
+    w2.run(exe2, 60)
+    w2.contact = True
+    w2.run(exe2, 812)
+    assert exe2.phase == S.RELEASE and exe2.detail == "grasp did not stabilise"
