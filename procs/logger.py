@@ -168,18 +168,20 @@ def _add_copies(args: argparse.Namespace, files: list[Path], counters: dict) -> 
     """--copies-after: the JSON copies and Foxglove views, file by file, once the recording has stopped."""
     t0 = time.monotonic()
     policy = CopyPolicy(args.json_exclude, args.json_max_hz)  # one policy across the series, as live
-    for path in files:
+    code = 0
+    for path in files:  # a file that cannot take them (a damaged one) keeps its raw recording; the rest go on
         try:
             _, n_json, n_views = add_copies(path, json=args.json, views=args.foxglove, policy=policy,
                                             compression=args.compression, chunk_kb=args.chunk_kb)
         except (OSError, ValueError, logs.LogWriteError) as exc:
             print(f"{args.name}: error: cannot add the copies to {path} (the raw recording is kept): {exc}",
                   file=sys.stderr)
-            return 1
+            code = 1
+            continue
         counters["json_written"] += n_json
         counters["views_written"] += n_views
     log.info("JSON copies and Foxglove views added in %.1f s", time.monotonic() - t0)
-    return 0
+    return code
 
 
 if __name__ == "__main__":
