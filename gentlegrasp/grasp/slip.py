@@ -13,7 +13,9 @@ This controller runs that same PI, inside it, and adds what the pins' displaceme
   & Westling 1984): the floor rises `load_ticks_per_pitch` per pitch above the grip the hand had when
   the load began (while nothing raises the floor, its base follows the PI's command).
 * incipient slip: each onset of a finger's slip flag adds `slip_ticks` to the floor, for the rest of the
-  grasp (a ratchet).
+  grasp (a ratchet), unless nothing bears it out: with no load on the pins, no flag for
+  `closure_stable_s` and μ over the band (the raise itself squeezing), it was a false alarm and the
+  raise eases at `floor_fall_per_s`.
 * the PI may close above the floor, never open below it; the floor comes down slowly
   (`floor_fall_per_s`) when the load goes. Nothing slips and no load: no floor, the paper's controller
   bit for bit.
@@ -21,9 +23,10 @@ This controller runs that same PI, inside it, and adds what the pins' displaceme
   closes, the contacts forming are not slips).
 * closure limit: on a small object the hand can close fully (or reach the current cap) with μ still
   under the band, and the paper's PI then never reports stable (the handover times out). When the
-  command has stayed at the closure limit for `closure_stable_s` with the fingers in contact and the
-  pins still (no incipient slip), the grip is as firm as this controller may make it: the grasp is
-  reported stable (the paper's own remedy, "accounting for degree of hand closure", Sec. V).
+  command has stayed at the closure limit for `closure_stable_s` with the fingers in contact, the
+  pins still (no incipient slip) and μ no longer rising (a skin still creeping may yet bring it into the
+  band), the grip is as firm as this controller may make it: the grasp is reported stable (the
+  paper's own remedy, "accounting for degree of hand closure", Sec. V).
 
 Its own bounds: no closing while the motor current is at `current_cap_ma` (under the paper's 350 mA
 gentle-grasp threshold, whatever asks for it), the floor never more than `max_tighten_ticks` above the
@@ -69,7 +72,7 @@ class SlipConfig:
     load_ticks_per_pitch: float = 1500.0  # grip floor per pin pitch of load shear (grip follows load)
     load_deadband: float = 0.2  # shear change (pitches) from the stable grasp's that is not yet load: the
     # squeeze alone moves the measured shear by up to ~0.15 pitch while the skin creeps in a steady hold
-    slip_ticks: float = 300.0  # floor raise per incipient-slip onset (kept for the rest of the grasp)
+    slip_ticks: float = 300.0  # floor raise per incipient-slip onset (kept unless it proves a false alarm)
     floor_fall_per_s: float = 500.0  # how fast the load part of the floor comes down once the load goes
     current_cap_ma: float = 330.0  # no closing at or above this current
     max_tighten_ticks: float = 4000.0  # the floor stays within this of its base
@@ -133,6 +136,8 @@ class _SlipState:
     last_utime: int | None = None
     first_contact_utime: int | None = None  # of this grasp episode
     limit_since: int | None = None  # the command has been at the closure limit since (utime)
+    limit_mu: float = 0.0  # mu when it got there (a mu still rising is still on its way to the band)
+    flag_utime: int = 0  # the last cycle a finger flagged incipient slip
     limit_settle_s: float = -1.0  # first contact -> closure limit, once it made the grasp stable
 
 
@@ -198,6 +203,14 @@ class SlipController:
             load = max(0.0, load)
             if slip_now and not s.slip_prev:
                 s.slip_ticks += c.slip_ticks
+            if slip_now:
+                s.flag_utime = now
+            # A slip raise with no load and mu over the band, no flag for a while: a false alarm (the
+            # skin, not the object, moved). It eases at the load's rate, so a quiet grip goes back to gentle.
+            mu = sum(d if math.isfinite(d) else 0.0 for d in x.deformation) / N_FINGERS
+            if (s.slip_ticks > 0.0 and load <= 0.0 and mu > base_sp * (1.0 + self.cfg.band_frac)
+                    and (now - s.flag_utime) * 1e-6 >= c.closure_stable_s):
+                s.slip_ticks = max(0.0, s.slip_ticks - c.floor_fall_per_s * dt)
             target = c.load_ticks_per_pitch * load
             s.load_ticks = target if target > s.load_ticks else max(target, s.load_ticks - c.floor_fall_per_s * dt)
             raise_ = min(s.load_ticks + s.slip_ticks, c.max_tighten_ticks)
@@ -238,8 +251,8 @@ class SlipController:
         if not at_limit:
             s.limit_since = None
             return y
-        if s.limit_since is None:
-            s.limit_since = now
+        if s.limit_since is None or y.mu - s.limit_mu > setpoint * self.cfg.band_frac / 4:
+            s.limit_since, s.limit_mu = now, y.mu  # mu still rising (the skin creeping): it may reach the band yet
         if y.stable or (now - s.limit_since) * 1e-6 < hold:
             return y
         if s.limit_settle_s < 0 and s.first_contact_utime is not None:

@@ -112,13 +112,36 @@ def test_incipient_slip_ratchets_the_floor_up():
     assert ctl.last.floor == pytest.approx(cmd0 + c.slip_ticks)
     for k in range(k0 + 1, k0 + 100):  # the flag stays up: one onset, one step
         ctl.step(inputs(k), shear(k, slip=True))
-    for k in range(k0 + 100, k0 + 2000):  # it goes: the ratchet stays for the rest of the grasp
-        y = ctl.step(inputs(k, defs=(0.55,) * 5), shear(k))
+    for k in range(k0 + 100, k0 + 2000):  # it goes: the ratchet stays while the grip is in the band
+        y = ctl.step(inputs(k), shear(k))
     assert ctl.last.slip_ticks == c.slip_ticks and y.command == pytest.approx(cmd0 + c.slip_ticks)
     k = k0 + 2000
     ctl.step(inputs(k, mode=RELEASE), shear(k))
     ctl.step(inputs(k + 1, mode=GRASP), shear(k + 1))
     assert ctl.last.floor == -1.0 and ctl.last.slip_ticks == 0.0  # a new grasp starts gentle again
+
+
+def test_a_flag_with_no_load_and_mu_over_the_band_eases_back_to_gentle():
+    """A slip flag that nothing bears out (no load on the pins, no further flag, mu over the band because of
+    the raise itself): a false alarm, the raise eases at floor_fall_per_s once closure_stable_s has passed."""
+    c = SlipConfig()
+    ctl = SlipController(slip=c)
+    k0 = settle(ctl)
+    ctl.step(inputs(k0), shear(k0, slip=True))
+    assert ctl.last.slip_ticks == c.slip_ticks
+    quiet_ms = int(c.closure_stable_s * 1000)
+    for k in range(k0 + 1, k0 + quiet_ms):  # not yet: the flag has not been quiet for closure_stable_s
+        ctl.step(inputs(k, defs=(0.55,) * 5), shear(k))
+    assert ctl.last.slip_ticks == c.slip_ticks
+    ease_ms = int(c.slip_ticks / c.floor_fall_per_s * 1000) + 5
+    for k in range(k0 + quiet_ms, k0 + quiet_ms + ease_ms):
+        ctl.step(inputs(k, defs=(0.55,) * 5), shear(k))
+    assert ctl.last.slip_ticks == 0.0
+    k1 = k0 + quiet_ms + ease_ms  # load on the pins (the shear moved past the dead band): the raise holds
+    ctl.step(inputs(k1), shear(k1, slip=True))
+    for k in range(k1 + 1, k1 + 2000):
+        ctl.step(inputs(k, defs=(0.55,) * 5), shear(k, sx=0.5))
+    assert ctl.last.slip_ticks == c.slip_ticks and ctl.last.load > 0
 
 
 def test_stale_shear_leaves_it_blind_and_the_paper_behaviour_back():
