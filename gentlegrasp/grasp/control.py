@@ -47,6 +47,8 @@ SAFE_MISSING_SENSOR = 2
 SAFE_ESTOP = 3
 SAFE_OVER_CURRENT = 4
 SAFE_STALE_HAND = 5
+# the codes under which the controller holds (no closing) for want of fresh data
+HOLD_FOR_DATA = frozenset({SAFE_MISSING_SENSOR, SAFE_STALE_TACTILE, SAFE_STALE_HAND})
 SAFETY_NAMES = {
     SAFE_OK: "ok",
     SAFE_STALE_TACTILE: "stale tactile",

@@ -39,7 +39,7 @@ from gentlegrasp.comms.channels import (
     HANDOVER_TARGET,
 )
 from gentlegrasp.comms.estop import EstopLatch
-from gentlegrasp.grasp.control import SAFE_MISSING_SENSOR, SAFE_STALE_HAND, SAFE_STALE_TACTILE
+from gentlegrasp.grasp.control import HOLD_FOR_DATA
 from gentlegrasp.node.runtime import Heartbeat, StopFlag
 
 from .executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
@@ -48,9 +48,6 @@ log = logging.getLogger("executive")
 HB = msgs.heartbeat_t
 S = msgs.handover_status_t
 
-
-# GRASP_STATE.safety codes under which the controller holds for want of fresh data (the grasp timeout pauses)
-HELD_ON_DATA = frozenset({SAFE_STALE_TACTILE, SAFE_MISSING_SENSOR, SAFE_STALE_HAND})
 
 class ExecutiveNode:
     """One executive on one bus. args: its settings, the process's parsed command line
@@ -154,7 +151,7 @@ class ExecutiveNode:
             if gs is not None:
                 x.contact, x.stable, x.settle_time_s = bool(gs.epsilon), gs.stable, gs.settle_time_s
                 x.grasp_utime, x.grasp_mode = grecv, int(gs.mode)
-                x.grasp_held = int(gs.safety) in HELD_ON_DATA
+                x.grasp_held = int(gs.safety) in HOLD_FOR_DATA
             hs, _ = latest.get(HAND_STATE)
             if hs is not None:
                 x.hand_position, x.current_ma = float(hs.position[0]), int(hs.current_ma[0])

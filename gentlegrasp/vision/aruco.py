@@ -59,7 +59,8 @@ def make_detector(dictionary: str = "DICT_4X4_50",
 
     threshold_windows (min, max, step, px) are the adaptive threshold's window sizes: each is a pass over
     the frame. OpenCV's three suit any camera; an evenly lit, sharp image (the simulated camera) needs one
-    (`tools/bench_aruco.py --threshold-windows`: the same markers found, the same pose errors, 3-6x faster).
+    (`tools/bench_aruco.py --threshold-windows 7`: the same markers found, the same pose errors, the
+    tracker's processing of a frame about 2x faster).
     """
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
