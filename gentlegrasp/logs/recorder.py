@@ -64,6 +64,7 @@ class Recorder:
         self._wall0 = time.time_ns()
         self._mono0 = time.monotonic_ns()
         self._last_t = 0
+        self._batch: list[tuple[str, bytes, int, int]] = []  # one drain's messages, put in arrival order
         self._stop_rx = threading.Event()
         self._rx_done = threading.Event()
         self._stop_wr = threading.Event()
@@ -88,11 +89,8 @@ class Recorder:
 
     # -- receive thread -----------------------------------------------------------------------
     def _on_message(self, channel: str, data: bytes) -> None:
-        t = self._wall0 + (time.monotonic_ns() - self._mono0)
-        arrived = self.bus.arrival_ns
-        if arrived:  # read in a batch: the kernel's arrival time (wall clock), never before the previous one
-            t = max(self._last_t, arrived)
-        self._last_t = t
+        # read in a batch: the kernel's arrival time (wall clock); _commit puts the batch in that order
+        t = self.bus.arrival_ns or self._wall0 + (time.monotonic_ns() - self._mono0)
         self.received += 1
         if self.exclude is not None and self.exclude.fullmatch(channel):
             self.excluded += 1
@@ -114,7 +112,25 @@ class Recorder:
             self.dropped += 1
             return
         self.bytes_in += len(data)
-        self.q.append((channel, data, t, seq))
+        self._batch.append((channel, data, t, seq))
+
+    def _commit(self) -> None:
+        """Queue one drain's messages in the order they arrived. The bus reads one group's socket after
+        another, so a batch holds each group's messages in a row; sorted by the kernel's stamps, every
+        message keeps its own arrival time. Log times never step backwards: a message stamped before the
+        last batch's newest (it arrived while that batch was being read) is logged at that time."""
+        batch = self._batch
+        if not batch:
+            return
+        batch.sort(key=lambda m: m[2])  # stable: one channel's messages stay in sequence
+        last = self._last_t
+        q = self.q
+        for channel, data, t, seq in batch:
+            if t < last:
+                t = last
+            q.append((channel, data, t, seq))
+        self._last_t = max(last, batch[-1][2])
+        batch.clear()
 
     def _rx_loop(self) -> None:
         """Take what has arrived in batches (BATCH_S apart): the socket buffers hold seconds of traffic, and
@@ -123,8 +139,10 @@ class Recorder:
         while not self._stop_rx.is_set():
             if bus.handle(0.05):
                 bus.drain(100_000)
+                self._commit()
                 self._stop_rx.wait(BATCH_S)
         bus.drain(1_000_000)
+        self._commit()
         self._rx_done.set()
 
     # -- writer thread ------------------------------------------------------------------------

@@ -131,6 +131,40 @@ def test_records_every_channel_byte_exact_and_finishes_cleanly(procs, lcm_url, w
     assert times == sorted(times)  # log_time never steps backwards
 
 
+def hand_command(i: int) -> bytes:
+    m = msgs.hand_command_t()
+    m.utime = now_utime()
+    m.reference = i
+    return m.encode()
+
+
+def test_log_times_are_each_messages_arrival_across_groups(procs, lcm_url, watch, tmp_path):
+    """HAND_STATE and HAND_COMMAND travel in different multicast groups, which the logger reads one socket
+    after the other in each batch: every message must still be logged at its own arrival time, so the log
+    is in the order the messages were sent and a message's log time is not its batch's newest."""
+    out = tmp_path / "run.mcap"
+    p = start_logger(procs, out)
+    watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+    pub = Bus(lcm_url)
+    sent = []
+    for i in range(300):
+        ch, d = (HAND_STATE, hand_state(i)) if i % 2 == 0 else (HAND_COMMAND, hand_command(i))
+        pub.publish_raw(ch, d)
+        sent.append((ch, d))
+        time.sleep(0.0005)  # ~40 messages in each of the logger's 20 ms batches
+    time.sleep(0.5)
+    code, err = stop_logger(p)
+    assert code == 0, err
+    got = recorded(out)
+    assert [(m.channel, m.data) for m in got] == sent  # one order across both groups: the order sent
+    times = [m.log_time_ns for m in got]
+    assert times == sorted(times)
+    assert len(set(times)) >= 0.95 * len(times)  # each its own time, not its batch's
+    late = [m.log_time_ns - m.publish_time_ns for m in got]
+    assert min(late) >= 0
+    assert sorted(late)[len(late) // 2] < 5e6  # arrival, not when the logger got to it (up to 20 ms later)
+
+
 def test_json_copies(procs, lcm_url, watch, tmp_path):
     out = tmp_path / "run.mcap"
     p = start_logger(procs, out, "--json", "--json-exclude", "TACTILE_PREVIEW_.*", "--json-max-hz", "0")
