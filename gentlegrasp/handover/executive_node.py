@@ -149,9 +149,7 @@ class ExecutiveNode:
                 x.target_valid, x.target_quality, x.target_utime = tgt.valid, tgt.quality, tgt.utime
             gs, grecv = latest.get(GRASP_STATE)
             if gs is not None:
-                x.contact, x.stable, x.settle_time_s = bool(gs.epsilon), gs.stable, gs.settle_time_s
-                x.grasp_utime, x.grasp_mode = grecv, int(gs.mode)
-                x.grasp_held = int(gs.safety) in HOLD_FOR_DATA
+                take_grasp_state(x, gs, grecv)
             hs, _ = latest.get(HAND_STATE)
             if hs is not None:
                 x.hand_position, x.current_ma = float(hs.position[0]), int(hs.current_ma[0])
@@ -227,6 +225,15 @@ def start_move(ctl, act: Move | MoveJ, q_now) -> tuple[AsyncMotion | None, str]:
     except RuntimeError as exc:  # the controller is gone (RTDE lost): no move was made
         return None, f"move failed: {exc}"
     return (track, "") if ok else (None, "move refused by the controller")
+
+
+def take_grasp_state(x: Inputs, gs: msgs.grasp_state_t, recv_utime: int) -> None:
+    """What the executive reads of the controller's newest GRASP_STATE (received at recv_utime): contact,
+    stable and settle time, the controller's mode, and whether it holds for want of fresh data (a busy
+    machine: the executive says so, and names it if the grasp times out)."""
+    x.contact, x.stable, x.settle_time_s = bool(gs.epsilon), bool(gs.stable), float(gs.settle_time_s)
+    x.grasp_utime, x.grasp_mode = recv_utime, int(gs.mode)
+    x.grasp_held = int(gs.safety) in HOLD_FOR_DATA
 
 
 def wait_period(bus: Any, t_end: float) -> None:

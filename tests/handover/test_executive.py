@@ -294,3 +294,20 @@ def test_grasp_timeout_releases_and_says_how_long_the_controller_held_on_stale_d
     w2.contact = True
     w2.run(exe2, 812)
     assert exe2.phase == S.RELEASE and exe2.detail == "grasp did not stabilise"
+
+
+def test_the_node_reads_a_hold_for_want_of_data_from_grasp_state() -> None:
+    """executive_node.take_grasp_state: the controller's safety codes that hold for want of fresh data
+    (stale tactile, a missing sensor, a stale hand state) set grasp_held; the others do not."""
+    from gentlegrasp.grasp import control as gc
+    from gentlegrasp.handover.executive_node import take_grasp_state
+
+    held = {gc.SAFE_STALE_TACTILE, gc.SAFE_MISSING_SENSOR, gc.SAFE_STALE_HAND}
+    for code in gc.SAFETY_NAMES:
+        gs = msgs.grasp_state_t()
+        gs.epsilon, gs.stable, gs.settle_time_s, gs.mode, gs.safety = 1, True, 1.25, R.GRASP, code
+        x = Inputs(now=5_000_000)
+        take_grasp_state(x, gs, 4_990_000)
+        assert x.grasp_held == (code in held), gc.SAFETY_NAMES[code]
+        assert (x.contact, x.stable, x.settle_time_s, x.grasp_mode, x.grasp_utime) == (True, True, 1.25, R.GRASP,
+                                                                                         4_990_000)
