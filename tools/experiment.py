@@ -6,8 +6,9 @@
     tools/netns.sh python tools/experiment.py exp2 --objects 20 --trials 1 --mode live --out /tmp/e2live
 
 batch: gentlegrasp.sim.experiment on a simulated clock (no processes, no bus), --jobs worker processes.
-live:  one `python launch.py --set object=N --set seed=S` per trial (profiles/sim.toml, the whole process
-       system inside the private network namespace of tools/netns.sh), scored from its MCAP log: SIM_EVENT
+live:  one `python launch.py --set object=N --set seed=S --set model=M --set controller=C` per trial and
+       controller (profiles/sim.toml, the whole process system inside the private network namespace of
+       tools/netns.sh), scored from its MCAP log: SIM_EVENT
        (placed / slip / deposited / dropped), HANDOVER_STATUS (phases), GRASP_STATE (mu, epsilon), HAND_STATE
        (motor current). The live system always runs a handover, so live exp1 is the grasp phase of it.
 
@@ -145,16 +146,17 @@ def netns_prefix() -> list[str]:
 
 
 def run_live_trial(spec: ObjectSpec, k: int, seed: int, experiment: str, out_dir: Path, timeout_s: float,
-                   prefix: list[str]) -> ex.TrialResult:
-    """One launch.py run (one handover) and its score from the MCAP log."""
+                   prefix: list[str], model: str, controller: str) -> ex.TrialResult:
+    """One launch.py run (one handover) of this simulation model and grasp controller, and its score from
+    the MCAP log."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    log = out_dir / f"obj{spec.id:02d}-t{k}-s{seed}.mcap"
+    log = out_dir / f"obj{spec.id:02d}-t{k}-s{seed}-{model}-{controller}.mcap"
     txt = log.with_suffix(".log")
     for p in (log, txt):
         if p.exists():
             p.unlink()
     cmd = [*prefix, sys.executable, str(ROOT / "launch.py"), "--set", f"object={spec.id}", "--set", f"seed={seed}",
-           "--log", str(log), "--no-colour"]
+           "--set", f"model={model}", "--set", f"controller={controller}", "--log", str(log), "--no-colour"]
     t0 = time.perf_counter()
     with open(txt, "w") as fh:
         try:
@@ -167,6 +169,7 @@ def run_live_trial(spec: ObjectSpec, k: int, seed: int, experiment: str, out_dir
     if not log.exists():
         raise RuntimeError(f"launch.py wrote no log ({log}; exit {rc}); see {txt}")
     r = score_live_log(log, spec, k, seed, experiment)
+    r.controller = controller
     r.wall_s = wall
     if rc not in (0, 3):  # 3 = the handover failed (a result, not a system fault)
         r.exec_detail = f"launch exit {rc}: {r.exec_detail}"
@@ -309,15 +312,17 @@ def _slip_mm(events: list[tuple]) -> float:
 
 
 def run_live(experiment: str, specs: list[ObjectSpec], trials: int, seed: int, out: Path,
-             timeout_s: float) -> list[ex.TrialResult]:
+             timeout_s: float, model: str, controllers: tuple[str, ...]) -> list[ex.TrialResult]:
+    """Every trial through the whole process system, once per controller on the same trial seeds."""
     prefix = netns_prefix()
-    work = [(s, k) for s in specs for k in range(trials)]
+    work = [(c, s, k) for c in controllers for s in specs for k in range(trials)]
     bar = Progress(len(work), f"{experiment} live")
     res = []
-    for s, k in work:
-        r = run_live_trial(s, k, ex.trial_seed(seed, s.id, k), experiment, out / "live", timeout_s, prefix)
+    for c, s, k in work:
+        r = run_live_trial(s, k, ex.trial_seed(seed, s.id, k), experiment, out / "live", timeout_s, prefix,
+                           model, c)
         res.append(r)
-        bar.step(f"#{s.id} {r.outcome}")
+        bar.step(f"#{s.id} {c} {r.outcome}")
     return res
 
 
@@ -815,8 +820,9 @@ def main(argv: list[str] | None = None) -> int:
     bad = [c for c in controllers if c not in ex.CONTROLLERS]
     if bad or not controllers:
         ap.error(f"--controller: unknown {', '.join(bad) or '(none)'}; choose from {', '.join(ex.CONTROLLERS)}")
-    if a.mode == "live" and controllers != ("paper",):
-        ap.error("--mode live runs the profile's controller: use --controller paper (the default)")
+    if a.mode == "live" and (a.latency_ms is not None or a.hold_s is not None):
+        ap.error("--latency-ms and --hold-s set the batch rig; a live run has its own sensor path and hold "
+                 "(the model's, and the executive's)")
     out = Path(a.out)
     if a.replot:
         res = [r for r in load_results(out) if r.experiment == a.experiment]
@@ -837,7 +843,7 @@ def main(argv: list[str] | None = None) -> int:
         results = run_batch(a.experiment, specs, a.trials, a.seed, a.jobs, cfg, controllers=controllers)
     else:
         try:
-            results = run_live(a.experiment, specs, a.trials, a.seed, out, a.live_timeout)
+            results = run_live(a.experiment, specs, a.trials, a.seed, out, a.live_timeout, a.model, controllers)
         except LiveUnavailable as exc:
             print(f"experiment: live mode unavailable: {exc}", file=sys.stderr)
             return 2

@@ -312,17 +312,38 @@ def test_bad_object_list_is_a_clear_error():
 
 
 # ------------------------------------------------------------------------------------- live ----
+def test_a_live_trial_runs_the_model_and_controller_asked_for(tmp_path, monkeypatch):
+    """--mode live passes the model and the controller to launch.py, as batch uses them."""
+    seen = []
+
+    def fake_run(cmd, **_kw):
+        seen.append(cmd)
+        raise tool.subprocess.TimeoutExpired(cmd, 1.0)
+
+    monkeypatch.setattr(tool.subprocess, "run", fake_run)
+    with pytest.raises(RuntimeError, match="wrote no log"):
+        tool.run_live_trial(object_by_id(20), 0, 7, "exp2", tmp_path, 1.0, [], "calibrated", "slip")
+    cmd = seen[0]
+    sets = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--set"]
+    assert {"object=20", "seed=7", "model=calibrated", "controller=slip"} <= set(sets)
+    with pytest.raises(SystemExit):  # the batch rig's knobs mean nothing to a live run
+        tool.main(["exp2", "--mode", "live", "--objects", "20", "--trials", "1", "--out", str(tmp_path),
+                   "--latency-ms", "30"])
+
+
 @pytest.mark.system
 @pytest.mark.slow
-def test_live_trial_agrees_with_batch(tmp_path):
+@pytest.mark.parametrize("controller", ["paper", "slip"])
+def test_live_trial_agrees_with_batch(tmp_path, controller):
     try:
         prefix = tool.netns_prefix()
     except tool.LiveUnavailable as exc:
         pytest.skip(f"this machine cannot make a private network namespace for the live system: {exc}")
     spec = object_by_id(28)
     seed = ex.trial_seed(1, 28, 0)
-    live = tool.run_live_trial(spec, 0, seed, "exp2", tmp_path, 300.0, prefix)
-    batch = ex.run_exp2(spec, seed)
+    live = tool.run_live_trial(spec, 0, seed, "exp2", tmp_path, 300.0, prefix, "ideal", controller)
+    batch = ex.run_exp2(spec, seed, cfg=ex.TrialConfig(model="ideal", grasp=controller))
+    assert live.controller == batch.controller == controller
     # docs/experiments.md: same placement and outcome, settle within 0.15 s, PMC within 10 mA (two batch
     # runs of one placement differ by <= 0.04 s and 1 mA; five live runs by -0.11..+0.08 s, their hand link
     # at 250-350 round trips/s against batch's 1 kHz); live_health says whether live kept real time
