@@ -46,7 +46,7 @@ from .control import (
     state_bytes,
 )
 from .inputs import InputCache
-from .slip import SlipConfig, SlipController, slip_state_message
+from .slip import SlipConfig, SlipController, slip_state_bytes
 
 log = logging.getLogger("grasp_controller")
 
@@ -113,7 +113,7 @@ class ControllerNode:
             counters["commands"] += 1
         bus.publish_raw(channels.GRASP_STATE, state_bytes(x, y, self.seq, period_s * 1e6))
         if self.slip:
-            bus.publish(channels.GRASP_SLIP_STATE, slip_state_message(x, shear, self.ctl.last, self.seq))
+            bus.publish_raw(channels.GRASP_SLIP_STATE, slip_state_bytes(x, shear, self.ctl.last, self.seq))
         self.seq += 1
         for code in y.safety_flags - self._prev_flags:  # count each condition's onsets
             counters[SAFETY_COUNTERS[code]] += 1

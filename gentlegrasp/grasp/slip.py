@@ -45,6 +45,7 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp.comms.fastcodec import FixedCodec
 
 from .control import (
     GRASP,
@@ -298,6 +299,19 @@ def slip_state_message(x: ControlInputs, shear: tuple[ShearInput, ...], y: SlipO
     m.no_close = bool(y.no_close)
     m.guard = int(y.guard)
     return m
+
+
+_SLIP_STATE = FixedCodec(msgs.grasp_slip_state_t)
+
+
+def slip_state_bytes(x: ControlInputs, shear: tuple[ShearInput, ...], y: SlipOutput, seq: int) -> bytes:
+    """slip_state_message(x, shear, y, seq).encode() in one struct call, for the 1 kHz loop."""
+    return _SLIP_STATE.pack(
+        int(x.now_utime), int(seq), *(int(sh.utime) for sh in shear), *(float(sh.shear_x) for sh in shear),
+        *(float(sh.shear_y) for sh in shear), *(int(sh.pressed) for sh in shear), *(bool(sh.slip) for sh in shear),
+        float(y.base_setpoint), float(y.floor), float(y.load_ticks), float(y.slip_ticks), float(y.load),
+        bool(y.slip), bool(y.no_close), int(y.guard),
+    )
 
 
 def shear_input(msg: Any) -> ShearInput:

@@ -228,3 +228,14 @@ def _out(s):
     from gentlegrasp.grasp.slip import SlipOutput
 
     return SlipOutput(s.base_setpoint, s.floor, s.load_ticks, s.slip_ticks, s.load, s.slip_flag, s.no_close, s.guard)
+
+
+def test_slip_state_bytes_are_lcm_gens_encoding(slip_run):
+    """The 1 kHz loop's one-call encoding equals lcm-gen's, on every recorded cycle's record."""
+    from gentlegrasp.grasp.slip import slip_state_bytes
+
+    _states, slips = slip_run
+    assert slips
+    for s in slips:
+        x, sh, y = ControlInputs(now_utime=s.utime), shear_inputs_from_state(s), _out(s)
+        assert slip_state_bytes(x, sh, y, s.seq) == slip_state_message(x, sh, y, s.seq).encode()
