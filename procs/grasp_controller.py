@@ -55,8 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--clock-max-lead-s", type=float, default=ClockConfig.max_lead_s,
                     help="a fingertip frame further in the future than this is refused; a lead below it is taken "
                          "as the host's clock offset and corrected (docs/multihost.md)")
-    ap.add_argument("--controller", choices=("paper", "slip"), default="paper",
-                    help="the paper's controller, or the slip-aware one around it (docs/controller.md)")
+    ap.add_argument("--controller", choices=("paper", "slip"), default="slip",
+                    help="slip (default): the slip-aware controller around the paper's, which it beats in the "
+                         "calibrated simulation (docs/experiments.md); paper: the paper's alone (docs/controller.md)")
     add_config_flags(ap)
     add_slip_flags(ap)
     return ap

@@ -225,7 +225,9 @@ class SlipController:
             guard = max(guard, GUARD_CURRENT_CAP)
         if active and s.load_ticks + s.slip_ticks > c.max_tighten_ticks:
             guard = max(guard, GUARD_TIGHTEN_CAP)
-        y = self.inner.step(replace(x, grip_floor=floor, no_close=no_close))
+        if floor != x.grip_floor or no_close != x.no_close:  # copied only when the layer changes them
+            x = replace(x, grip_floor=floor, no_close=no_close)
+        y = self.inner.step(x)
         s.last_command = y.command
         y = self._closure_limit(y, grasping, now, abs(x.current_ma), blind or slip_now, base_sp)
         if grasping and y.stable and s.stable_command is None:

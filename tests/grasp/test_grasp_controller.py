@@ -66,9 +66,11 @@ def test_bad_config_is_a_clear_error(lcm_url):
 
 
 # -- the running process -------------------------------------------------------------------------------
-def test_process_runs_modes_safety_and_heartbeat(procs, lcm_url):
+@pytest.mark.parametrize("controller", ["slip", "paper"])  # the default, and the paper's alone
+def test_process_runs_modes_safety_and_heartbeat(procs, lcm_url, controller):
     rig = ControllerRig(lcm_url)
-    p = procs.start(*SCRIPT, "--rate", "500", "--tactile-stale-s", "0.1", "--log-level", "WARNING")
+    p = procs.start(*SCRIPT, "--rate", "500", "--tactile-stale-s", "0.1", "--controller", controller,
+                    "--log-level", "WARNING")
     # starts in OPEN: opens from where the hand is
     s = rig.wait_for(lambda s: s.safety == SAFE_OK and s.command == 0.0, timeout=10.0)
     assert s.mode == OPEN and rig.commands and rig.commands[0].reference <= 3000
