@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 import re
+import shlex
 import signal
 import sys
 import time
@@ -46,6 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="record only the raw messages while running and add the --json copies and --foxglove views "
                          "when the recording stops (each file rewritten, its raw messages unchanged): the run's CPU "
                          "goes to the system, the copies cost a few seconds at the end (the simulated profiles)")
+    ap.add_argument("--copies-after-max", type=int, default=500_000, metavar="MESSAGES",
+                    help="--copies-after: a recording of more messages is left raw at the stop and the logger "
+                         "prints the tools/add_copies.py command that adds them; the rewrite takes ~40,000 "
+                         "messages a second on a 2-core VM, and a stop far longer would outlast the supervisor's "
+                         "stop timeout (default %(default)s)")
     ap.add_argument("--json-exclude", default=None, metavar="REGEX",
                     help="channels recorded raw only, without a JSON copy (e.g. 'TACTILE_PREVIEW_.*')")
     ap.add_argument("--json-max-hz", type=float, default=50.0, metavar="HZ",
@@ -150,7 +156,12 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
         code = 1
     c = rec.counters()
     if args.copies_after and (args.json or args.foxglove) and not code:
-        code = _add_copies(args, writer.files, c)
+        if c["written"] > args.copies_after_max:
+            print(f"{args.name}: {c['written']} messages, more than --copies-after-max {args.copies_after_max}: "
+                  f"the JSON copies and Foxglove views are not added at the stop (the raw recording is complete); "
+                  f"add them with: {add_copies_command(args, writer.files)}", file=sys.stderr)
+        else:
+            code = _add_copies(args, writer.files, c)
     print(
         f"{args.name}: wrote {c['written']} messages ({c['json_written']} JSON copies, {c['views_written']} "
         f"Foxglove view messages) to "
@@ -162,6 +173,15 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     hb.counters.update(c)
     hb.send()
     return 1 if (code or rec.error_count) else 0
+
+
+def add_copies_command(args: argparse.Namespace, files: list[Path]) -> str:
+    """The tools/add_copies.py command line that adds what --copies-after would have added to these files."""
+    cmd = ["python", "tools/add_copies.py", *([] if args.json else ["--no-json"]),
+           *([] if args.foxglove else ["--no-foxglove"]),
+           *(["--json-exclude", args.json_exclude] if args.json_exclude else []),
+           "--json-max-hz", f"{args.json_max_hz:g}", "--compression", args.compression, *map(str, files)]
+    return shlex.join(cmd)
 
 
 def _add_copies(args: argparse.Namespace, files: list[Path], counters: dict) -> int:

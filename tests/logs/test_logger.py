@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import resource
+import shlex
 import signal
 import subprocess
 import sys
@@ -22,6 +23,8 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp import logs as ml
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import HAND_COMMAND, HAND_STATE, HEARTBEAT
+
+ROOT = Path(__file__).resolve().parents[2]
 
 # documented in docs/logging.md: after SIGKILL, only messages received in the last flush interval
 # (0.25 s) plus scheduling delay are lost; measured worst 0.22 s (tools/bench_logger.py kill)
@@ -424,3 +427,33 @@ def test_copies_after_the_run_equal_the_live_ones(procs, lcm_url, watch, tmp_pat
     meta = dict(ml.read_metadata(after))[ml.META_LOG]
     assert meta["json"] == "true" and meta["foxglove_views"] == "true" and meta["series"] == "after.mcap"
     assert not list(tmp_path.glob(".*.copies"))  # no partial copy left behind
+
+
+def test_a_recording_over_copies_after_max_stays_raw_and_names_the_command(procs, lcm_url, watch, tmp_path):
+    """A run too long for the copies at the stop (--copies-after-max) keeps its raw recording whole and
+    prints the tools/add_copies.py command, which then adds the same copies the stop would have."""
+    out = tmp_path / "long.mcap"
+    flags = ("--json", "--json-exclude", "TACTILE_PREVIEW_.*", "--json-max-hz", "20", "--foxglove", "--copies-after")
+    p = start_logger(procs, out, *flags, "--copies-after-max", "50")
+    watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+    pub = Bus(lcm_url)
+    for i in range(120):
+        pub.publish_raw(HAND_STATE, hand_state(i))
+        time.sleep(0.002)
+    time.sleep(0.3)
+    code, err = stop_logger(p)
+    assert code == 0, err
+    assert "more than --copies-after-max 50" in err
+    cmd = err.split("add them with: ", 1)[1].splitlines()[0]
+    assert cmd.startswith("python tools/add_copies.py") and str(out) in cmd and "'TACTILE_PREVIEW_.*'" in cmd
+    raw = recorded(out)
+    assert len(raw) == 120
+    assert not [m for m in ml.iter_messages(out, include_json=True, on_problem=None)
+                if m.channel.endswith(ml.JSON_SUFFIX) or m.channel.startswith("/viz/")]
+    argv = shlex.split(cmd)
+    r = subprocess.run([sys.executable, *argv[1:]], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    topics = [m.channel for m in ml.iter_messages(out, include_json=True, on_problem=None)]
+    js = [t for t in topics if t.endswith(ml.JSON_SUFFIX)]
+    assert 2 <= len(js) < 120 and any(t.startswith("/viz/") for t in topics)
+    assert [(m.channel, m.sequence, m.data) for m in recorded(out)] == [(m.channel, m.sequence, m.data) for m in raw]

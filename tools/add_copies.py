@@ -1,0 +1,63 @@
+#!/usr/bin/env python3
+"""Add the JSON copies and the Foxglove views to recordings made raw (procs/logger.py --copies-after, or
+a long run the logger left raw at its stop): each file is rewritten beside itself, its raw messages, log
+times and sequences unchanged, and renamed over the original once complete.
+
+    python tools/add_copies.py logs/sim-20261218-093001.mcap
+    python tools/add_copies.py --json-exclude 'TACTILE_PREVIEW_.*' --json-max-hz 10 logs/run.mcap logs/run.001.mcap
+
+The flags mean what the logger's do (docs/logging.md); the files of one series share one copy policy, as
+they do live. Exit 0: every file done; 1: a file could not take them (it keeps its raw recording); 2: bad
+arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from gentlegrasp.logs.copies import CopyPolicy, add_copies  # noqa: E402
+from gentlegrasp.logs.writer import LogWriteError  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("files", nargs="+", type=Path, help="MCAP files, a series in order")
+    ap.add_argument("--json", action=argparse.BooleanOptionalAction, default=True, help="the JSON copies")
+    ap.add_argument("--foxglove", action=argparse.BooleanOptionalAction, default=True, help="the Foxglove views")
+    ap.add_argument("--json-exclude", default=None, metavar="REGEX", help="channels without a JSON copy")
+    ap.add_argument("--json-max-hz", type=float, default=50.0, metavar="HZ",
+                    help="at most this many JSON copies a second of each channel (0 = every message)")
+    ap.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    ap.add_argument("--chunk-kb", type=float, default=1024)
+    a = ap.parse_args(argv)
+    if not (a.json or a.foxglove):
+        ap.error("nothing to add: --no-json and --no-foxglove")
+    missing = [str(f) for f in a.files if not f.is_file()]
+    if missing:
+        ap.error(f"no such file: {', '.join(missing)}")
+    policy = CopyPolicy(a.json_exclude, a.json_max_hz)
+    code = 0
+    for path in a.files:
+        t0 = time.monotonic()
+        try:
+            n, n_json, n_views = add_copies(path, json=a.json, views=a.foxglove, policy=policy,
+                                            compression=a.compression, chunk_kb=a.chunk_kb)
+        except (OSError, ValueError, LogWriteError) as exc:
+            print(f"add_copies: {path}: cannot add the copies (the raw recording is kept): {exc}", file=sys.stderr)
+            code = 1
+            continue
+        dt = time.monotonic() - t0
+        print(f"{path}: {n} messages, {n_json} JSON copies and {n_views} Foxglove view messages added in "
+              f"{dt:.1f} s ({n / max(dt, 1e-9):,.0f} messages/s)")
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
