@@ -18,12 +18,8 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from gentlegrasp.logs.copies import CopyPolicy, add_copies  # noqa: E402
-from gentlegrasp.logs.writer import LogWriteError  # noqa: E402
+from gentlegrasp.logs.copies import CopyPolicy, add_copies
+from gentlegrasp.logs.writer import LogWriteError
 
 
 def main(argv: list[str] | None = None) -> int:
