@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "goes to the system, the copies cost a few seconds at the end (the simulated profiles)")
     ap.add_argument("--copies-after-max", type=int, default=500_000, metavar="MESSAGES",
                     help="--copies-after: a recording of more messages is left raw at the stop and the logger "
-                         "prints the tools/add_copies.py command that adds them; the rewrite takes ~40,000 "
+                         "prints the tools/add_copies.py command that adds them; the rewrite takes ~60,000 "
                          "messages a second on a 2-core VM, and a stop far longer would outlast the supervisor's "
                          "stop timeout (default %(default)s)")
     ap.add_argument("--json-exclude", default=None, metavar="REGEX",
