@@ -24,7 +24,7 @@ from pathlib import Path
 import gentlegrasp_msgs as msgs
 from gentlegrasp import logs
 from gentlegrasp.comms.bus import Bus, BusError, resolve_url, with_recv_buffer
-from gentlegrasp.logs.copies import CopyPolicy, add_copies
+from gentlegrasp.logs.copies import COMPRESSIONS, CopyPolicy, add_copies_to_series
 from gentlegrasp.logs.recorder import Recorder
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
 
@@ -66,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--flush-s", type=float, default=0.25,
                     help="hand the open chunk to the OS at least this often (bounds SIGKILL loss)")
     ap.add_argument("--fsync", action="store_true", help="fsync at every flush (power-loss safety)")
-    ap.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    ap.add_argument("--compression", choices=COMPRESSIONS, default="zstd")
     ap.add_argument("--channels", default=".*", help="LCM channel regex to record (default all)")
     ap.add_argument("--exclude", default=None, help="regex of channels not to record")
     ap.add_argument("--max-queue-mb", type=float, default=256,
@@ -187,22 +187,19 @@ def add_copies_command(args: argparse.Namespace, files: list[Path]) -> str:
 def _add_copies(args: argparse.Namespace, files: list[Path], counters: dict) -> int:
     """--copies-after: the JSON copies and Foxglove views, file by file, once the recording has stopped."""
     t0 = time.monotonic()
-    policy = CopyPolicy(args.json_exclude, args.json_max_hz)  # one policy across the series, as live
     code = 0
-    for path in files:  # a file that cannot take them (a damaged one) keeps its raw recording; the rest go on
-        try:
-            _, n_json, n_views = add_copies(path, json=args.json, views=args.foxglove, policy=policy,
-                                            compression=args.compression, chunk_kb=args.chunk_kb)
-        except (OSError, ValueError, logs.LogWriteError) as exc:
-            print(f"{args.name}: error: cannot add the copies to {path} (the raw recording is kept): {exc}",
+    for r in add_copies_to_series(files, json=args.json, views=args.foxglove,
+                                  policy=CopyPolicy(args.json_exclude, args.json_max_hz),
+                                  compression=args.compression, chunk_kb=args.chunk_kb):
+        if r.error:
+            print(f"{args.name}: error: cannot add the copies to {r.path} (the raw recording is kept): {r.error}",
                   file=sys.stderr)
             code = 1
             continue
-        counters["json_written"] += n_json
-        counters["views_written"] += n_views
+        counters["json_written"] += r.json
+        counters["views_written"] += r.views
     log.info("JSON copies and Foxglove views added in %.1f s", time.monotonic() - t0)
     return code
-
 
 if __name__ == "__main__":
     sys.exit(main())

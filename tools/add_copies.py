@@ -15,11 +15,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
-from gentlegrasp.logs.copies import CopyPolicy, add_copies
-from gentlegrasp.logs.writer import LogWriteError
+from gentlegrasp.logs.copies import COMPRESSIONS, CopyPolicy, add_copies_to_series
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json-exclude", default=None, metavar="REGEX", help="channels without a JSON copy")
     ap.add_argument("--json-max-hz", type=float, default=50.0, metavar="HZ",
                     help="at most this many JSON copies a second of each channel (0 = every message)")
-    ap.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    ap.add_argument("--compression", choices=COMPRESSIONS, default="zstd")
     ap.add_argument("--chunk-kb", type=float, default=1024)
     a = ap.parse_args(argv)
     if not (a.json or a.foxglove):
@@ -38,20 +36,17 @@ def main(argv: list[str] | None = None) -> int:
     missing = [str(f) for f in a.files if not f.is_file()]
     if missing:
         ap.error(f"no such file: {', '.join(missing)}")
-    policy = CopyPolicy(a.json_exclude, a.json_max_hz)
     code = 0
-    for path in a.files:
-        t0 = time.monotonic()
-        try:
-            n, n_json, n_views = add_copies(path, json=a.json, views=a.foxglove, policy=policy,
-                                            compression=a.compression, chunk_kb=a.chunk_kb)
-        except (OSError, ValueError, LogWriteError) as exc:
-            print(f"add_copies: {path}: cannot add the copies (the raw recording is kept): {exc}", file=sys.stderr)
+    policy = CopyPolicy(a.json_exclude, a.json_max_hz)
+    for r in add_copies_to_series(a.files, json=a.json, views=a.foxglove, policy=policy,
+                                  compression=a.compression, chunk_kb=a.chunk_kb):
+        if r.error:
+            print(f"add_copies: {r.path}: cannot add the copies (the raw recording is kept): {r.error}",
+                  file=sys.stderr)
             code = 1
             continue
-        dt = time.monotonic() - t0
-        print(f"{path}: {n} messages, {n_json} JSON copies and {n_views} Foxglove view messages added in "
-              f"{dt:.1f} s ({n / max(dt, 1e-9):,.0f} messages/s)")
+        print(f"{r.path}: {r.messages} messages, {r.json} JSON copies and {r.views} Foxglove view messages added in "
+              f"{r.seconds:.1f} s ({r.messages / max(r.seconds, 1e-9):,.0f} messages/s)")
     return code
 
 

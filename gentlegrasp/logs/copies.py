@@ -11,11 +11,16 @@ from __future__ import annotations
 
 import os
 import re
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 from .layout import META_LOG
 from .reader import LogProblem, iter_messages, read_metadata
 from .writer import LogWriter
+
+COMPRESSIONS = ("zstd", "lz4", "none")  # the chunk compressions LogWriter writes
 
 # META_LOG keys the new writer sets itself (what the file now holds); the source's others are kept
 _OWN_KEYS = ("json", "json_topic_suffix", "foxglove_views")
@@ -79,3 +84,31 @@ def add_copies(path: str | Path, *, json: bool, views: bool, policy: CopyPolicy 
     finally:
         tmp.unlink(missing_ok=True)
     return w.messages, w.json_messages, w.view_messages
+
+
+@dataclass
+class CopiesAdded:
+    """What add_copies_to_series did to one file: counts, or the error that left it raw."""
+
+    path: Path
+    messages: int = 0
+    json: int = 0
+    views: int = 0
+    seconds: float = 0.0
+    error: str = ""  # "" = done; else why the file keeps its raw recording
+
+
+def add_copies_to_series(files: Iterable[str | Path], *, json: bool, views: bool, policy: CopyPolicy | None = None,
+                         compression: str = "zstd", chunk_kb: float = 1024) -> Iterator[CopiesAdded]:
+    """add_copies on each file of a series, in order, with one copy policy across them (as live). A file
+    that cannot take them (unreadable, damaged) keeps its raw recording and the rest go on."""
+    policy = policy or CopyPolicy()
+    for path in files:
+        t0 = time.monotonic()
+        try:
+            n, n_json, n_views = add_copies(path, json=json, views=views, policy=policy,
+                                            compression=compression, chunk_kb=chunk_kb)
+        except (OSError, ValueError) as exc:  # LogWriteError is an OSError
+            yield CopiesAdded(Path(path), seconds=time.monotonic() - t0, error=str(exc))
+            continue
+        yield CopiesAdded(Path(path), n, n_json, n_views, time.monotonic() - t0)

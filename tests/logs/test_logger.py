@@ -85,6 +85,15 @@ def hand_state(i: int) -> bytes:
     return m.encode()
 
 
+def send_hand_states(url: str, n: int) -> None:
+    """n HAND_STATE messages (seq 0..n-1) 2 ms apart, then time for the logger to take them."""
+    pub = Bus(url)
+    for i in range(n):
+        pub.publish_raw(HAND_STATE, hand_state(i))
+        time.sleep(0.002)
+    time.sleep(0.3)
+
+
 def recorded(paths, exclude=(HEARTBEAT,)) -> list[ml.LogMessage]:
     return [m for m in ml.iter_messages(paths, on_problem=None) if m.channel not in exclude]
 
@@ -371,11 +380,7 @@ def test_json_copies_are_decimated_raw_messages_are_not(procs, lcm_url, watch, t
     out = tmp_path / "run.mcap"
     p = start_logger(procs, out, "--json", "--json-max-hz", "20")
     watch.wait_state(msgs.heartbeat_t.OK, proc=p)
-    pub = Bus(lcm_url)
-    for i in range(300):
-        pub.publish_raw(HAND_STATE, hand_state(i))
-        time.sleep(0.002)
-    time.sleep(0.3)
+    send_hand_states(lcm_url, 300)
     code, err = stop_logger(p)
     assert code == 0, err
     got = list(ml.iter_messages(out, include_json=True))
@@ -436,11 +441,7 @@ def test_a_recording_over_copies_after_max_stays_raw_and_names_the_command(procs
     flags = ("--json", "--json-exclude", "TACTILE_PREVIEW_.*", "--json-max-hz", "20", "--foxglove", "--copies-after")
     p = start_logger(procs, out, *flags, "--copies-after-max", "50")
     watch.wait_state(msgs.heartbeat_t.OK, proc=p)
-    pub = Bus(lcm_url)
-    for i in range(120):
-        pub.publish_raw(HAND_STATE, hand_state(i))
-        time.sleep(0.002)
-    time.sleep(0.3)
+    send_hand_states(lcm_url, 120)
     code, err = stop_logger(p)
     assert code == 0, err
     assert "more than --copies-after-max 50" in err
