@@ -169,11 +169,20 @@ def run_live_trial(spec: ObjectSpec, k: int, seed: int, experiment: str, out_dir
     if not log.exists():
         raise RuntimeError(f"launch.py wrote no log ({log}; exit {rc}); see {txt}")
     r = score_live_log(log, spec, k, seed, experiment)
-    r.controller = controller
+    r.controller = live_controller(log)  # what ran, from the log, not what was asked for
     r.wall_s = wall
     if rc not in (0, 3):  # 3 = the handover failed (a result, not a system fault)
         r.exec_detail = f"launch exit {rc}: {r.exec_detail}"
     return r
+
+
+def live_controller(path: Path) -> str:
+    """Which grasp controller a live run had: the slip-aware one publishes GRASP_SLIP_STATE beside every
+    GRASP_STATE, the paper's does not."""
+    from gentlegrasp.logs import iter_messages
+
+    slip = iter_messages(path, channels="GRASP_SLIP_STATE", decode=False, on_problem=lambda p: None)
+    return "slip" if next(slip, None) is not None else "paper"
 
 
 def read_live_log(path: Path) -> dict:

@@ -343,7 +343,7 @@ def test_live_trial_agrees_with_batch(tmp_path, controller):
     seed = ex.trial_seed(1, 28, 0)
     live = tool.run_live_trial(spec, 0, seed, "exp2", tmp_path, 300.0, prefix, "ideal", controller)
     batch = ex.run_exp2(spec, seed, cfg=ex.TrialConfig(model="ideal", grasp=controller))
-    assert live.controller == batch.controller == controller
+    assert live.controller == batch.controller == controller  # the live log shows which controller ran
     # docs/experiments.md: same placement and outcome, settle within 0.15 s, PMC within 10 mA (two batch
     # runs of one placement differ by <= 0.04 s and 1 mA; five live runs by -0.11..+0.08 s, their hand link
     # at 250-350 round trips/s against batch's 1 kHz); live_health says whether live kept real time
