@@ -20,8 +20,10 @@ from datetime import datetime
 from pathlib import Path
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp.comms import clock
 from gentlegrasp.comms.bus import Bus, BusError
 from gentlegrasp.comms.channels import HANDOVER_STATUS, SIM_EVENT
+from gentlegrasp.system import pace
 from gentlegrasp.system.profile import ProfileError, hosts, load_profile, restrict_after
 from gentlegrasp.system.supervisor import Supervisor
 
@@ -128,14 +130,37 @@ def rates_line(sup: Supervisor) -> str:
     for name, (now_hz, worst_hz, target_hz) in rates.items():
         if "speed_permille" in sup.procs[name].counters:  # the simulated world: its speed against the clock
             worst = f", lowest {worst_hz / target_hz:.2f}" if 0 <= worst_hz < 0.995 * now_hz else ""
-            parts.append(f"{name} {now_hz / target_hz:.2f}x real time{worst}")
+            what = "real time" if clock.scale == 1.0 else "its clock"
+            parts.append(f"{name} {now_hz / target_hz:.2f}x {what}{worst}")
             continue
         worst = f", lowest {worst_hz:.0f}" if 0 <= worst_hz < 0.995 * now_hz else ""
         parts.append(f"{name} {now_hz:.0f}{worst}/{target_hz:.0f} Hz")
     ages = [mp.counters["processing_us"] for mp in sup.procs.values() if "processing_us" in mp.counters]
     if ages:
         parts.append(f"tactile capture-to-publish {max(ages) / 1000:.1f} ms")
-    return "rates: " + ("; ".join(parts) if parts else "none reported")
+    at = f" (run time, at {clock.scale:g}x real time)" if clock.scale != 1.0 else ""
+    return f"rates{at}: " + ("; ".join(parts) if parts else "none reported")
+
+
+def run_time_scale(profile_vars: dict[str, str], variables: dict[str, str], hosts_n: int) -> tuple[float, str]:
+    """The run's time scale (run seconds per wall second) from the profile's `time_scale` ("auto": probe
+    this machine) and what to say about it. Only a simulated profile on one host has a time scale."""
+    if "time_scale" not in variables:
+        return 1.0, ""
+    if "time_scale" not in profile_vars:
+        raise ValueError("this profile runs in real time (it has no time_scale: real hardware cannot be slowed)")
+    s = pace.parse_scale(variables["time_scale"])
+    if hosts_n > 1 and s != 1.0:
+        raise ValueError("a profile spread over several hosts runs in real time: set time_scale = \"1\"")
+    if s is not None:
+        return s, f"time: {s:g}x real time (time_scale={variables['time_scale']})" if s != 1.0 else ""
+    us = pace.probe_us()
+    s = pace.choose_scale(us)
+    if s == 1.0:
+        return s, ""
+    return s, (f"time: the simulation runs at {s:g}x real time: this machine's speed probe took {us:.0f} us, "
+               f"real time needs at most {pace.REFERENCE_US:.0f} us (python -m gentlegrasp.system.pace); "
+               "--set time_scale=1 forces real time")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -184,6 +209,16 @@ def main(argv: list[str] | None = None) -> int:
         k, _, v = kv.partition("=")
         variables[k] = v
 
+    try:
+        scale, scale_note = run_time_scale(profile.vars, variables, len(placed))
+    except ValueError as exc:
+        print(f"launch: time_scale: {exc}", file=sys.stderr)
+        return 2
+    if scale != 1.0:  # every process of the run keeps the same run time, this one too (comms/clock.py)
+        epoch = clock.wall_time_ns()
+        os.environ.update(clock.environment(scale, epoch))
+        clock.install(scale, epoch)
+
     url = args.lcm_url or profile.lcm_url or None
     try:
         bus = Bus(url, name="launch")
@@ -219,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     elsewhere = sorted({p.host or "main" for p in profile.processes if p.host != args.host})
     sup.say(f"profile {profile.name}: {len(profile.processes)} processes, bus {bus.url}" + (
         f"; on host {args.host or 'main'}: {len(here)}, the others on {', '.join(elsewhere)}" if elsewhere else ""))
+    if scale_note:
+        sup.say(scale_note)
     t0 = time.monotonic()
     code = 0
     progress = Progress(sup)
@@ -242,13 +279,15 @@ def main(argv: list[str] | None = None) -> int:
         bus.drain()
     sup.say(rates_line(sup))
     slow = "; while the machine was too slow for real time: " + progress.worst if progress.worst else ""
+    scaled = f"; the simulation ran at {scale:g}x real time" if scale != 1.0 else ""
+    slow += scaled
     if watch.final is not None:
         f = watch.final
         settle = f"{f.settle_time_s:.2f} s" if f.settle_time_s >= 0 else "not settled"
         failed = f.outcome == msgs.handover_status_t.OUTCOME_FAILURE
         sup.say(
             f"OUTCOME: {OUTCOMES.get(f.outcome, f.outcome)}; settle time {settle}; "
-            f"peak motor current {f.peak_current_ma} mA; {f.detail}" + (slow if failed else "")
+            f"peak motor current {f.peak_current_ma} mA; {f.detail}" + (slow if failed else scaled)
         )
         if truth:
             slipped = "slip" in truth

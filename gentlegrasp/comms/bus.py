@@ -19,7 +19,7 @@ from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 import lcm
 
-from gentlegrasp.comms import udpm
+from gentlegrasp.comms import clock, udpm
 
 from .channels import GROUPS, MAIN, SAFETY, SERVE_ORDER, group_of, groups_for_pattern
 
@@ -55,7 +55,8 @@ _CLOCK_OFFSET_US = _test_clock_offset_us()
 
 
 def now_utime() -> int:
-    """Wall-clock time as LCM utime (integer microseconds since the epoch)."""
+    """The run's time as LCM utime (integer microseconds since the epoch): wall time, unless a simulated run
+    is slower than real time (comms/clock.py)."""
     return time.time_ns() // 1000 + _CLOCK_OFFSET_US
 
 
@@ -399,7 +400,7 @@ class Bus:
         act = self._active
         try:
             if len(act) == 1:
-                return act[0][1].handle_timeout(max(0, int(timeout_s * 1000))) > 0
+                return act[0][1].handle_timeout(max(0, int(clock.wall_s(timeout_s) * 1000))) > 0
             if not act:
                 if timeout_s > 0:
                     time.sleep(timeout_s)
@@ -434,7 +435,7 @@ class Bus:
             log.error("receive on %s failed: %s", rx.url, exc)
             return 0
         for ch, data, ns in msgs_:
-            self.arrival_ns = ns
+            self.arrival_ns = clock.run_ns(ns) if ns else 0
             n += self._deliver(group, ch, data)
         if rx.reassembler.malformed and time.monotonic() - self.malformed_logged > 1.0:
             self.malformed_logged = time.monotonic()

@@ -15,6 +15,7 @@ from collections import deque
 from collections.abc import Sequence
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp.comms import clock
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import HEARTBEAT
 
@@ -164,8 +165,9 @@ class DutyCap:
     A real-time loop that cannot keep up must not take the whole core: under SCHED_FIFO nothing of normal
     priority would run on it, and on a slow or busy machine the executive, the tracker and the sensors
     would starve. Past duty x window of CPU in the current window, rest_until() says to rest until the
-    window ends; the loop then runs at a lower rate, which its heartbeat's rate reports. The thread's
-    CPU clock is a system call, so it is read every 4th call only."""
+    window ends; the loop then runs at a lower rate, which its heartbeat's rate reports. The windows are
+    wall time even in a run slower than real time (comms/clock.py): the share is of the machine's core.
+    The thread's CPU clock is a system call, so it is read every 4th call only."""
 
     WINDOW_S = 0.02
 
@@ -174,21 +176,23 @@ class DutyCap:
             raise ValueError(f"a duty cap is a share of a core in (0, 1], got {duty}")
         self.duty = duty
         self.rests = 0  # windows cut short
-        self._win_wall = time.monotonic()
+        self._win_wall = clock.wall_monotonic()
         self._win_cpu = time.thread_time()
         self._n = 0
 
     def rest_until(self, now: float) -> float:
-        """Call after each unit of work: the monotonic time to rest until, or 0.0 to go on."""
-        if now - self._win_wall >= self.WINDOW_S:
-            self._win_wall, self._win_cpu = now, time.thread_time()
+        """Call after each unit of work with time.monotonic(): the time.monotonic() to rest until, or 0.0
+        to go on."""
+        wall = clock.wall_monotonic()
+        if wall - self._win_wall >= self.WINDOW_S:
+            self._win_wall, self._win_cpu = wall, time.thread_time()
             return 0.0
         self._n += 1
         if self._n % 4:
             return 0.0
         if time.thread_time() - self._win_cpu > self.duty * self.WINDOW_S:
             self.rests += 1
-            return self._win_wall + self.WINDOW_S
+            return now + (self._win_wall + self.WINDOW_S - wall) * clock.scale
         return 0.0
 
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp.comms import clock
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import ESTOP, GRASP_REQUEST, HEARTBEAT, PROCESS_TABLE
 from gentlegrasp.comms.estop import REPEAT_S, EstopRepeater
@@ -432,7 +433,7 @@ class Supervisor:
                 cpu, rss = _proc_usage(mp.pid)
                 prev_cpu, prev_t = mp._cpu_prev
                 if now > prev_t:
-                    mp.cpu_percent = 100.0 * (cpu - prev_cpu) / (now - prev_t) if prev_cpu else 0.0
+                    mp.cpu_percent = 100.0 * (cpu - prev_cpu) / clock.wall_s(now - prev_t) if prev_cpu else 0.0
                 mp._cpu_prev = (cpu, now)
                 mp.rss_bytes = rss
             info.cpu_percent = mp.cpu_percent if mp.pid else 0.0

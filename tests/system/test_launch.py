@@ -226,6 +226,28 @@ def test_duration_only_without_and_list(tmp_path: Path, lcm_url: str) -> None:
     assert r.returncode == 2 and "nosuch" in r.stderr
 
 
+def test_a_simulated_run_goes_slower_than_real_time_when_told_and_hardware_never(tmp_path: Path, lcm_url: str) -> None:
+    """A profile with a time_scale runs its processes on run time (--duration is run time too);
+    one without (real hardware), or spread over several hosts, refuses a scale before starting anything."""
+    prof = tmp_path / "p.toml"
+    prof.write_text(PROFILE + '\n[vars]\ntime_scale = "1"\n')
+    env = dict(os.environ, LCM_DEFAULT_URL=lcm_url)
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "launch.py", "--profile", str(prof), "--only", "steady", "--duration", "1.0",
+                        "--no-colour", "--set", "time_scale=0.5"], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert 2.0 <= time.monotonic() - t0 < 20  # 1 s of run time at half speed
+    assert "time: 0.5x real time (time_scale=0.5)" in r.stdout
+    for profile, says in ((ROOT / "profiles" / "hardware.toml", "real hardware cannot be slowed"),
+                          (ROOT / "profiles" / "sim-multihost.toml", "several hosts"),
+                          (prof, "'auto' or a number")):
+        value = "fast" if profile == prof else "0.5"
+        r = subprocess.run([sys.executable, "launch.py", "--profile", str(profile), "--set", f"time_scale={value}",
+                            "--duration", "0"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+        assert r.returncode == 2 and says in r.stderr, (profile, r.stdout, r.stderr)
+
+
 @pytest.mark.parametrize(
     "body, line, field",
     [

@@ -6,6 +6,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -45,3 +46,33 @@ def test_one_simulated_handover_through_launch(tmp_path: Path, lcm_url: str) -> 
     events = [m.msg.kind for m in iter_messages(log, channels={channels.SIM_EVENT})]
     assert "placed" in events and "deposited" in events, events
     assert r.returncode == 0, tail
+
+
+@pytest.mark.system
+@pytest.mark.timeout(400)
+def test_a_handover_slower_than_real_time_keeps_its_timing_in_run_time(tmp_path: Path, lcm_url: str) -> None:
+    """What a machine too slow for real time gets (time_scale=auto picks it there): the same handover at
+    half speed. Every process keeps the run's clock: the log's times (the kernel's arrival stamps) agree
+    with the senders' utimes, the hand loop runs at its rate in run time, and the run took twice the
+    wall time its log spans."""
+    log = tmp_path / "run.mcap"
+    t0 = time.monotonic()
+    r = subprocess.run(
+        [sys.executable, "launch.py", "--no-colour", "--log", str(log), "--duration", "240", "--set", "time_scale=0.5"],
+        cwd=ROOT, env=dict(os.environ, LCM_DEFAULT_URL=lcm_url), capture_output=True, text=True, timeout=380,
+    )
+    wall_s = time.monotonic() - t0
+    out = r.stdout + r.stderr
+    tail = "\n".join(out.splitlines()[-60:])
+    m = re.search(r"OUTCOME: (\w[\w ]*); settle time ([\d.]+) s; .*the simulation ran at 0.5x real time", out)
+    assert m and m.group(1) == "success", tail
+    assert 0.2 < float(m.group(2)) < 8.0
+    assert r.returncode == 0, tail
+    hand = [(msg.log_time_ns, msg.publish_time_ns) for msg in iter_messages(log, channels={channels.HAND_STATE},
+                                                                            decode=False)]
+    lags_ms = sorted((t - u) / 1e6 for t, u in hand)
+    assert -1.0 < lags_ms[len(lags_ms) // 2] < 5.0, lags_ms[len(lags_ms) // 2]  # wall stamps would be seconds off
+    all_times = [msg.log_time_ns for msg in iter_messages(log, decode=False)]
+    span_s = (max(all_times) - min(all_times)) / 1e9
+    assert len(hand) / span_s > 800, len(hand) / span_s  # ~1 kHz of run time (500 Hz of wall time)
+    assert span_s < 0.65 * wall_s, (span_s, wall_s)  # in real time the log spans all but start-up and stop

@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from gentlegrasp.comms import clock
 from gentlegrasp.node.runtime import StopFlag
 from gentlegrasp.sim.ur.controller import Controller
 from gentlegrasp.sim.ur.dashboard import Dashboard
@@ -317,7 +318,7 @@ class Server:
         return self._snap
 
     def _io(self, timeout: float) -> None:
-        for key, mask in self.sel.select(timeout):
+        for key, mask in self.sel.select(clock.wall_s(timeout)):
             tag, obj = key.data
             if tag == "listen":
                 self._accept(obj)
