@@ -125,16 +125,19 @@ def test_host_field_is_parsed_and_checked(tmp_path: Path) -> None:
 
 def test_multihost_profile_is_the_sim_profile_placed_on_hosts() -> None:
     """profiles/sim-multihost.toml must not drift from profiles/sim.toml: the same processes and settings,
-    the five sensors each on its own host, ttl=1."""
+    the five sensors each on its own host, ttl=1, in real time (the hosts keep one clock)."""
     sim, mh = load_profile(ROOT / "profiles" / "sim.toml"), load_profile(ROOT / "profiles" / "sim-multihost.toml")
-    assert mh.vars == sim.vars and [p.name for p in mh.processes] == [p.name for p in sim.processes]
+    assert sim.vars["time_scale"] == "auto" and mh.vars["time_scale"] == "1"
+    assert mh.vars == {**sim.vars, "time_scale": "1"}
+    assert [p.name for p in mh.processes] == [p.name for p in sim.processes]
     for a, b in zip(sim.processes, mh.processes, strict=True):
         want = asdict(a)
         if a.name.startswith("tactile_"):
             want["host"] = "pi-" + a.name.removeprefix("tactile_")
         assert asdict(b) == want, a.name
     assert mh.lcm_url is not None and mh.lcm_url.endswith("ttl=1")
-    head = {k: v for k, v in vars(sim).items() if k not in ("path", "name", "description", "processes", "lcm_url")}
+    head = {k: v for k, v in vars(sim).items()
+            if k not in ("path", "name", "description", "processes", "lcm_url", "vars")}
     assert head == {k: v for k, v in vars(mh).items() if k in head}
 
 
