@@ -22,6 +22,7 @@ import numpy as np
 # measuring up to this keeps real time.
 REFERENCE_US = 290.0
 SCALES = (1.0, 0.75, 0.5, 0.33, 0.25, 0.2, 0.15, 0.1)  # run seconds per wall second, in steps
+HEADROOM = 0.8  # a slowed run asks for at most this share of what the reference machine gives real time
 ROUND_OPS = 200
 
 
@@ -57,11 +58,14 @@ def probe_us(window_s: float = 0.1, windows: int = 3) -> float:
 
 
 def choose_scale(measured_us: float, reference_us: float = REFERENCE_US) -> float:
-    """The largest of SCALES that gives the run no more CPU per wall second than real time needs on
-    the reference machine: 1 on a machine at least as fast, 0.5 on one half as fast."""
+    """The scale for a machine whose probe took `measured_us`: 1 on one at least as fast as the reference,
+    else the largest of SCALES that leaves HEADROOM of the CPU that real time takes on the reference
+    machine (whose own peaks, the grasp with five sensors in contact, use most of its two cores)."""
     ratio = reference_us / measured_us if measured_us > 0 else 1.0
+    if ratio >= 1.0:
+        return 1.0
     for s in SCALES:
-        if s <= ratio + 1e-9:
+        if s <= HEADROOM * ratio + 1e-9:
             return s
     return SCALES[-1]
 

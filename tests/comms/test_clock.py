@@ -90,10 +90,11 @@ def test_the_scale_follows_the_machine_speed_in_steps() -> None:
     ref = pace.REFERENCE_US
     assert pace.choose_scale(ref * 0.5) == 1.0  # faster than the reference: real time
     assert pace.choose_scale(ref) == 1.0
-    assert pace.choose_scale(ref * 1.1) == 0.75
-    assert pace.choose_scale(ref * 2.0) == 0.5
-    assert pace.choose_scale(ref * 2.1) == 0.33
-    assert pace.choose_scale(ref * 3.0) == 0.33
+    assert pace.choose_scale(ref * 1.05) == 0.75  # slower: the headroom, then the step below
+    assert pace.choose_scale(ref * 1.1) == 0.5
+    assert pace.choose_scale(ref * 1.6) == 0.5
+    assert pace.choose_scale(ref * 2.0) == 0.33
+    assert pace.choose_scale(ref * 3.0) == 0.25
     assert pace.choose_scale(ref * 100) == pace.SCALES[-1]  # never stopped
     assert pace.parse_scale("auto") is None and pace.parse_scale(" AUTO ") is None
     assert pace.parse_scale("0.5") == 0.5
