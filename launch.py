@@ -147,9 +147,9 @@ def run_time_scale(profile_vars: dict[str, str], variables: dict[str, str], host
     this machine) and what to say about it. Only a simulated profile on one host has a time scale."""
     if "time_scale" not in variables:
         return 1.0, ""
-    if "time_scale" not in profile_vars:
-        raise ValueError("this profile runs in real time (it has no time_scale: real hardware cannot be slowed)")
     s = pace.parse_scale(variables["time_scale"])
+    if "time_scale" not in profile_vars and s != 1.0:
+        raise ValueError("this profile runs in real time (it has no time_scale: real hardware cannot be slowed)")
     if hosts_n > 1 and s != 1.0:
         raise ValueError("a profile spread over several hosts runs in real time: set time_scale = \"1\"")
     if s is not None:

@@ -3,12 +3,13 @@ its handover runs, each process's CPU against its budget, the channel rates agai
 system is built for, the controller's loop period jitter, and the longest a normal-priority thread
 waited for a CPU. Run inside the private namespace:
 
-    tools/netns.sh python tools/bench_system.py [--profile profiles/sim.toml] [--keep run.mcap]
+    tools/netns.sh python tools/bench_system.py [--profile profiles/sim.toml] [--keep run.mcap] [--time-scale auto]
 
 CPU is sampled from /proc (utime + stime of every thread of each process, every 0.5 s), independent of
 what the processes report, over the handover (from its approach to its end). The
 starvation probe is a thread of this tool at normal priority that sleeps 1 ms at a time and records how
-late each wake-up was. The figures and the budget are in docs/perf-system.md.
+late each wake-up was. CPU is per wall second; the channel rates are in the log's time, which is run
+time in a run slower than real time (--time-scale). The figures and the budget are in docs/perf-system.md.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+import gentlegrasp_msgs as msgs
 from gentlegrasp.logs import iter_messages
 from gentlegrasp.system.hostinfo import cpu_model
 
@@ -152,6 +154,9 @@ def main() -> int:
     ap.add_argument("--with", dest="with_", default=None, metavar="NAMES",
                     help="also run these processes the profile leaves off (launch.py --with), e.g. foxglove_bridge")
     ap.add_argument("--timeout", type=float, default=240.0, help="give up on the run after this long (s)")
+    ap.add_argument("--time-scale", default="1", metavar="S",
+                    help="the run's time_scale (default 1: the budget is for real time; auto: as the demo picks it "
+                         "for this machine, docs/decisions/0009)")
     args = ap.parse_args()
     log = Path(args.keep) if args.keep else Path(tempfile.mkdtemp()) / "bench.mcap"
     print(f"machine: {os.cpu_count()} cores, {cpu_model()}, load before {os.getloadavg()[0]:.1f}")
@@ -160,7 +165,8 @@ def main() -> int:
     probe.start()
     t_start = time.monotonic()
     proc = subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "--profile", args.profile, "--no-colour",
-                             "--log", str(log), *(["--with", args.with_] if args.with_ else [])],
+                             "--log", str(log), "--set", f"time_scale={args.time_scale}",
+                             *(["--with", args.with_] if args.with_ else [])],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     t_ready = t_done = None
@@ -182,7 +188,7 @@ def main() -> int:
     print(f"run: {t_ready - t_start:.1f} s from start to the handover's approach, handover {t_done - t_ready:.1f} s "
           f"(measured over the handover)")
     for ln in lines:
-        if "OUTCOME" in ln or "rates:" in ln or "slow (machine busy)" in ln:
+        if "OUTCOME" in ln or re.search(r"\] +(rates\b.*?:|time: )", ln) or "slow (machine busy)" in ln:
             print("  " + ln.split("] ", 1)[-1].strip())
     cpu = sampler.percent(t_ready, t_done)
     print("\nprocess              CPU % of a core   budget")
@@ -200,15 +206,21 @@ def main() -> int:
 
     span: dict[str, list[int]] = {}
     periods: list[float] = []
-    for m in iter_messages(log):  # the channel rates over the handover window (log times are wall clock)
+    phases: list[tuple[int, int]] = []
+    for m in iter_messages(log):  # the channel rates over the handover window, in the log's (the run's) time
         if m.channel.endswith("/json"):
             continue
         span.setdefault(m.channel, []).append(m.log_time_ns)
         if m.channel == "GRASP_STATE" and m.msg is not None and m.msg.loop_period_us > 0:
             periods.append(m.msg.loop_period_us)
-    wall_offset = time.time() - time.monotonic()
-    lo, hi = (t_ready + wall_offset) * 1e9, (t_done + wall_offset) * 1e9
-    print("\nchannel              Hz (handover)   must carry")
+        if m.channel == "HANDOVER_STATUS" and m.msg is not None:
+            phases.append((m.log_time_ns, m.msg.phase))
+    S = msgs.handover_status_t
+    starts = [t for t, ph in phases if ph == S.APPROACH]
+    ends = [t for t, ph in phases if ph in (S.DONE, S.ABORTED) and starts and t > starts[0]]
+    lo = starts[0] if starts else 0
+    hi = ends[0] if ends else (phases[-1][0] if phases else 0)
+    print("\nchannel              Hz (handover, run time)   must carry")
     for ch in sorted(span, key=lambda c: -len(span[c])):
         ts = np.asarray(span[ch])
         w = ts[(ts >= lo) & (ts <= hi)]
