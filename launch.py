@@ -24,7 +24,7 @@ from gentlegrasp.comms import clock
 from gentlegrasp.comms.bus import Bus, BusError
 from gentlegrasp.comms.channels import HANDOVER_STATUS, SIM_EVENT
 from gentlegrasp.system import pace
-from gentlegrasp.system.profile import ProfileError, hosts, load_profile, restrict_after
+from gentlegrasp.system.profile import Profile, ProfileError, hosts, load_profile, restrict_after
 from gentlegrasp.system.supervisor import Supervisor
 
 ROOT = Path(__file__).resolve().parent
@@ -142,18 +142,30 @@ def rates_line(sup: Supervisor) -> str:
     return f"rates{at}: " + ("; ".join(parts) if parts else "none reported")
 
 
-def run_time_scale(profile_vars: dict[str, str], variables: dict[str, str], hosts_n: int) -> tuple[float, str]:
-    """The run's time scale (run seconds per wall second) from the profile's `time_scale` ("auto": probe
-    this machine) and what to say about it. Only a simulated profile on one host has a time scale."""
-    if "time_scale" not in variables:
+def run_time_scale(profile: Profile, variables: dict[str, str], hosts_n: int) -> tuple[float, str]:
+    """The run's time scale (run seconds per wall second) and what to say about it: the clock this
+    launch.py inherited (started by a slowed run or test session), else the profile's `time_scale`
+    ("auto": probe this machine). A profile of real devices (`real_time = true`) runs in real time."""
+    asked = pace.parse_scale(variables["time_scale"]) if "time_scale" in variables else 1.0
+    if clock.scale != 1.0:  # keep the clock of the process that started this one
+        inherited = clock.scale
+        if profile.real_time:
+            raise ValueError(f"profile {profile.name} runs real devices in real time, and this launch.py "
+                             f"inherits a run clock at {inherited:g}x ({clock.ENV_SCALE})")
+        explicit = variables.get("time_scale", "auto") != profile.vars.get("time_scale", "auto")  # a --set
+        if explicit and asked is not None and asked != inherited:
+            raise ValueError(f"this launch.py inherits a run clock at {inherited:g}x ({clock.ENV_SCALE}); "
+                             f"it cannot run at {asked:g}x")
+        return inherited, f"time: {inherited:g}x real time, the clock of the process that started launch.py"
+    if asked == 1.0:
         return 1.0, ""
-    s = pace.parse_scale(variables["time_scale"])
-    if "time_scale" not in profile_vars and s != 1.0:
-        raise ValueError("this profile runs in real time (it has no time_scale: real hardware cannot be slowed)")
-    if hosts_n > 1 and s != 1.0:
+    if "time_scale" not in profile.vars or profile.real_time:
+        raise ValueError(f"profile {profile.name} runs in real time (it has no time_scale; real devices "
+                         "cannot be slowed)")
+    if hosts_n > 1:
         raise ValueError("a profile spread over several hosts runs in real time: set time_scale = \"1\"")
-    if s is not None:
-        return s, f"time: {s:g}x real time (time_scale={variables['time_scale']})" if s != 1.0 else ""
+    if asked is not None:
+        return asked, f"time: {asked:g}x real time (time_scale={variables['time_scale']})"
     us = pace.probe_us()
     s = pace.choose_scale(us)
     if s == 1.0:
@@ -210,11 +222,11 @@ def main(argv: list[str] | None = None) -> int:
         variables[k] = v
 
     try:
-        scale, scale_note = run_time_scale(profile.vars, variables, len(placed))
+        scale, scale_note = run_time_scale(profile, variables, len(placed))
     except ValueError as exc:
         print(f"launch: time_scale: {exc}", file=sys.stderr)
         return 2
-    if scale != 1.0:  # every process of the run keeps the same run time, this one too (comms/clock.py)
+    if scale != clock.scale:  # every process of the run keeps the same run time, this one too (comms/clock.py)
         epoch = clock.wall_time_ns()
         os.environ.update(clock.environment(scale, epoch))
         clock.install(scale, epoch)

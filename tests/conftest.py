@@ -13,7 +13,9 @@ from pathlib import Path
 
 import pytest
 
+from gentlegrasp.comms import clock
 from gentlegrasp.comms.channels import GROUPS
+from gentlegrasp.system import pace
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -27,6 +29,40 @@ def _port_block() -> tuple[int, int]:
     except (OSError, ValueError, IndexError):
         low = 32768
     return 10000, max(10001, min(low, 65536))
+
+
+TEST_SCALE_ENV = "GENTLEGRASP_TEST_TIME_SCALE"
+
+
+def _session_clock() -> str:
+    """On a machine too slow for the simulated system in real time, the whole session runs on one run
+    clock (docs/decisions/0009): this process and every process a test starts, launch.py's runs
+    included, so that a test's deadlines, the system's rates and every utime keep one time.
+    GENTLEGRASP_TEST_TIME_SCALE=S sets the scale (1: real time); otherwise the machine's probe picks it."""
+    if clock.scale != 1.0:
+        return f"run clock: {clock.scale:g}x real time (inherited)"
+    text = os.environ.get(TEST_SCALE_ENV, "auto")
+    try:
+        s = pace.parse_scale(text)
+    except ValueError as exc:
+        raise pytest.UsageError(f"{TEST_SCALE_ENV}: {exc}") from None
+    note = f"{TEST_SCALE_ENV}={text}"
+    if s is None:
+        us = pace.probe_us()
+        s, note = pace.choose_scale(us), f"this machine's probe {us:.0f} us"
+    if s == 1.0:
+        return f"run clock: real time ({note})"
+    epoch = clock.wall_time_ns()
+    os.environ.update(clock.environment(s, epoch))
+    clock.install(s, epoch)
+    return f"run clock: {s:g}x real time ({note})"
+
+
+SESSION_CLOCK = _session_clock()
+
+
+def pytest_report_header() -> str:
+    return SESSION_CLOCK
 
 
 _lo, _hi = _port_block()

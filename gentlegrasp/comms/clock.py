@@ -83,14 +83,16 @@ def install(new_scale: float, new_epoch_ns: int) -> None:
     def event_wait(self: threading.Event, timeout: float | None = None) -> bool:
         return _wall_event_wait(self, None if timeout is None else timeout / scale)
 
-    time.time_ns = time_ns
-    time.time = lambda: time_ns() / 1e9
-    time.monotonic = monotonic
-    time.monotonic_ns = lambda: int(monotonic() * 1e9)
-    time.perf_counter = perf_counter
-    time.perf_counter_ns = lambda: int(perf_counter() * 1e9)
-    time.sleep = sleep
-    select.select = select_
+    # As staticmethods (callable since Python 3.10): a library that keeps one as a class attribute
+    # (pyserial's Timeout.TIME = time.monotonic) calls it without a self, as it would the builtin.
+    time.time_ns = staticmethod(time_ns)
+    time.time = staticmethod(lambda: time_ns() / 1e9)
+    time.monotonic = staticmethod(monotonic)
+    time.monotonic_ns = staticmethod(lambda: int(monotonic() * 1e9))
+    time.perf_counter = staticmethod(perf_counter)
+    time.perf_counter_ns = staticmethod(lambda: int(perf_counter() * 1e9))
+    time.sleep = staticmethod(sleep)
+    select.select = staticmethod(select_)
     threading.Event.wait = event_wait  # type: ignore[method-assign]
 
 

@@ -60,6 +60,7 @@ class Profile:
     release_wait_s: float = 1.0
     release_before_priority: int = 0  # the hand is released before stopping processes at/above this
     stop_when: str = ""  # "" = run until stopped, "handover_done" = stop after one handover
+    real_time: bool = False  # real hardware: wall time only, never a run clock (docs/decisions/0009)
     processes: list[ProcessSpec] = field(default_factory=list)
     vars: dict[str, str] = field(default_factory=dict)
 
@@ -72,7 +73,7 @@ class Profile:
 
 _PROFILE_KEYS = {
     "name": str, "description": str, "lcm_url": str, "log": str,
-    "release_wait_s": (int, float), "stop_when": str, "release_before_priority": int,
+    "release_wait_s": (int, float), "stop_when": str, "release_before_priority": int, "real_time": bool,
 }
 _PROC_TYPES: dict[str, Any] = {
     "name": str, "cmd": list, "restart": str, "required": bool, "heartbeat": bool,
@@ -151,6 +152,7 @@ def parse_profile(text: str, path: str = "<profile>") -> Profile:
         prof.release_before_priority = head["release_before_priority"]
     if "release_wait_s" in head:
         prof.release_wait_s = float(head["release_wait_s"])
+    prof.real_time = bool(head.get("real_time", False))
     if prof.stop_when not in ("", "handover_done"):
         raise ProfileError(path, loc.line("stop_when"), "profile.stop_when", "must be '' or 'handover_done'")
     prof.vars = {str(k): str(v) for k, v in data.get("vars", {}).items()}

@@ -7,7 +7,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -50,7 +49,7 @@ def test_a_slowed_process_reads_and_waits_in_run_time() -> None:
     expect_us = (epoch + (out["wall_ns"] - epoch) * 0.25) / 1000
     assert out["utime"] == pytest.approx(expect_us, abs=5_000)
     assert out["run_ns_of_wall"] == epoch + int((out["wall_ns"] - epoch) * 0.25)
-    assert out["utime"] < time.time_ns() / 1000 - 7e6  # 10 s of wall since the epoch are 2.5 s of run time
+    assert out["utime"] < clock.wall_time_ns() / 1000 - 7e6  # 10 s of wall since the epoch are 2.5 s of run time
 
 
 def test_two_processes_of_one_run_agree_on_its_time() -> None:
@@ -81,7 +80,8 @@ def test_without_a_run_clock_the_time_module_is_untouched() -> None:
     ({clock.ENV_SCALE: "2", clock.ENV_EPOCH: "1"}, "a time scale is in"),
 ])
 def test_a_bad_run_clock_stops_the_process_with_its_name(env: dict[str, str], says: str) -> None:
-    r = subprocess.run([sys.executable, "-c", "import gentlegrasp"], env={**os.environ, **env},
+    base = {k: v for k, v in os.environ.items() if k not in (clock.ENV_SCALE, clock.ENV_EPOCH)}
+    r = subprocess.run([sys.executable, "-c", "import gentlegrasp"], env={**base, **env},
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and says in r.stderr
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp.comms import clock
 from gentlegrasp.comms.bus import Bus
 from gentlegrasp.comms.channels import ESTOP, HEARTBEAT, PROCESS_TABLE
 from gentlegrasp.system.profile import ProfileError, load_profile, parse_profile
@@ -229,6 +230,8 @@ def test_duration_only_without_and_list(tmp_path: Path, lcm_url: str) -> None:
 def test_a_simulated_run_goes_slower_than_real_time_when_told_and_hardware_never(tmp_path: Path, lcm_url: str) -> None:
     """A profile with a time_scale runs its processes on run time (--duration is run time too);
     one without (real hardware), or spread over several hosts, refuses a scale before starting anything."""
+    if clock.scale != 1.0:
+        pytest.skip(f"the session runs on a {clock.scale:g}x run clock, which launch.py keeps (tests/conftest.py)")
     prof = tmp_path / "p.toml"
     prof.write_text(PROFILE + '\n[vars]\ntime_scale = "1"\n')
     env = dict(os.environ, LCM_DEFAULT_URL=lcm_url)
@@ -239,10 +242,29 @@ def test_a_simulated_run_goes_slower_than_real_time_when_told_and_hardware_never
     assert r.returncode == 0, r.stdout + r.stderr
     assert 2.0 <= time.monotonic() - t0 < 20  # 1 s of run time at half speed
     assert "time: 0.5x real time (time_scale=0.5)" in r.stdout
-    for profile, says in ((ROOT / "profiles" / "hardware.toml", "real hardware cannot be slowed"),
+    for profile, says in ((ROOT / "profiles" / "hardware.toml", "real devices cannot be slowed"),
                           (ROOT / "profiles" / "sim-multihost.toml", "several hosts"),
                           (prof, "'auto' or a number")):
         value = "fast" if profile == prof else "0.5"
+        r = subprocess.run([sys.executable, "launch.py", "--profile", str(profile), "--set", f"time_scale={value}",
+                            "--duration", "0"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+        assert r.returncode == 2 and says in r.stderr, (profile, r.stdout, r.stderr)
+
+
+def test_a_launch_started_on_a_run_clock_keeps_it(tmp_path: Path, lcm_url: str) -> None:
+    """A slowed test session starts launch.py with its clock in the environment: the run keeps that
+    clock (no probe, no new epoch), refuses another scale, and a profile of real devices refuses it."""
+    prof = tmp_path / "p.toml"
+    prof.write_text(PROFILE + '\n[vars]\ntime_scale = "auto"\n')
+    env = dict(os.environ, LCM_DEFAULT_URL=lcm_url, **clock.environment(0.5, clock.wall_time_ns()))
+    t0 = clock.wall_monotonic()
+    r = subprocess.run([sys.executable, "launch.py", "--profile", str(prof), "--only", "steady", "--duration", "1.0",
+                        "--no-colour"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert 2.0 <= clock.wall_monotonic() - t0 < 20
+    assert "time: 0.5x real time, the clock of the process that started launch.py" in r.stdout
+    for profile, value, says in ((prof, "0.75", "cannot run at 0.75x"),
+                                 (ROOT / "profiles" / "hardware.toml", "1", "runs real devices in real time")):
         r = subprocess.run([sys.executable, "launch.py", "--profile", str(profile), "--set", f"time_scale={value}",
                             "--duration", "0"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
         assert r.returncode == 2 and says in r.stderr, (profile, r.stdout, r.stderr)

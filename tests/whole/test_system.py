@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from gentlegrasp.comms import channels
+from gentlegrasp.comms import channels, clock
 from gentlegrasp.logs import iter_messages
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -55,6 +55,8 @@ def test_a_handover_slower_than_real_time_keeps_its_timing_in_run_time(tmp_path:
     half speed. Every process keeps the run's clock: the log's times (the kernel's arrival stamps) agree
     with the senders' utimes, the hand loop runs at its rate in run time, and the run took twice the
     wall time its log spans."""
+    if clock.scale != 1.0:
+        pytest.skip(f"the session runs on a {clock.scale:g}x run clock, which launch.py keeps (tests/conftest.py)")
     log = tmp_path / "run.mcap"
     t0 = time.monotonic()
     r = subprocess.run(
