@@ -394,10 +394,12 @@ def test_world_kill_nothing_moves_on_stale_data(sc: Scenario) -> None:
     v = sc.view
     hb = [h for t, h in v.heartbeats if h.name == "hand_driver" and x.t0 <= t <= x.t1 + 5]
     assert any(h.state == msgs.heartbeat_t.FAULT and "link lost" in h.detail for h in hb), [h.detail for h in hb]
-    g = LogView.window(v.grasp, x.t0 + 0.15, x.t1)
-    assert len(g) and np.mean(np.isin(g[:, 3], STALE_CODES)) > 0.9
     back = LogView.window(v.hand, x.t0 + 0.2, x.t1 + 5.0)
     assert len(back), "the driver never reconnected to the restarted world"
+    # the outage: until the restarted world's hand answers (its process may be back sooner, still importing;
+    # on a slowed run clock a restart's wall-bound start-up takes less run time)
+    g = LogView.window(v.grasp, x.t0 + 0.15, max(x.t1, back[0, 0]))
+    assert len(g) and np.mean(np.isin(g[:, 3], STALE_CODES)) > 0.9
     first = back[:200]
     report("world-restart", down_s=round(x.t1 - x.t0, 3), first_pos=first[:3, 1].tolist(),
            first_refs=first[:3, 3].tolist())
