@@ -144,8 +144,9 @@ def rates_line(sup: Supervisor) -> str:
 
 def run_time_scale(profile: Profile, variables: dict[str, str], hosts_n: int) -> tuple[float, str]:
     """The run's time scale (run seconds per wall second) and what to say about it: the clock this
-    launch.py inherited (started by a slowed run or test session), else the profile's `time_scale`
-    ("auto": probe this machine). A profile of real devices (`real_time = true`) runs in real time."""
+    launch.py inherited (started by a slowed run or test session; an inherited scale of 1 only stands
+    for "auto"), else the profile's `time_scale` ("auto": probe this machine). A profile of real
+    devices (`real_time = true`) runs in real time."""
     asked = pace.parse_scale(variables["time_scale"]) if "time_scale" in variables else 1.0
     if clock.scale != 1.0:  # keep the clock of the process that started this one
         inherited = clock.scale
@@ -157,6 +158,8 @@ def run_time_scale(profile: Profile, variables: dict[str, str], hosts_n: int) ->
             raise ValueError(f"this launch.py inherits a run clock at {inherited:g}x ({clock.ENV_SCALE}); "
                              f"it cannot run at {asked:g}x")
         return inherited, f"time: {inherited:g}x real time, the clock of the process that started launch.py"
+    if asked is None and os.environ.get(clock.ENV_SCALE):  # the parent (a test session) chose real time
+        asked = 1.0
     if asked == 1.0:
         return 1.0, ""
     if "time_scale" not in profile.vars or profile.real_time:

@@ -50,7 +50,8 @@ def _session_clock() -> str:
     if s is None:
         us = pace.probe_us()
         s, note = pace.choose_scale(us), f"this machine's probe {us:.0f} us"
-    if s == 1.0:
+    if s == 1.0:  # and so for every run a test starts: launch.py does not probe a machine a test keeps busy
+        os.environ[clock.ENV_SCALE] = "1"
         return f"run clock: real time ({note})"
     epoch = clock.wall_time_ns()
     os.environ.update(clock.environment(s, epoch))
