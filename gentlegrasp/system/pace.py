@@ -17,9 +17,8 @@ import time
 
 import numpy as np
 
-# The probe's time (us per round, the best of three windows) on a machine where the simulated system
-# keeps real time with a margin: docs/perf-system.md gives the machine and the command. A machine
-# measuring up to this keeps real time.
+# The probe's time (us per round, the best of five windows) up to which the simulated system keeps real
+# time: the 2-core Xeon VM of docs/perf-system.md measures 232-268 us and keeps it, at its limit.
 REFERENCE_US = 290.0
 SCALES = (1.0, 0.75, 0.5, 0.33, 0.25, 0.2, 0.15, 0.1)  # run seconds per wall second, in steps
 HEADROOM = 0.8  # a slowed run asks for at most this share of what the reference machine gives real time
@@ -36,7 +35,7 @@ def _round(v: np.ndarray, acc: float) -> float:
     return acc + len(d)
 
 
-def probe_us(window_s: float = 0.1, windows: int = 3) -> float:
+def probe_us(window_s: float = 0.1, windows: int = 5) -> float:
     """The machine's time for one round of work, in us: the best of `windows` windows of `window_s`
     each (a window's mean counts the CPU that other work takes; the best skips a one-off stall)."""
     v = np.arange(6, dtype=float)
