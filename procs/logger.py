@@ -180,7 +180,8 @@ def add_copies_command(args: argparse.Namespace, files: list[Path]) -> str:
     cmd = ["python", "tools/add_copies.py", *([] if args.json else ["--no-json"]),
            *([] if args.foxglove else ["--no-foxglove"]),
            *(["--json-exclude", args.json_exclude] if args.json_exclude else []),
-           "--json-max-hz", f"{args.json_max_hz:g}", "--compression", args.compression, *map(str, files)]
+           "--json-max-hz", f"{args.json_max_hz:g}", "--compression", args.compression,
+           "--chunk-kb", f"{args.chunk_kb:g}", *map(str, files)]
     return shlex.join(cmd)
 
 

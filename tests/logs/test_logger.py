@@ -438,7 +438,8 @@ def test_a_recording_over_copies_after_max_stays_raw_and_names_the_command(procs
     """A run too long for the copies at the stop (--copies-after-max) keeps its raw recording whole and
     prints the tools/add_copies.py command, which then adds the same copies the stop would have."""
     out = tmp_path / "long.mcap"
-    flags = ("--json", "--json-exclude", "TACTILE_PREVIEW_.*", "--json-max-hz", "20", "--foxglove", "--copies-after")
+    flags = ("--json", "--json-exclude", "TACTILE_PREVIEW_.*", "--json-max-hz", "20", "--foxglove", "--copies-after",
+             "--chunk-kb", "64")
     p = start_logger(procs, out, *flags, "--copies-after-max", "50")
     watch.wait_state(msgs.heartbeat_t.OK, proc=p)
     send_hand_states(lcm_url, 120)
@@ -447,6 +448,7 @@ def test_a_recording_over_copies_after_max_stays_raw_and_names_the_command(procs
     assert "more than --copies-after-max 50" in err
     cmd = err.split("add them with: ", 1)[1].splitlines()[0]
     assert cmd.startswith("python tools/add_copies.py") and str(out) in cmd and "'TACTILE_PREVIEW_.*'" in cmd
+    assert "--chunk-kb 64" in cmd  # the rewrite keeps the recording's chunk size
     raw = recorded(out)
     assert len(raw) == 120
     assert not [m for m in ml.iter_messages(out, include_json=True, on_problem=None)
