@@ -230,9 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"launch: time_scale: {exc}", file=sys.stderr)
         return 2
     if scale != clock.scale:  # every process of the run keeps the same run time, this one too (comms/clock.py)
-        epoch = clock.wall_time_ns()
-        os.environ.update(clock.environment(scale, epoch))
-        clock.install(scale, epoch)
+        clock.start(scale)
 
     url = args.lcm_url or profile.lcm_url or None
     try:

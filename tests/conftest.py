@@ -53,9 +53,7 @@ def _session_clock() -> str:
     if s == 1.0:  # and so for every run a test starts: launch.py does not probe a machine a test keeps busy
         os.environ[clock.ENV_SCALE] = "1"
         return f"run clock: real time ({note})"
-    epoch = clock.wall_time_ns()
-    os.environ.update(clock.environment(s, epoch))
-    clock.install(s, epoch)
+    clock.start(s)
     return f"run clock: {s:g}x real time ({note})"
 
 

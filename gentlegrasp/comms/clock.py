@@ -96,6 +96,14 @@ def install(new_scale: float, new_epoch_ns: int) -> None:
     threading.Event.wait = event_wait  # type: ignore[method-assign]
 
 
+def start(new_scale: float) -> None:
+    """Start a run clock from now: install it in this process and put it in the environment, so the
+    processes this one starts keep the same run time (launch.py, a slowed test session)."""
+    epoch = wall_time_ns()
+    os.environ.update(environment(new_scale, epoch))
+    install(new_scale, epoch)
+
+
 def environment(new_scale: float, new_epoch_ns: int) -> dict[str, str]:
     """The variables that make a child process keep the same run time (read by install_from_env)."""
     return {ENV_SCALE: repr(float(new_scale)), ENV_EPOCH: str(int(new_epoch_ns))}
