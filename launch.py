@@ -169,7 +169,7 @@ def run_time_scale(profile: Profile, variables: dict[str, str], hosts_n: int) ->
         raise ValueError("a profile spread over several hosts runs in real time: set time_scale = \"1\"")
     if asked is not None:
         return asked, f"time: {asked:g}x real time (time_scale={variables['time_scale']})"
-    us = pace.probe_us()
+    us = pace.measure_us()
     s = pace.choose_scale(us)
     if s == 1.0:
         return s, ""

@@ -48,7 +48,7 @@ def _session_clock() -> str:
         raise pytest.UsageError(f"{TEST_SCALE_ENV}: {exc}") from None
     note = f"{TEST_SCALE_ENV}={text}"
     if s is None:
-        us = pace.probe_us()
+        us = pace.measure_us()
         s, note = pace.choose_scale(us), f"this machine's probe {us:.0f} us"
     if s == 1.0:  # and so for every run a test starts: launch.py does not probe a machine a test keeps busy
         os.environ[clock.ENV_SCALE] = "1"

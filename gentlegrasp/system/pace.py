@@ -20,7 +20,7 @@ import numpy as np
 # The probe's time (us per round, the best of five windows) up to which the simulated system keeps real
 # time: the 2-core Xeon VM of docs/perf-system.md measures 232-268 us and keeps it, at its limit.
 REFERENCE_US = 290.0
-SCALES = (1.0, 0.75, 0.5, 0.33, 0.25, 0.2, 0.15, 0.1)  # run seconds per wall second, in steps
+SCALES = (1.0, 0.75, 0.67, 0.5, 0.33, 0.25, 0.2, 0.15, 0.1)  # run seconds per wall second, in steps
 HEADROOM = 0.8  # a slowed run asks for at most this share of what the reference machine gives real time
 ROUND_OPS = 200
 
@@ -56,6 +56,17 @@ def probe_us(window_s: float = 0.1, windows: int = 5) -> float:
     return best
 
 
+def measure_us(confirm: int = 2) -> float:
+    """probe_us(), probed `confirm` more times when it reads slower than the reference, the best kept: a
+    busy moment of a shared host shows in one probe, a slow machine in every one."""
+    best = probe_us()
+    for _ in range(confirm):
+        if best <= REFERENCE_US:
+            break
+        best = min(best, probe_us())
+    return best
+
+
 def choose_scale(measured_us: float, reference_us: float = REFERENCE_US) -> float:
     """The scale for a machine whose probe took `measured_us`: 1 on one at least as fast as the reference,
     else the largest of SCALES that leaves HEADROOM of the CPU that real time takes on the reference
@@ -83,7 +94,7 @@ def parse_scale(text: str) -> float | None:
 
 
 def main() -> int:
-    us = probe_us()
+    us = measure_us()
     s = choose_scale(us)
     print(f"probe {us:.0f} us per round (real time up to {REFERENCE_US:.0f} us): a simulated run would go at "
           f"{s:g}x real time")

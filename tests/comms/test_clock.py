@@ -91,7 +91,8 @@ def test_the_scale_follows_the_machine_speed_in_steps() -> None:
     assert pace.choose_scale(ref * 0.5) == 1.0  # faster than the reference: real time
     assert pace.choose_scale(ref) == 1.0
     assert pace.choose_scale(ref * 1.05) == 0.75  # slower: the headroom, then the step below
-    assert pace.choose_scale(ref * 1.1) == 0.5
+    assert pace.choose_scale(ref * 1.1) == 0.67
+    assert pace.choose_scale(ref * 1.3) == 0.5
     assert pace.choose_scale(ref * 1.6) == 0.5
     assert pace.choose_scale(ref * 2.0) == 0.33
     assert pace.choose_scale(ref * 3.0) == 0.25
@@ -102,3 +103,19 @@ def test_the_scale_follows_the_machine_speed_in_steps() -> None:
         with pytest.raises(ValueError, match="time_scale"):
             pace.parse_scale(bad)
     assert pace.probe_us(window_s=0.02, windows=2) > 0
+
+
+def test_a_slow_probe_is_confirmed_before_a_run_is_slowed(monkeypatch: pytest.MonkeyPatch) -> None:
+    ref = pace.REFERENCE_US
+    readings: list[float] = []
+
+    def fake(*_a: object, **_k: object) -> float:
+        return readings.pop(0)
+
+    monkeypatch.setattr(pace, "probe_us", fake)
+    readings[:] = [ref * 0.9, ref * 5]
+    assert pace.measure_us() == ref * 0.9 and readings == [ref * 5]  # fast at once: one probe
+    readings[:] = [ref * 1.3, ref * 0.95, ref * 5]
+    assert pace.measure_us() == ref * 0.95 and readings == [ref * 5]  # a busy moment, then real time
+    readings[:] = [ref * 2.1, ref * 2.0, ref * 2.2, ref * 0.5]
+    assert pace.measure_us() == ref * 2.0 and readings == [ref * 0.5]  # slow three times: slow
