@@ -38,6 +38,7 @@ from gentlegrasp.node.runtime import die_with_parent
 from gentlegrasp.sim import experiment as ex
 from gentlegrasp.sim.model import MODELS
 from gentlegrasp.sim.objects import CATEGORIES, ObjectSpec, load_objects, object_by_id
+from gentlegrasp.system import pace
 from gentlegrasp.system.hostinfo import cpu_model
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -146,9 +147,9 @@ def netns_prefix() -> list[str]:
 
 
 def run_live_trial(spec: ObjectSpec, k: int, seed: int, experiment: str, out_dir: Path, timeout_s: float,
-                   prefix: list[str], model: str, controller: str) -> ex.TrialResult:
+                   prefix: list[str], model: str, controller: str, time_scale: str = "") -> ex.TrialResult:
     """One launch.py run (one handover) of this simulation model and grasp controller, and its score from
-    the MCAP log."""
+    the MCAP log. time_scale: the run's clock (launch.py's time_scale; "": the profile's)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     log = out_dir / f"obj{spec.id:02d}-t{k}-s{seed}-{model}-{controller}.mcap"
     txt = log.with_suffix(".log")
@@ -157,6 +158,8 @@ def run_live_trial(spec: ObjectSpec, k: int, seed: int, experiment: str, out_dir
             p.unlink()
     cmd = [*prefix, sys.executable, str(ROOT / "launch.py"), "--set", f"object={spec.id}", "--set", f"seed={seed}",
            "--set", f"model={model}", "--set", f"controller={controller}", "--log", str(log), "--no-colour"]
+    if time_scale:
+        cmd += ["--set", f"time_scale={time_scale}"]
     t0 = time.perf_counter()
     with open(txt, "w") as fh:
         try:
@@ -321,7 +324,7 @@ def _slip_mm(events: list[tuple]) -> float:
 
 
 def run_live(experiment: str, specs: list[ObjectSpec], trials: int, seed: int, out: Path,
-             timeout_s: float, model: str, controllers: tuple[str, ...]) -> list[ex.TrialResult]:
+             timeout_s: float, model: str, controllers: tuple[str, ...], time_scale: str = "") -> list[ex.TrialResult]:
     """Every trial through the whole process system, once per controller on the same trial seeds."""
     prefix = netns_prefix()
     work = [(c, s, k) for c in controllers for s in specs for k in range(trials)]
@@ -329,7 +332,7 @@ def run_live(experiment: str, specs: list[ObjectSpec], trials: int, seed: int, o
     res = []
     for c, s, k in work:
         r = run_live_trial(s, k, ex.trial_seed(seed, s.id, k), experiment, out / "live", timeout_s, prefix,
-                           model, c)
+                           model, c, time_scale)
         res.append(r)
         bar.step(f"#{s.id} {c} {r.outcome}")
     return res
@@ -820,6 +823,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="tactile capture -> controller latency, mean (default: the model's sensor path)")
     ap.add_argument("--hold-s", type=float, default=None, help="exp1: hold after stable")
     ap.add_argument("--live-timeout", type=float, default=240.0, help="live: seconds per launch.py run")
+    ap.add_argument("--time-scale", default="",
+                    help="live: the run clock, run seconds per wall second (launch.py's time_scale: auto, 1 for "
+                         "real time, 0.5 for half speed; default: the profile's)")
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--replot", action="store_true", help="only re-make the figures from --out's trials.csv")
     a = ap.parse_args(argv)
@@ -832,6 +838,13 @@ def main(argv: list[str] | None = None) -> int:
     if a.mode == "live" and (a.latency_ms is not None or a.hold_s is not None):
         ap.error("--latency-ms and --hold-s set the batch rig; a live run has its own sensor path and hold "
                  "(the model's, and the executive's)")
+    if a.time_scale:
+        if a.mode != "live":
+            ap.error("--time-scale sets a live run's clock; a batch trial runs as fast as it can")
+        try:
+            pace.parse_scale(a.time_scale)
+        except ValueError as exc:
+            ap.error(f"--time-scale: {exc}")
     out = Path(a.out)
     if a.replot:
         res = [r for r in load_results(out) if r.experiment == a.experiment]
@@ -852,7 +865,8 @@ def main(argv: list[str] | None = None) -> int:
         results = run_batch(a.experiment, specs, a.trials, a.seed, a.jobs, cfg, controllers=controllers)
     else:
         try:
-            results = run_live(a.experiment, specs, a.trials, a.seed, out, a.live_timeout, a.model, controllers)
+            results = run_live(a.experiment, specs, a.trials, a.seed, out, a.live_timeout, a.model, controllers,
+                               a.time_scale)
         except LiveUnavailable as exc:
             print(f"experiment: live mode unavailable: {exc}", file=sys.stderr)
             return 2

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gentlegrasp.comms import clock
 from gentlegrasp.grasp.control import ControllerConfig
 from gentlegrasp.sim import experiment as ex
 from gentlegrasp.sim.objects import object_by_id
@@ -322,10 +323,13 @@ def test_a_live_trial_runs_the_model_and_controller_asked_for(tmp_path, monkeypa
 
     monkeypatch.setattr(tool.subprocess, "run", fake_run)
     with pytest.raises(RuntimeError, match="wrote no log"):
-        tool.run_live_trial(object_by_id(20), 0, 7, "exp2", tmp_path, 1.0, [], "calibrated", "slip")
+        tool.run_live_trial(object_by_id(20), 0, 7, "exp2", tmp_path, 1.0, [], "calibrated", "slip", "0.5")
     cmd = seen[0]
     sets = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--set"]
-    assert {"object=20", "seed=7", "model=calibrated", "controller=slip"} <= set(sets)
+    assert {"object=20", "seed=7", "model=calibrated", "controller=slip", "time_scale=0.5"} <= set(sets)
+    for bad in (["--mode", "live", "--time-scale", "fast"], ["--time-scale", "0.5"]):  # batch has no clock
+        with pytest.raises(SystemExit):
+            tool.main(["exp2", "--objects", "20", "--trials", "1", "--out", str(tmp_path), *bad])
     with pytest.raises(SystemExit):  # the batch rig's knobs mean nothing to a live run
         tool.main(["exp2", "--mode", "live", "--objects", "20", "--trials", "1", "--out", str(tmp_path),
                    "--latency-ms", "30"])
@@ -341,9 +345,15 @@ def test_live_trial_agrees_with_batch(tmp_path, controller):
         pytest.skip(f"this machine cannot make a private network namespace for the live system: {exc}")
     spec = object_by_id(28)
     seed = ex.trial_seed(1, 28, 0)
-    live = tool.run_live_trial(spec, 0, seed, "exp2", tmp_path, 300.0, prefix, "ideal", controller)
+    # The live system at half speed, unless the session's clock is slower still: what is compared is the
+    # system's computation against the batch model's, not whether this machine keeps real time at that
+    # moment (bench_system and the whole-system tests check the rates).
+    scale = "0.5" if clock.scale == 1.0 else ""
+    live = tool.run_live_trial(spec, 0, seed, "exp2", tmp_path, 300.0, prefix, "ideal", controller, scale)
     batch = ex.run_exp2(spec, seed, cfg=ex.TrialConfig(model="ideal", grasp=controller))
     assert live.controller == batch.controller == controller  # the live log shows which controller ran
+    said = "".join(p.read_text() for p in tmp_path.glob("*.log"))
+    assert not scale or "time: 0.5x real time" in said  # the run went on the clock asked for
     # docs/experiments.md: same placement and outcome, settle within 0.15 s, PMC within 10 mA (two batch
     # runs of one placement differ by <= 0.04 s and 1 mA; five live runs by -0.11..+0.08 s, their hand link
     # at 250-350 round trips/s against batch's 1 kHz); live_health says whether live kept real time
