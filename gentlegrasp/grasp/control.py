@@ -25,6 +25,7 @@ Control law (docs/controller.md has the full derivation and the paper's values b
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -201,6 +202,16 @@ def _fresh(utime: int, now: int, stale_s: float, tol_s: float) -> bool:
     return -tol_s <= age <= stale_s
 
 
+def readings(deformation: Sequence[float]) -> list[float]:
+    """The cycle's Delta_n as the PI uses them: a missing (non-finite) reading counts 0."""
+    return [d if math.isfinite(d) else 0.0 for d in deformation]
+
+
+def mean_deformation(deformation: Sequence[float]) -> float:
+    """mu, the PI's feedback: the mean of readings() over all five fingers."""
+    return sum(readings(deformation)) / N_FINGERS
+
+
 class GraspController:
     """One grasp controller. step() once per cycle; the same inputs always give the same outputs."""
 
@@ -266,7 +277,7 @@ class GraspController:
         dt = 0.0 if s.last_utime is None else min(max((now - s.last_utime) * 1e-6, 0.0), c.max_dt_s)
         s.last_utime = now
 
-        defs = [d if math.isfinite(d) else 0.0 for d in x.deformation]
+        defs = readings(x.deformation)
         mu = sum(defs) / N_FINGERS
         eps = 1 if any(d > c.contact_threshold for d in defs) else 0
         sp = c.setpoint if x.setpoint is None else x.setpoint

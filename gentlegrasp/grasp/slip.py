@@ -59,6 +59,7 @@ from .control import (
     GraspController,
     add_dataclass_flags,
     dataclass_from_flags,
+    mean_deformation,
 )
 
 GUARD_OK, GUARD_STALE_SHEAR, GUARD_CURRENT_CAP, GUARD_TIGHTEN_CAP = 0, 1, 2, 3
@@ -142,11 +143,6 @@ class _SlipState:
     limit_settle_s: float = -1.0  # first contact -> closure limit, once it made the grasp stable
 
 
-def _mean_deformation(x: ControlInputs) -> float:
-    """mu of the cycle's readings as the PI forms it (a missing reading counts 0)."""
-    return sum(d if math.isfinite(d) else 0.0 for d in x.deformation) / N_FINGERS
-
-
 def _fresh(u: int, now: int, stale_s: float) -> bool:
     return u > 0 and -0.02 <= (now - u) * 1e-6 <= stale_s
 
@@ -214,7 +210,7 @@ class SlipController:
             # A slip raise with no load and mu over the band, no flag for a while: a false alarm (the
             # skin, not the object, moved). It eases at the load's rate, so a quiet grip goes back to gentle.
             if (s.slip_ticks > 0.0 and load <= 0.0 and (now - s.flag_utime) * 1e-6 >= c.closure_stable_s
-                    and _mean_deformation(x) > base_sp * (1.0 + self.cfg.band_frac)):
+                    and mean_deformation(x.deformation) > base_sp * (1.0 + self.cfg.band_frac)):
                 s.slip_ticks = max(0.0, s.slip_ticks - c.floor_fall_per_s * dt)
             target = c.load_ticks_per_pitch * load
             s.load_ticks = target if target > s.load_ticks else max(target, s.load_ticks - c.floor_fall_per_s * dt)
