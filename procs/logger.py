@@ -24,7 +24,7 @@ from pathlib import Path
 import gentlegrasp_msgs as msgs
 from gentlegrasp import logs
 from gentlegrasp.comms.bus import Bus, BusError, resolve_url, with_recv_buffer
-from gentlegrasp.logs.copies import COMPRESSIONS, CopyPolicy, add_copies_to_series
+from gentlegrasp.logs.copies import CopyPolicy, add_copies_to_series, add_copy_flags
 from gentlegrasp.logs.recorder import Recorder
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
 
@@ -52,21 +52,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "prints the tools/add_copies.py command that adds them; the rewrite takes ~60,000 "
                          "messages a second on a 2-core VM, and a stop far longer would outlast the supervisor's "
                          "stop timeout (default %(default)s)")
-    ap.add_argument("--json-exclude", default=None, metavar="REGEX",
-                    help="channels recorded raw only, without a JSON copy (e.g. 'TACTILE_PREVIEW_.*')")
-    ap.add_argument("--json-max-hz", type=float, default=50.0, metavar="HZ",
-                    help="at most this many JSON copies per second of each channel (0 = every message); the raw "
-                         "messages are always recorded at full rate")
+    add_copy_flags(ap, chunk_note=": a chunk also ends at every flush (--flush-s), so at the system's rates "
+                                  "this limit is rarely reached")
     ap.add_argument("--rotate-mb", type=float, default=None, help="start a new file after N MB")
     ap.add_argument("--rotate-s", type=float, default=None, help="start a new file after S seconds")
-    ap.add_argument("--chunk-kb", type=float, default=1024,
-                    help="MCAP chunk size limit, KB: a chunk also ends at every flush (--flush-s), so at the "
-                    "system's rates this limit is rarely reached. Each chunk holds ~2.5 KB of memory until the "
-                    "file closes (its summary index): fewer, larger chunks hold less (docs/logging.md, Memory)")
     ap.add_argument("--flush-s", type=float, default=0.25,
                     help="hand the open chunk to the OS at least this often (bounds SIGKILL loss)")
     ap.add_argument("--fsync", action="store_true", help="fsync at every flush (power-loss safety)")
-    ap.add_argument("--compression", choices=COMPRESSIONS, default="zstd")
     ap.add_argument("--channels", default=".*", help="LCM channel regex to record (default all)")
     ap.add_argument("--exclude", default=None, help="regex of channels not to record")
     ap.add_argument("--max-queue-mb", type=float, default=256,

@@ -17,7 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from gentlegrasp.logs.copies import COMPRESSIONS, CopyPolicy, add_copies_to_series
+from gentlegrasp.logs.copies import CopyPolicy, add_copies_to_series, add_copy_flags
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,11 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("files", nargs="+", type=Path, help="MCAP files, a series in order")
     ap.add_argument("--json", action=argparse.BooleanOptionalAction, default=True, help="the JSON copies")
     ap.add_argument("--foxglove", action=argparse.BooleanOptionalAction, default=True, help="the Foxglove views")
-    ap.add_argument("--json-exclude", default=None, metavar="REGEX", help="channels without a JSON copy")
-    ap.add_argument("--json-max-hz", type=float, default=50.0, metavar="HZ",
-                    help="at most this many JSON copies a second of each channel (0 = every message)")
-    ap.add_argument("--compression", choices=COMPRESSIONS, default="zstd")
-    ap.add_argument("--chunk-kb", type=float, default=1024)
+    add_copy_flags(ap)
     a = ap.parse_args(argv)
     if not (a.json or a.foxglove):
         ap.error("nothing to add: --no-json and --no-foxglove")

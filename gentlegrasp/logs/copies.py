@@ -9,6 +9,7 @@ messages, their log times and sequences unchanged, beside it and renamed over it
 
 from __future__ import annotations
 
+import argparse
 import os
 import re
 import time
@@ -24,6 +25,20 @@ COMPRESSIONS = ("zstd", "lz4", "none")  # the chunk compressions LogWriter write
 
 # META_LOG keys the new writer sets itself (what the file now holds); the source's others are kept
 _OWN_KEYS = ("json", "json_topic_suffix", "foxglove_views")
+
+
+def add_copy_flags(ap: argparse.ArgumentParser, chunk_note: str = "") -> None:
+    """The options that say how a file's copies are made and written: the logger's and
+    tools/add_copies.py's, so that a recording finished later gets the copies the logger would have made."""
+    ap.add_argument("--json-exclude", default=None, metavar="REGEX",
+                    help="channels recorded raw only, without a JSON copy (e.g. 'TACTILE_PREVIEW_.*')")
+    ap.add_argument("--json-max-hz", type=float, default=50.0, metavar="HZ",
+                    help="at most this many JSON copies per second of each channel (0 = every message); the raw "
+                         "messages are always recorded at full rate")
+    ap.add_argument("--compression", choices=COMPRESSIONS, default="zstd")
+    ap.add_argument("--chunk-kb", type=float, default=1024,
+                    help=f"MCAP chunk size limit, KB{chunk_note}. Each chunk holds ~2.5 KB of memory until the "
+                         "file closes (its summary index): fewer, larger chunks hold less (docs/logging.md, Memory)")
 
 
 class CopyPolicy:
