@@ -63,6 +63,15 @@ REF_MAX_TICKS = MAX_CLOSURE_TICKS  # no supported SoftHand closes further (gentl
 ESTOP_ACTIONS = ("hold", "open")
 
 
+def overridden(cfg: Any, what: str, kw: dict[str, Any]) -> Any:
+    """A frozen config dataclass with some fields changed, validated; an unknown name is a ConfigError
+    naming `what` the settings are for."""
+    bad = sorted(set(kw) - {f.name for f in fields(cfg)})
+    if bad:
+        raise ConfigError(f"unknown {what} setting(s): {', '.join(bad)}")
+    return replace(cfg, **kw).validate()
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Every gain and threshold of the controller. Paper values are quoted where the paper has one."""
@@ -131,11 +140,7 @@ class ControllerConfig:
 
     def with_overrides(self, **kw: Any) -> ControllerConfig:
         """A copy with some fields changed (unknown names raise ConfigError), validated."""
-        names = {f.name for f in fields(self)}
-        bad = sorted(set(kw) - names)
-        if bad:
-            raise ConfigError(f"unknown controller setting(s): {', '.join(bad)}")
-        return replace(self, **kw).validate()
+        return overridden(self, "controller", kw)
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,7 @@ with the cycle's grasp_state_t it re-runs exactly (gentlegrasp.grasp.replaycheck
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gentlegrasp_msgs as msgs
@@ -60,6 +60,7 @@ from .control import (
     add_dataclass_flags,
     dataclass_from_flags,
     mean_deformation,
+    overridden,
 )
 
 GUARD_OK, GUARD_STALE_SHEAR, GUARD_CURRENT_CAP, GUARD_TIGHTEN_CAP = 0, 1, 2, 3
@@ -93,11 +94,8 @@ class SlipConfig:
         return self
 
     def with_overrides(self, **kw: Any) -> SlipConfig:
-        names = {f.name for f in fields(self)}
-        bad = sorted(set(kw) - names)
-        if bad:
-            raise ConfigError(f"unknown slip controller setting(s): {', '.join(bad)}")
-        return replace(self, **kw).validate()
+        """A copy with some fields changed (unknown names raise ConfigError), validated."""
+        return overridden(self, "slip controller", kw)
 
 
 @dataclass(frozen=True)
