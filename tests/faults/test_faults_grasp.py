@@ -62,9 +62,10 @@ class Scenario:
     tables: dict = field(default_factory=dict)
 
 
-def _counter(run: SystemRun, name: str, counter: str) -> int | None:
+def _counter(run: SystemRun, name: str, counter: str, since_utime: int = 0) -> int | None:
+    """A process's counter from its newest heartbeat; None if it has sent none since since_utime."""
     hb = run.heartbeats.get(name)
-    if hb is None:
+    if hb is None or hb.utime < since_utime:
         return None
     return dict(zip(hb.counter_names, hb.counter_values, strict=True)).get(counter)
 
@@ -157,8 +158,15 @@ def _run_scenario(tmp: Path) -> Scenario:
         w["garbage burst"].info["after"] = {n: (p.pid, p.restarts) for n, p in run.table.table.items()}
 
         # the logger may still be writing out the burst: a SIGKILL loses its queue (the gap would include
-        # the backlog); wait until it has caught up, as the recovery figure of the burst
-        caught_up = run.reached(lambda: (_counter(run, "logger", "queue") or 0) < 200, 90, "the logger to catch up")
+        # the backlog); wait until it has caught up, as the recovery figure of the burst. Only a heartbeat
+        # sent from now on says so: one from before or during the burst says nothing about after it.
+        since = now_utime()
+
+        def logger_caught_up() -> bool:
+            queue = _counter(run, "logger", "queue", since)
+            return queue is not None and queue < 200
+
+        caught_up = run.reached(logger_caught_up, 90, "the logger to catch up")
         w["garbage burst"].info["logger_caught_up"] = caught_up
         w["garbage burst"].info["logger_caught_up_s"] = round(now_utime() * 1e-6 - w["garbage burst"].t1, 2)
         queue_at_kill = _counter(run, "logger", "queue")
