@@ -20,7 +20,8 @@ import struct
 import sys
 import time
 import tty
-from multiprocessing import Process
+from multiprocessing import Process, Queue
+from typing import Any
 
 GROUP = "239.255.76.67"
 PORT_COMMAND, PORT_STATE = 7701, 7702  # the command and the state, each in its own group (docs/channels.md)
@@ -70,9 +71,10 @@ def controller(rate: float, seconds: float) -> None:
         tx.sendto(grasp_state, (GROUP, PORT_STATE + 10))  # the controller's own state, read only by the logger
 
 
-def driver(slave: str, seconds: float) -> None:
+def driver(slave: str, seconds: float, out: Any) -> None:
     """Woken by a command: write a request to the serial port, wait for the reply, publish the state."""
     _fifo(45)
+    trips: list[float] = []
     rx, tx = _rx(PORT_COMMAND), _tx()
     fd = os.open(slave, os.O_RDWR | os.O_NOCTTY)
     tty.setraw(fd)
@@ -85,10 +87,13 @@ def driver(slave: str, seconds: float) -> None:
                 rx.recv(2048)
         except BlockingIOError:
             pass
+        t0 = time.perf_counter()
         os.write(fd, bytes(12))  # SET_INPUTS and the next request in one write
         if select.select([fd], [], [], 0.01)[0]:
             os.read(fd, 64)
+            trips.append(time.perf_counter() - t0)
         tx.sendto(state, (GROUP, PORT_STATE))
+    out.put(sorted(trips))
 
 
 def world(master: int, rate: float, seconds: float) -> None:
@@ -118,8 +123,9 @@ def main() -> int:
     tty.setraw(master)
     slave = os.ttyname(slave_fd)
     total = args.seconds + 2.0
+    trips_q: Queue = Queue()
     procs = {"world (firmware's part)": Process(target=world, args=(master, args.rate, total)),
-             "hand_driver": Process(target=driver, args=(slave, total)),
+             "hand_driver": Process(target=driver, args=(slave, total, trips_q)),
              "grasp_controller": Process(target=controller, args=(args.rate, total))}
     for p in procs.values():
         p.start()
@@ -129,12 +135,17 @@ def main() -> int:
     time.sleep(args.seconds)
     wall = time.monotonic() - t0
     after = {n: _cpu_s(p.pid) for n, p in procs.items()}
+    trips = trips_q.get(timeout=30.0)
     for p in procs.values():
         p.join()
     print(f"hand loop at {args.rate:g} Hz with no work in it, {wall:.1f} s (% of one core, from /proc):")
     for n in procs:
         print(f"  {n:26s} {100 * (after[n] - before[n]) / wall:6.1f}")
     print(f"  {'total':26s} {100 * sum(after[n] - before[n] for n in procs) / wall:6.1f}")
+    if trips:
+        q = [trips[min(len(trips) - 1, int(f * len(trips)))] * 1e6 for f in (0.5, 0.9, 0.99)]
+        print(f"serial round trip (write to reply read), us: p50 {q[0]:.0f}, p90 {q[1]:.0f}, p99 {q[2]:.0f}, "
+              f"max {trips[-1] * 1e6:.0f} ({len(trips)} round trips)")
     return 0
 
 

@@ -206,6 +206,7 @@ def main() -> int:
 
     span: dict[str, list[int]] = {}
     periods: list[float] = []
+    trips: list[tuple[int, float]] = []  # HAND_STATE: the driver's serial round trip of each cycle
     phases: list[tuple[int, int]] = []
     for m in iter_messages(log):  # the channel rates over the handover window, in the log's (the run's) time
         if m.channel.endswith("/json"):
@@ -213,6 +214,8 @@ def main() -> int:
         span.setdefault(m.channel, []).append(m.log_time_ns)
         if m.channel == "GRASP_STATE" and m.msg is not None and m.msg.loop_period_us > 0:
             periods.append(m.msg.loop_period_us)
+        if m.channel == "HAND_STATE" and m.msg is not None:
+            trips.append((m.log_time_ns, m.msg.round_trip_us))
         if m.channel == "HANDOVER_STATUS" and m.msg is not None:
             phases.append((m.log_time_ns, m.msg.phase))
     S = msgs.handover_status_t
@@ -234,6 +237,12 @@ def main() -> int:
         print(f"\ncontroller loop period us: p50 {np.percentile(p, 50):.0f}, p99 {np.percentile(p, 99):.0f}, "
               f"max {p.max():.0f}; jitter p99 {np.percentile(jit, 99):.0f} us (must be < 1000); "
               f"cycles > 2 ms {(p > 2000).sum()}")
+    rt = np.asarray([us for t, us in trips if lo <= t <= hi])
+    if rt.size:
+        print(f"hand link round trip us (the driver's write to its reply, HAND_STATE): "
+              f"p50 {np.percentile(rt, 50):.0f}, "
+              f"p90 {np.percentile(rt, 90):.0f}, p99 {np.percentile(rt, 99):.0f}, max {rt.max():.0f}; "
+              f"> 1 ms {100 * (rt > 1000).mean():.1f} % (a cycle's round trip over its period loses the cycle)")
     print(f"longest wait of a normal-priority thread for a CPU: {1e3 * probe.worst(t_start, t_ready):.1f} ms "
           f"before the handover, {1e3 * probe.worst(t_ready, t_done):.1f} ms during it (must be < 100)")
     return 0 if proc.returncode == 0 else 1

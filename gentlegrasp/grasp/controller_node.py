@@ -80,7 +80,7 @@ class ControllerNode:
                 bus.subscribe(ch, msgs.tactile_shear_t, self.cache.on_shear)
         self.ctl: GraspController | SlipController = SlipController(cfg, slip_cfg) if slip_cfg else GraspController(cfg)
         self.counters = hb.counters
-        self.counters.update(cycles=0, lagging=0, commands=0, **{v: 0 for v in SAFETY_COUNTERS.values()})
+        self.counters.update(cycles=0, lagging=0, rested=0, commands=0, **{v: 0 for v in SAFETY_COUNTERS.values()})
         self.seq = 0
         self._prev_flags: frozenset[int] = frozenset()
         self._prev_status: tuple[int, int, int, str] | None = None
@@ -147,6 +147,8 @@ class ControllerNode:
             while not stop:
                 period_s = rk.wait()
                 self.step(period_s, rk.cycles, rk.lagging)
+                if rk.cap is not None:
+                    self.counters["rested"] = rk.cap.rests  # duty-cap windows cut short
                 if max_cycles and self.seq >= max_cycles:
                     break
         finally:

@@ -231,7 +231,7 @@ class HandDriver:
         for k in (
             "round_trips", "timeouts", "bad_frames", "reconnects", "commands", "overcurrent_limited",
             "warning_cycles", "stale_hold_cycles", "estop_cycles", "stale_replies", "unexpected_frames",
-            "activations", "resync_hold_cycles", "corrupt_replies", "estop_immediate_writes",
+            "activations", "resync_hold_cycles", "corrupt_replies", "estop_immediate_writes", "rested",
         ):
             self.counters[k] = 0
         self.link = Link(args.port, args.baud, args.device_id, bus, self.counters)
@@ -558,6 +558,7 @@ class HandDriver:
                     continue
             rest = self.cap.rest_until(time.monotonic()) if self.cap else 0.0
             if rest:  # over its share of the core (a slow machine): fewer round trips, reported as the rate
+                self.counters["rested"] = self.cap.rests  # windows cut short
                 self._serve_bus(max(0.0, rest - time.monotonic()))
                 next_t = time.perf_counter()
                 continue
