@@ -72,7 +72,8 @@ def controller(rate: float, seconds: float) -> None:
 
 
 def driver(slave: str, seconds: float, out: Any) -> None:
-    """Woken by a command: write a request to the serial port, wait for the reply, publish the state."""
+    """Woken by a command: write a request to the serial port, wait for the reply, publish the state (the
+    real driver sleeps out its 1 ms period and then reads the bus: the same wake-ups a cycle)."""
     _fifo(45)
     trips: list[float] = []
     rx, tx = _rx(PORT_COMMAND), _tx()
