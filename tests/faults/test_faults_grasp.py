@@ -169,7 +169,7 @@ def _run_scenario(tmp: Path) -> Scenario:
         caught_up = run.reached(logger_caught_up, 90, "the logger to catch up")
         w["garbage burst"].info["logger_caught_up"] = caught_up
         w["garbage burst"].info["logger_caught_up_s"] = round(now_utime() * 1e-6 - w["garbage burst"].t1, 2)
-        queue_at_kill = _counter(run, "logger", "queue")
+        queue_at_kill = _counter(run, "logger", "queue", since)  # None: no heartbeat since the burst
         kill("logger", 1.0)
         w["kill logger"].info["queue_at_kill"] = queue_at_kill
         kill("hand_driver")

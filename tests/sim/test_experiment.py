@@ -355,8 +355,7 @@ def test_live_trial_agrees_with_batch(tmp_path, controller):
     said = "".join(p.read_text() for p in tmp_path.glob("*.log"))
     assert not scale or "time: 0.5x real time" in said  # the run went on the clock asked for
     # docs/experiments.md: same placement and outcome, settle within 0.15 s, PMC within 10 mA (two batch
-    # runs of one placement differ by <= 0.04 s and 1 mA; five live runs by -0.11..+0.08 s, their hand link
-    # at 250-350 round trips/s against batch's 1 kHz); live_health says whether live kept real time
+    # runs of one placement differ by <= 0.04 s and 1 mA); live_health says whether live kept its rates
     why = f"live {live.row()}\nbatch {batch.row()}\nlive system: {live.live_health}"
     assert live.placement == batch.placement, why  # same world seed: the same placement
     assert live.outcome == batch.outcome, why
