@@ -247,7 +247,7 @@ class Recorder:
             pass
 
     def counters(self) -> dict[str, int]:
-        depth = len(self.q)
+        depth = len(self.q) + len(self._batch)  # received and not yet written, the drain under way included
         self.queue_peak = max(self.queue_peak, depth)
         return {
             "received": self.received,
