@@ -125,6 +125,16 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
             log.error("the writer thread has stopped; exiting so that the supervisor restarts the logger")
             hb.set(msgs.heartbeat_t.FAULT, "writer thread stopped")
             return 1
+        if not rec.receiving:
+            log.error("the receive thread has stopped; exiting so that the supervisor restarts the logger")
+            hb.set(msgs.heartbeat_t.FAULT, "receive thread stopped")
+            hb.send()
+            rec.stop()  # what it had received is written out
+            try:
+                writer.close()
+            except logs.LogWriteError as exc:
+                print(f"{args.name}: error: {exc}", file=sys.stderr)
+            return 1
         hb.counters.update(rec.counters())
         now = time.monotonic()
         if rec.dropped != last_dropped:

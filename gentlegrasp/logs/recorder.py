@@ -84,6 +84,12 @@ class Recorder:
         return self._wr.is_alive()
 
     @property
+    def receiving(self) -> bool:
+        """The receive thread runs (until stop() ends it): a logger that no longer receives records nothing
+        while its heartbeat still looks healthy, so procs/logger.py exits for a restart."""
+        return self._rx.is_alive() or self._stop_rx.is_set()
+
+    @property
     def queue_bytes(self) -> int:
         return self.bytes_in - self.bytes_out
 
@@ -136,14 +142,19 @@ class Recorder:
         """Take what has arrived in batches (BATCH_S apart): the socket buffers hold seconds of traffic, and
         reading ~3,000 messages/s one wake-up at a time cost more than recording them."""
         bus = self.bus
-        while not self._stop_rx.is_set():
-            if bus.handle(0.05):
-                bus.drain(100_000)
-                self._commit()
-                self._stop_rx.wait(BATCH_S)
-        bus.drain(1_000_000)
-        self._commit()
-        self._rx_done.set()
+        try:
+            while not self._stop_rx.is_set():
+                if bus.handle(0.05):
+                    bus.drain(100_000)
+                    self._commit()
+                    self._stop_rx.wait(BATCH_S)
+            bus.drain(1_000_000)
+            self._commit()
+        except Exception:
+            log.exception("the receive thread failed")  # the thread ends; the logger sees it not receiving
+            self._commit()
+        finally:
+            self._rx_done.set()
 
     # -- writer thread ------------------------------------------------------------------------
     def _wr_loop(self) -> None:
