@@ -70,6 +70,17 @@ def _counter(run: SystemRun, name: str, counter: str, since_utime: int = 0) -> i
     return dict(zip(hb.counter_names, hb.counter_values, strict=True)).get(counter)
 
 
+def _logger_state(run: SystemRun) -> dict:
+    """The logger's newest heartbeat, in short: kept beside the log, so that a run whose recording ends
+    early tells whether the logger still received and wrote."""
+    hb = run.heartbeats.get("logger")
+    if hb is None:
+        return {}
+    c = dict(zip(hb.counter_names, hb.counter_values, strict=True))
+    keep = ("received", "written", "queue", "dropped", "unknown_dropped", "lost_to_errors", "unexpected_errors")
+    return {"utime": hb.utime, "state": hb.state, "detail": hb.detail, **{k: c.get(k) for k in keep}}
+
+
 def _q_csv(q: np.ndarray) -> str:
     return ",".join(f"{v:.6f}" for v in q)
 
@@ -156,6 +167,7 @@ def _run_scenario(tmp: Path) -> Scenario:
                                     {"sent": sum(sent.values()), "channels": len(sent), "before": before})
         time.sleep(3.0)
         w["garbage burst"].info["after"] = {n: (p.pid, p.restarts) for n, p in run.table.table.items()}
+        w["garbage burst"].info["logger_after"] = _logger_state(run)
 
         # the logger may still be writing out the burst: a SIGKILL loses its queue (the gap would include
         # the backlog); wait until it has caught up, as the recovery figure of the burst. Only a heartbeat
@@ -170,8 +182,10 @@ def _run_scenario(tmp: Path) -> Scenario:
         w["garbage burst"].info["logger_caught_up"] = caught_up
         w["garbage burst"].info["logger_caught_up_s"] = round(now_utime() * 1e-6 - w["garbage burst"].t1, 2)
         queue_at_kill = _counter(run, "logger", "queue", since)  # None: no heartbeat since the burst
+        logger_at_kill = _logger_state(run)
         kill("logger", 1.0)
         w["kill logger"].info["queue_at_kill"] = queue_at_kill
+        w["kill logger"].info["logger_at_kill"] = logger_at_kill
         kill("hand_driver")
         kill("grasp_controller")
         for s in SENSORS:  # each restarted sensor retakes its reference on the held object
@@ -261,9 +275,20 @@ def test_controller_never_closes_on_stale_data(sc: Scenario) -> None:
 def test_sensor_kill_holds_the_grasp(sc: Scenario, sensor: str) -> None:
     x = sc.windows[f"kill {sensor}"]
     v = sc.view
-    _no_closing(v, x.t0 + 0.15, x.t1)  # after the staleness bound (tactile_stale_s 0.1) until it is back
-    g = LogView.window(v.grasp, x.t0 + 0.15, x.t1)
+    # the outage: until the controller takes a frame of the restarted sensor (its process is back sooner,
+    # still importing; a sensor that retook its reference on the held object counts as missing until the
+    # grasp ends), or until the next fault, whichever comes first
+    col = 9 + C.FINGERS.index(sensor.removeprefix("tactile_"))
+    after = LogView.window(v.grasp, x.t0, x.t1 + 60.0)
+    fresh = after[after[:, col] > x.t1]
+    next_fault = min((w.t0 for w in sc.windows.values() if w.t0 > x.t0), default=np.inf)
+    back_at = max(x.t1, min(fresh[0, 0] if len(fresh) else np.inf, next_fault))
+    assert np.isfinite(back_at), f"the controller never took a frame of the restarted {sensor}"
+    _no_closing(v, x.t0 + 0.15, back_at)  # after the staleness bound (tactile_stale_s 0.1) until it is back
+    g = LogView.window(v.grasp, x.t0 + 0.15, back_at)
     assert len(g) and np.mean(np.isin(g[:, 3], STALE_CODES)) > 0.9, "the controller did not see the sensor stale"
+    report("sensor-restart", sensor=sensor, process_back_s=round(x.t1 - x.t0, 3),
+           stale_window_s=round(back_at - x.t0, 3))
 
 
 def test_logger_kill_is_marked_in_the_log(sc: Scenario) -> None:
@@ -282,7 +307,8 @@ def test_logger_kill_is_marked_in_the_log(sc: Scenario) -> None:
     assert burst.get("logger_caught_up") and backlog is not None and backlog < 1000, \
         f"premise not reached: the logger had not caught up before the kill (queue {backlog})"
     assert gp.duration_s > 0
-    assert gp.duration_s < (x.t1 - x.t0) + 3.0, (gp.duration_s, backlog)
+    assert gp.duration_s < (x.t1 - x.t0) + 3.0, (gp.duration_s, backlog, burst.get("logger_after"),
+                                                  x.info.get("logger_at_kill"))
 
 
 def test_hand_driver_kill_holds_and_resumes_without_a_jump(sc: Scenario) -> None:
