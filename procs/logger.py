@@ -25,7 +25,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp import logs
 from gentlegrasp.comms.bus import Bus, BusError, resolve_url, with_recv_buffer
 from gentlegrasp.logs.copies import CopyPolicy, add_copies_to_series, add_copy_flags
-from gentlegrasp.logs.recorder import Recorder
+from gentlegrasp.logs.recorder import SILENT_S, Recorder
 from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging
 
 log = logging.getLogger("logger")
@@ -119,6 +119,7 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     hb.set(msgs.heartbeat_t.OK, str(writer.path))
     last_dropped = 0
     degraded_until = 0.0
+    silent_logged = False
     while not stop:
         stop.wait(0.05)
         if not rec.writing:
@@ -141,8 +142,18 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
             log.warning("queue full: %d messages dropped so far", rec.dropped)
             last_dropped = rec.dropped
             degraded_until = now + 10.0
+        silent = rec.silent_s(now)
+        if (silent > SILENT_S) != silent_logged:
+            silent_logged = not silent_logged
+            if silent_logged:
+                log.warning("nothing received for %.0f s, not even this logger's own heartbeat: the bus or the "
+                            "receive thread is stuck", silent)
+            else:
+                log.info("receiving again")
         if rec.error:
             hb.set(msgs.heartbeat_t.FAULT, rec.error)
+        elif silent > SILENT_S:
+            hb.set(msgs.heartbeat_t.DEGRADED, f"nothing received for {silent:.0f} s")
         elif now < degraded_until:
             hb.set(msgs.heartbeat_t.DEGRADED, f"dropped {rec.dropped} messages (queue full)")
         else:

@@ -6,6 +6,7 @@ in a new file. procs/logger.py wires it to the bus and the heartbeat.
 
 from __future__ import annotations
 
+import bisect
 import collections
 import logging
 import re
@@ -22,6 +23,8 @@ log = logging.getLogger("logger")
 
 
 BATCH_S = 0.02  # the receive thread's pause between batches (the kernel stamps each datagram's arrival)
+HOLD_NS = 5_000_000  # the newest messages of a batch wait for the next one (the other groups' messages)
+SILENT_S = 3.0  # nothing received for this long, not even the logger's own heartbeat: say so
 
 
 class Recorder:
@@ -65,6 +68,8 @@ class Recorder:
         self._mono0 = time.monotonic_ns()
         self._last_t = 0
         self._batch: list[tuple[str, bytes, int, int]] = []  # one drain's messages, put in arrival order
+        self._seen_received = 0  # silent_s() (the heartbeat thread's): received, and when it last changed
+        self._seen_at = time.monotonic()
         self._stop_rx = threading.Event()
         self._rx_done = threading.Event()
         self._stop_wr = threading.Event()
@@ -120,23 +125,29 @@ class Recorder:
         self.bytes_in += len(data)
         self._batch.append((channel, data, t, seq))
 
-    def _commit(self) -> None:
-        """Queue one drain's messages in the order they arrived. The bus reads one group's socket after
-        another, so a batch holds each group's messages in a row; sorted by the kernel's stamps, every
-        message keeps its own arrival time. Log times never step backwards: a message stamped before the
-        last batch's newest (it arrived while that batch was being read) is logged at that time."""
+    def _commit(self, horizon_ns: int | None = None) -> None:
+        """Queue the batch's messages stamped up to horizon_ns (all of them without one) in the order they
+        arrived; the newer ones wait for the next batch. The bus reads one group's socket after another,
+        so a batch holds each group's messages in a row; sorted by the kernel's stamps, every message keeps
+        its own arrival time. A message of one group that arrived while another group's socket was being
+        read comes in the next drain, so the newest messages of this one wait for it (horizon_ns). Log
+        times never step backwards: a message stamped before the last batch's newest (it came later than
+        the horizon allowed for) is logged at that time."""
         batch = self._batch
         if not batch:
             return
         batch.sort(key=lambda m: m[2])  # stable: one channel's messages stay in sequence
+        n = len(batch) if horizon_ns is None else bisect.bisect_right(batch, horizon_ns, key=lambda m: m[2])
+        if n == 0:
+            return
         last = self._last_t
         q = self.q
-        for channel, data, t, seq in batch:
+        for channel, data, t, seq in batch[:n]:
             if t < last:
                 t = last
             q.append((channel, data, t, seq))
-        self._last_t = max(last, batch[-1][2])
-        batch.clear()
+        self._last_t = max(last, batch[n - 1][2])
+        del batch[:n]
 
     def _rx_loop(self) -> None:
         """Take what has arrived in batches (BATCH_S apart): the socket buffers hold seconds of traffic, and
@@ -145,9 +156,14 @@ class Recorder:
         try:
             while not self._stop_rx.is_set():
                 if bus.handle(0.05):
+                    # every datagram stamped before this is in its socket now, and the drain reads every
+                    # socket until it is empty (HOLD_NS: the kernel stamps a datagram before it queues it)
+                    horizon = time.time_ns() - HOLD_NS
                     bus.drain(100_000)
-                    self._commit()
+                    self._commit(horizon)
                     self._stop_rx.wait(BATCH_S)
+                else:  # nothing came for a while: nothing can arrive out of order, the held ones go too
+                    self._commit()
             bus.drain(1_000_000)
             self._commit()
         except Exception:
@@ -257,6 +273,15 @@ class Recorder:
         except Exception:
             pass
 
+    def silent_s(self, now: float | None = None) -> float:
+        """Seconds since the receive count last rose (as seen by this method's caller, the heartbeat loop):
+        over SILENT_S the bus or the receive thread is stuck, since every process (the logger too)
+        heartbeats several times a second."""
+        now = time.monotonic() if now is None else now
+        if self.received != self._seen_received:
+            self._seen_received, self._seen_at = self.received, now
+        return now - self._seen_at
+
     def counters(self) -> dict[str, int]:
         depth = len(self.q) + len(self._batch)  # received and not yet written, the drain under way included
         self.queue_peak = max(self.queue_peak, depth)
@@ -272,6 +297,7 @@ class Recorder:
             "view_errors": self.writer.view_errors,
             "excluded": self.excluded,
             "queue": depth,
+            "silent_ms": int(1000 * self.silent_s()),
             "queue_peak": self.queue_peak,
             "bytes_written": self.writer.bytes_written,
             "files": len(self.writer.files),

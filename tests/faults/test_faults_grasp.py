@@ -77,7 +77,8 @@ def _logger_state(run: SystemRun) -> dict:
     if hb is None:
         return {}
     c = dict(zip(hb.counter_names, hb.counter_values, strict=True))
-    keep = ("received", "written", "queue", "dropped", "unknown_dropped", "lost_to_errors", "unexpected_errors")
+    keep = ("received", "written", "queue", "silent_ms", "dropped", "unknown_dropped", "lost_to_errors",
+            "unexpected_errors")
     return {"utime": hb.utime, "state": hb.state, "detail": hb.detail, **{k: c.get(k) for k in keep}}
 
 

@@ -3,6 +3,7 @@ exits for the supervisor to restart it, after writing out what it had received."
 
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 
@@ -74,4 +75,45 @@ def test_the_logger_exits_when_its_receive_thread_fails(tmp_path: Path, caplog: 
     assert rc == 1
     assert time.monotonic() - t0 < 5.0
     assert "the receive thread has stopped" in caplog.text, caplog.text
+    bus.close()
+
+
+def test_silence_is_the_time_since_the_receive_count_last_rose(tmp_path: Path) -> None:
+    bus = Bus("memq://")
+    writer = LogWriter(tmp_path / "s.mcap", exact_path=True)
+    rec = Recorder(bus, writer, channels=".*", exclude=None, flush_s=0.05, max_queue_bytes=1 << 20, retry_s=1.0)
+    t = time.monotonic()
+    assert rec.silent_s(t) < 1.0
+    assert rec.silent_s(t + 5.0) >= 5.0 - 1.0  # nothing came
+    rec._on_message("HAND_STATE", msgs.hand_state_t().encode())
+    assert rec.silent_s(t + 5.0) == 0.0
+    assert rec.silent_s(t + 6.5) == 1.5
+    writer.close()
+    bus.close()
+
+
+class StuckBus(Bus):
+    """A memq bus whose receive path delivers nothing (a stuck socket, say), then fails after fail_after_s."""
+
+    fail_after_s = 4.5
+
+    def __init__(self, url: str) -> None:
+        super().__init__(url)
+        self.t0 = time.monotonic()
+
+    def handle(self, timeout_s: float = 0.0) -> bool:
+        if time.monotonic() - self.t0 > self.fail_after_s:
+            raise RuntimeError("receive path broken")
+        time.sleep(timeout_s)
+        return False
+
+
+@pytest.mark.timeout(30)
+def test_a_logger_that_receives_nothing_says_so(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Every process heartbeats, the logger too, so a logger that receives nothing for SILENT_S is stuck:
+    it says so (DEGRADED, and in its log) while it happens."""
+    bus = StuckBus("memq://")
+    rc = logger_proc.main(["--out", str(tmp_path / "run.mcap")], bus=bus)
+    assert rc == 1  # the receive path failed at last: the exit for a restart
+    assert re.search(r"nothing received for \d+ s", caplog.text), caplog.text
     bus.close()
