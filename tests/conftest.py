@@ -64,6 +64,11 @@ def pytest_report_header() -> str:
     return SESSION_CLOCK
 
 
+# for a test that sets its own run clock: launch.py keeps a session's slowed clock rather than take another
+needs_real_time_session = pytest.mark.skipif(
+    clock.scale != 1.0, reason=f"the session runs on a {clock.scale:g}x run clock, which launch.py keeps")
+
+
 _lo, _hi = _port_block()
 _STEP = len(GROUPS)  # a run's URL takes a port per group (bus.group_url)
 _ports = itertools.cycle(range(_lo, _hi - _STEP, _STEP))

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import needs_real_time_session
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import clock
@@ -227,11 +228,10 @@ def test_duration_only_without_and_list(tmp_path: Path, lcm_url: str) -> None:
     assert r.returncode == 2 and "nosuch" in r.stderr
 
 
+@needs_real_time_session
 def test_a_simulated_run_goes_slower_than_real_time_when_told_and_hardware_never(tmp_path: Path, lcm_url: str) -> None:
     """A profile with a time_scale runs its processes on run time (--duration is run time too);
     one without (real hardware), or spread over several hosts, refuses a scale before starting anything."""
-    if clock.scale != 1.0:
-        pytest.skip(f"the session runs on a {clock.scale:g}x run clock, which launch.py keeps (tests/conftest.py)")
     prof = tmp_path / "p.toml"
     prof.write_text(PROFILE + '\n[vars]\ntime_scale = "1"\n')
     env = dict(os.environ, LCM_DEFAULT_URL=lcm_url)

@@ -10,8 +10,9 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import needs_real_time_session
 
-from gentlegrasp.comms import channels, clock
+from gentlegrasp.comms import channels
 from gentlegrasp.logs import iter_messages
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -50,13 +51,12 @@ def test_one_simulated_handover_through_launch(tmp_path: Path, lcm_url: str) -> 
 
 @pytest.mark.system
 @pytest.mark.timeout(400)
+@needs_real_time_session
 def test_a_handover_slower_than_real_time_keeps_its_timing_in_run_time(tmp_path: Path, lcm_url: str) -> None:
     """What a machine too slow for real time gets (time_scale=auto picks it there): the same handover at
     half speed. Every process keeps the run's clock: the log's times (the kernel's arrival stamps) agree
     with the senders' utimes, the hand loop runs at its rate in run time, and the run took twice the
     wall time its log spans."""
-    if clock.scale != 1.0:
-        pytest.skip(f"the session runs on a {clock.scale:g}x run clock, which launch.py keeps (tests/conftest.py)")
     log = tmp_path / "run.mcap"
     t0 = time.monotonic()
     r = subprocess.run(
