@@ -76,6 +76,7 @@ class SystemRun:
         self.bus: Bus | None = None
         self.statuses: list[Status] = []
         self.heartbeats: dict[str, msgs.heartbeat_t] = {}
+        self.hb_recv: collections.deque[int] = collections.deque(maxlen=50_000)  # when each heartbeat came
         self.hb_events: list[tuple[int, str, int, int]] = []  # (recv, name, pid, state)
         self.kills: list[Kill] = []
         self.started_utime = 0
@@ -210,6 +211,7 @@ class SystemRun:
 
     def _on_hb(self, m: msgs.heartbeat_t, _c: str, recv: int) -> None:
         with self._lock:
+            self.hb_recv.append(recv)
             prev = self.heartbeats.get(m.name)
             self.heartbeats[m.name] = m
             if prev is None or prev.pid != m.pid or prev.state != m.state:
@@ -217,6 +219,15 @@ class SystemRun:
             for k in self.kills:
                 if k.name == m.name and not k.back_utime and m.pid != k.pid:
                     k.back_utime, k.new_pid = recv, m.pid
+
+    def longest_silence(self, t0_utime: int, t1_utime: int) -> tuple[float, float]:
+        """(seconds, start utime s) of the longest span in [t0, t1] in which this process received no
+        heartbeat from any process: seconds when the whole machine stood still (or this process did)."""
+        with self._lock:
+            ts = [t for t in self.hb_recv if t0_utime <= t <= t1_utime]
+        edges = [t0_utime, *ts, t1_utime]
+        gap, at = max((b - a, a) for a, b in zip(edges, edges[1:], strict=False))
+        return gap * 1e-6, at * 1e-6
 
     # -- waiting ------------------------------------------------------------------------------------
     def wait_for(self, pred: Callable[[], bool], timeout_s: float, what: str = "") -> None:

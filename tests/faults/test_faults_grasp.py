@@ -184,9 +184,12 @@ def _run_scenario(tmp: Path) -> Scenario:
         w["garbage burst"].info["logger_caught_up_s"] = round(now_utime() * 1e-6 - w["garbage burst"].t1, 2)
         queue_at_kill = _counter(run, "logger", "queue", since)  # None: no heartbeat since the burst
         logger_at_kill = _logger_state(run)
+        silence = run.longest_silence(int(w["garbage burst"].t0 * 1e6), now_utime())
         kill("logger", 1.0)
         w["kill logger"].info["queue_at_kill"] = queue_at_kill
         w["kill logger"].info["logger_at_kill"] = logger_at_kill
+        # the longest time this test heard no heartbeat at all, burst to kill (a machine that stood still)
+        w["kill logger"].info["silence_before_kill_s"] = [round(silence[0], 3), round(silence[1], 3)]
         kill("hand_driver")
         kill("grasp_controller")
         for s in SENSORS:  # each restarted sensor retakes its reference on the held object
@@ -299,7 +302,7 @@ def test_logger_kill_is_marked_in_the_log(sc: Scenario) -> None:
     assert gaps, sc.view.gaps
     gp = gaps[0]
     report("logger-gap", gap_s=round(gp.duration_s, 3), reason=gp.reason, down_s=round(x.t1 - x.t0, 3),
-           queue_at_kill=x.info.get("queue_at_kill"))
+           queue_at_kill=x.info.get("queue_at_kill"), silence_s=x.info.get("silence_before_kill_s"))
     # what is lost: the down time plus at most the unflushed tail (--flush-s 0.25) and the restart. The
     # premise: the logger had written out the garbage burst before the kill (the scenario waits 90 s for
     # its queue to fall under 200), else the kill also loses that backlog and the bound says nothing.
@@ -309,7 +312,7 @@ def test_logger_kill_is_marked_in_the_log(sc: Scenario) -> None:
         f"premise not reached: the logger had not caught up before the kill (queue {backlog})"
     assert gp.duration_s > 0
     assert gp.duration_s < (x.t1 - x.t0) + 3.0, (gp.duration_s, backlog, burst.get("logger_after"),
-                                                  x.info.get("logger_at_kill"))
+                                                  x.info.get("logger_at_kill"), x.info.get("silence_before_kill_s"))
 
 
 def test_hand_driver_kill_holds_and_resumes_without_a_jump(sc: Scenario) -> None:
