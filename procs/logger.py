@@ -120,22 +120,19 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     last_dropped = 0
     degraded_until = 0.0
     silent_logged = False
+    rx_failed = False
     while not stop:
         stop.wait(0.05)
         if not rec.writing:
             log.error("the writer thread has stopped; exiting so that the supervisor restarts the logger")
             hb.set(msgs.heartbeat_t.FAULT, "writer thread stopped")
             return 1
-        if not rec.receiving:
+        if not rec.receiving:  # the writer still works: finish the file as at a stop, then exit 1
             log.error("the receive thread has stopped; exiting so that the supervisor restarts the logger")
             hb.set(msgs.heartbeat_t.FAULT, "receive thread stopped")
             hb.send()
-            rec.stop()  # what it had received is written out
-            try:
-                writer.close()
-            except logs.LogWriteError as exc:
-                print(f"{args.name}: error: {exc}", file=sys.stderr)
-            return 1
+            rx_failed = True
+            break
         hb.counters.update(rec.counters())
         now = time.monotonic()
         if rec.dropped != last_dropped:
@@ -159,7 +156,8 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
         else:
             hb.set(msgs.heartbeat_t.OK, str(writer.path))
         hb.poll()
-    hb.set(msgs.heartbeat_t.STOPPING, "finishing log")
+    if not rx_failed:  # a failed receive thread's FAULT stays the last word
+        hb.set(msgs.heartbeat_t.STOPPING, "finishing log")
     rec.stop()
     code = 0
     try:
@@ -185,7 +183,7 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     )
     hb.counters.update(c)
     hb.send()
-    return 1 if (code or rec.error_count) else 0
+    return 1 if (code or rec.error_count or rx_failed) else 0
 
 
 def add_copies_command(args: argparse.Namespace, files: list[Path]) -> str:

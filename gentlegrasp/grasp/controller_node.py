@@ -26,7 +26,7 @@ from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import now_utime
 from gentlegrasp.comms.clocksync import ClockConfig
 from gentlegrasp.comms.fastcodec import FixedCodec
-from gentlegrasp.node.runtime import Heartbeat, RateKeeper, StopFlag
+from gentlegrasp.node.runtime import DutyCap, Heartbeat, RateKeeper, StopFlag
 
 from .control import (
     HOLD,
@@ -82,6 +82,7 @@ class ControllerNode:
         self.counters = hb.counters
         self.counters.update(cycles=0, lagging=0, rested=0, commands=0, **{v: 0 for v in SAFETY_COUNTERS.values()})
         self.seq = 0
+        self.cap: DutyCap | None = None  # the rate keeper's duty cap, once run() has one (heartbeat: rested)
         self._prev_flags: frozenset[int] = frozenset()
         self._prev_status: tuple[int, int, int, str] | None = None
         self._clock_note = ""  # what the fingertip hosts' clocks look like ("": all agree)
@@ -125,6 +126,8 @@ class ControllerNode:
         if status != self._prev_status or now >= hb.due_utime:  # the counters go out with each heartbeat
             counters["cycles"] = cycles
             counters["lagging"] = lagging
+            if self.cap is not None:
+                counters["rested"] = self.cap.rests  # duty-cap windows cut short
             counters.update(cache.counters)
         if status != self._prev_status:  # ready once the first plausible hand state has set the command
             self._prev_status = status
@@ -143,12 +146,11 @@ class ControllerNode:
     def run(self, stop: StopFlag, rk: RateKeeper, max_cycles: int = 0) -> None:
         """Cycle at the rate keeper's rate until stopped (or after max_cycles, 0 = no limit)."""
         self.default_at = self._mono() + max(0.0, self.request_wait_s)  # the wait starts with the loop
+        self.cap = rk.cap
         try:
             while not stop:
                 period_s = rk.wait()
                 self.step(period_s, rk.cycles, rk.lagging)
-                if rk.cap is not None:
-                    self.counters["rested"] = rk.cap.rests  # duty-cap windows cut short
                 if max_cycles and self.seq >= max_cycles:
                     break
         finally:
