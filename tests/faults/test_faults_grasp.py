@@ -67,7 +67,11 @@ def _counter(run: SystemRun, name: str, counter: str, since_utime: int = 0) -> i
     hb = run.heartbeats.get(name)
     if hb is None or hb.utime < since_utime:
         return None
-    return dict(zip(hb.counter_names, hb.counter_values, strict=True)).get(counter)
+    return _counters(hb).get(counter)
+
+
+def _counters(hb: msgs.heartbeat_t) -> dict[str, int]:
+    return dict(zip(hb.counter_names, hb.counter_values, strict=True))
 
 
 def _logger_state(run: SystemRun) -> dict:
@@ -76,7 +80,7 @@ def _logger_state(run: SystemRun) -> dict:
     hb = run.heartbeats.get("logger")
     if hb is None:
         return {}
-    c = dict(zip(hb.counter_names, hb.counter_values, strict=True))
+    c = _counters(hb)
     keep = ("received", "written", "queue", "silent_ms", "dropped", "unknown_dropped", "lost_to_errors",
             "unexpected_errors")
     return {"utime": hb.utime, "state": hb.state, "detail": hb.detail, **{k: c.get(k) for k in keep}}
@@ -413,8 +417,7 @@ def test_garbage_burst_is_counted_and_dropped(sc: Scenario) -> None:
     # every process still heartbeats after the burst and counted what it could not decode
     late = {h.name: h for t, h in v.heartbeats if x.t1 + 0.5 <= t <= x.t1 + 3.0}
     assert set(before) <= set(late), set(before) - set(late)
-    counts = {n: dict(zip(h.counter_names, h.counter_values, strict=True)).get("undecodable", 0)
-              for n, h in late.items()}
+    counts = {n: _counters(h).get("undecodable", 0) for n, h in late.items()}
     assert sum(1 for c in counts.values() if c > 0) >= len(counts) - 1, counts
     g = LogView.window(v.grasp, x.t1 + 1.0, x.t1 + 3.0)
     assert len(g) > 500, "the control loop did not run after the burst"
