@@ -63,7 +63,9 @@ CALIBRATED = SimModel(
         tendon_stick_speed_ticks_s=500.0,
         tendon_compliance_ticks_per_100ma=500.0,  # ~1 mm of tendon stretch per 100 mA of load
         tendon_backlash_ticks=20.0,  # gearbox and spool backlash
-        firmware_pwm_per_tick=0.04 / 100.0,  # qbrobotics default position PID [0.04, 0, 0.06], PWM of 100
+        # qbrobotics default position PID [0.04, 0, 0.06] on the firmware's own position units, the API's
+        # ticks shifted by the encoder resolution (3: x 8); PWM of 100
+        firmware_pwm_per_tick=0.04 * 8 / 100.0,
         motor_static_friction_pwm=0.04,
         motor_kinetic_friction_pwm=0.02,
     ),

@@ -62,7 +62,8 @@ def test_firmware_p_loop_settles_short_of_a_loaded_reference():
     hold(plant, 14000, 2.0)
     err = plant.reference - plant.motor_position
     load = plant.current_ma / p.stall_current_ma  # PWM share that holds the load
-    assert err > 100 and err == pytest.approx(load / p.firmware_pwm_per_tick, rel=0.35)
+    # short by the PWM that holds the load (the firmware's gain is on its own units: 8 per API tick)
+    assert err > 20 and err == pytest.approx(load / p.firmware_pwm_per_tick, rel=0.35)
     free = SoftHandPlant(p)
     free.activate(True)
     hold(free, 5000, 2.0)
