@@ -111,6 +111,26 @@ def test_process_runs_modes_safety_and_heartbeat(procs, lcm_url, controller):
     assert b"Traceback" not in out
 
 
+def test_real_time_loop_over_its_duty_cap_rests_and_says_so(procs, lcm_url):
+    """Under --priority the loop keeps to --max-duty of a core: over it, it rests out the window and its
+    heartbeat counts the rests as `rested` (without SCHED_FIFO rights the cap applies all the same)."""
+    rig = ControllerRig(lcm_url)
+    procs.start(*SCRIPT, "--rate", "1000", "--priority", "1", "--max-duty", "0.01", "--log-level", "WARNING")
+    rig.wait_first_state(20.0)
+
+    def rested() -> int:
+        hb = [h for h in rig.heartbeats if h.name == "grasp_controller"]
+        return dict(zip(hb[-1].counter_names, hb[-1].counter_values, strict=True))["rested"] if hb else 0
+
+    end = time.monotonic() + 10.0
+    while rested() == 0:
+        assert time.monotonic() < end, "no heartbeat counted a rest under a 1 % duty cap"
+        rig.pump(0.05)
+    n0 = len(rig.states)
+    rig.pump(0.3)
+    assert len(rig.states) > n0  # resting, not stopped
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT])
 def test_clean_exit_on_signal_without_inputs(procs, sig):
     p = procs.start(*SCRIPT, "--log-level", "INFO")

@@ -229,6 +229,21 @@ def test_driver_follows_commands_estop_stale_and_opens_on_shutdown(tmp_path: Pat
         emu.close()
 
 
+def test_driver_over_its_duty_cap_rests_and_says_so(tmp_path: Path, procs, lcm_url: str) -> None:
+    """A loop over its share of a core rests out the window (DutyCap) and its heartbeat counts the rests
+    as `rested`; it keeps following commands at the lower rate."""
+    link = tmp_path / "hand"
+    emu = Emulator(link)
+    try:
+        lis = Listener(lcm_url)
+        procs.start(*DRIVER, "--port", str(link), "--max-duty", "0.01")  # 1 % of a core: below a 1 kHz loop
+        lis.wait_states(20, 10)
+        spin_until(lis, lambda: lis.counter("rested") > 0, 10, "a heartbeat counting rests", 7000)
+        spin_until(lis, lambda: abs(lis.states[-1].position[0] - 7000) < 100, 10, "closing to 7000", 7000)
+    finally:
+        emu.close()
+
+
 def test_driver_hold_on_estop_and_shutdown(tmp_path: Path, procs, lcm_url: str) -> None:
     link = tmp_path / "hand"
     emu = Emulator(link)
