@@ -118,6 +118,7 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     log.info("recording %s to %s%s", args.channels, writer.path, " (+ JSON copies)" if args.json else "")
     hb.set(msgs.heartbeat_t.OK, str(writer.path))
     last_dropped = 0
+    last_kernel = 0
     degraded_until = 0.0
     silent_logged = False
     rx_failed = False
@@ -139,6 +140,12 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
             log.warning("queue full: %d messages dropped so far", rec.dropped)
             last_dropped = rec.dropped
             degraded_until = now + 10.0
+        kernel = rec.kernel_dropped() or 0
+        if kernel != last_kernel:
+            log.warning("%d datagrams lost before the logger read them (%d so far): its socket buffers "
+                        "overflowed, the machine is too busy for the logger", kernel - last_kernel, kernel)
+            last_kernel = kernel
+            degraded_until = now + 10.0
         silent = rec.silent_s(now)
         if (silent > SILENT_S) != silent_logged:
             silent_logged = not silent_logged
@@ -152,7 +159,8 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
         elif silent > SILENT_S:
             hb.set(msgs.heartbeat_t.DEGRADED, f"nothing received for {silent:.0f} s")
         elif now < degraded_until:
-            hb.set(msgs.heartbeat_t.DEGRADED, f"dropped {rec.dropped} messages (queue full)")
+            hb.set(msgs.heartbeat_t.DEGRADED, f"lost {rec.dropped} messages (queue full) and {last_kernel} "
+                                              f"datagrams (socket buffers full)")
         else:
             hb.set(msgs.heartbeat_t.OK, str(writer.path))
         hb.poll()
@@ -177,6 +185,7 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
         f"{args.name}: wrote {c['written']} messages ({c['json_written']} JSON copies, {c['views_written']} "
         f"Foxglove view messages) to "
         f"{', '.join(str(p) for p in writer.files)}; received {c['received']}, dropped {c['dropped']}, "
+        f"lost in full socket buffers {c.get('kernel_dropped', 'unknown')}, "
         f"lost to write errors {c['lost_to_errors']}, JSON skipped {c['json_skipped']}, "
         f"unknown-type messages dropped {c['unknown_dropped']}",
         file=sys.stderr,

@@ -208,6 +208,7 @@ def main() -> int:
     periods: list[float] = []
     trips: list[tuple[int, float]] = []  # HAND_STATE: the driver's serial round trip of each cycle
     phases: list[tuple[int, int]] = []
+    logger_counts: dict[str, int] = {}
     for m in iter_messages(log):  # the channel rates over the handover window, in the log's (the run's) time
         if m.channel.endswith("/json"):
             continue
@@ -218,6 +219,8 @@ def main() -> int:
             trips.append((m.log_time_ns, m.msg.round_trip_us))
         if m.channel == "HANDOVER_STATUS" and m.msg is not None:
             phases.append((m.log_time_ns, m.msg.phase))
+        if m.channel == "HEARTBEAT" and m.msg is not None and m.msg.name == "logger":
+            logger_counts = dict(zip(m.msg.counter_names, m.msg.counter_values, strict=True))
     S = msgs.handover_status_t
     starts = [t for t, ph in phases if ph == S.APPROACH]
     ends = [t for t, ph in phases if ph in (S.DONE, S.ABORTED) and starts and t > starts[0]]
@@ -231,6 +234,11 @@ def main() -> int:
         need = NOMINAL.get(ch)
         verdict = "" if need is None else (f"   >= {need:g}  {'ok' if hz >= need else 'LOW'}")
         print(f"  {ch:22s} {hz:10.1f}{verdict}")
+    lost = logger_counts.get("kernel_dropped", 0) + logger_counts.get("dropped", 0)
+    if lost:
+        print(f"  the logger lost {lost} messages over the run (its last heartbeat: "
+              f"{logger_counts.get('kernel_dropped', 0)} in full socket buffers, {logger_counts.get('dropped', 0)} "
+              f"queue full): the rates above undercount what was sent")
     if periods:
         p = np.asarray(periods)
         jit = np.abs(p - 1000.0)

@@ -469,6 +469,15 @@ class Bus:
                 pass
         return n
 
+    def kernel_dropped(self) -> int | None:
+        """Datagrams of the subscribed groups that the kernel dropped because a socket's buffer was full
+        (this process read too late); None when the sockets cannot tell (arrival_times off, not Linux,
+        or LCM's own receivers)."""
+        rxs = [rx for _, rx in self._rx_order] if self.polled else []
+        if not rxs or not all(rx.counts_drops for rx in rxs):
+            return None
+        return sum(rx.kernel_dropped for rx in rxs)
+
     def filenos(self) -> list[int]:
         """The descriptors to select on: readable when a subscribed group has a message waiting."""
         if self.polled:

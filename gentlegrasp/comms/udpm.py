@@ -136,7 +136,10 @@ def udpm_endpoint(url: str) -> tuple[str, int, int]:
 
 
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; Python 3.11 does not name it
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux: the socket's count of datagrams it had no room for
 _TIMESPEC = struct.Struct("@qq")
+_U32 = struct.Struct("@I")
+ANCILLARY_BYTES = 128  # room for both control messages
 
 
 class UdpmReceiver:
@@ -144,7 +147,9 @@ class UdpmReceiver:
     group's port, address reuse), so that it receives what LCM's receivers on this host receive.
 
     timestamps=True asks the kernel for each datagram's arrival time (SO_TIMESTAMPNS, wall clock): a
-    reader that takes its messages in batches still knows when each one came."""
+    reader that takes its messages in batches still knows when each one came; and for the number of
+    datagrams the socket dropped because its buffer was full (SO_RXQ_OVFL, `kernel_dropped`), which no
+    reader could otherwise see."""
 
     def __init__(self, url: str, timestamps: bool = False) -> None:
         group, port, rcvbuf = udpm_endpoint(url)
@@ -162,12 +167,21 @@ class UdpmReceiver:
             s.close()
             raise
         self.timestamps = False
+        self.counts_drops = False
         if timestamps:
             try:
                 s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
                 self.timestamps = True
             except OSError:  # not Linux: arrival times are the reader's clock
                 pass
+            try:
+                s.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+                self.counts_drops = self.timestamps
+            except OSError:
+                pass
+        # datagrams lost in this socket's full buffer (if counts_drops), as of the last datagram read: the
+        # kernel reports its count with the next datagram it queues after a loss
+        self.kernel_dropped = 0
         self.sock = s
         self.reassembler = Reassembler()
         self.datagrams = 0
@@ -184,7 +198,7 @@ class UdpmReceiver:
         recv = self.sock.recvmsg if stamped else self.sock.recvfrom
         for _ in range(limit):
             try:
-                got = recv(DATAGRAM_MAX, 64) if stamped else recv(DATAGRAM_MAX)
+                got = recv(DATAGRAM_MAX, ANCILLARY_BYTES) if stamped else recv(DATAGRAM_MAX)
             except BlockingIOError:
                 break
             except InterruptedError:
@@ -201,6 +215,8 @@ class UdpmReceiver:
                     if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(blob) >= _TIMESPEC.size:
                         sec, nsec = _TIMESPEC.unpack_from(blob)
                         ns = sec * 1_000_000_000 + nsec
+                    elif level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(blob) >= _U32.size:
+                        self.kernel_dropped = _U32.unpack_from(blob)[0]  # since the socket opened
             else:
                 data, sender = got
                 ns = 0

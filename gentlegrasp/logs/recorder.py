@@ -282,9 +282,16 @@ class Recorder:
             self._seen_received, self._seen_at = self.received, now
         return now - self._seen_at
 
+    def kernel_dropped(self) -> int | None:
+        """Messages lost before they reached this logger: datagrams its sockets had no room for (the
+        receive thread read too late). None when the bus cannot tell."""
+        count = getattr(self.bus, "kernel_dropped", None)
+        return count() if count is not None else None
+
     def counters(self) -> dict[str, int]:
         depth = len(self.q) + len(self._batch)  # received and not yet written, the drain under way included
         self.queue_peak = max(self.queue_peak, depth)
+        kernel = self.kernel_dropped()
         return {
             "received": self.received,
             "written": self.written,
@@ -304,4 +311,5 @@ class Recorder:
             "write_errors": self.error_count,
             "unknown_dropped": self.unknown_dropped,
             "unexpected_errors": self.unexpected_errors,
+            **({"kernel_dropped": kernel} if kernel is not None else {}),
         }

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import time
 
 import pytest
 
@@ -71,3 +72,33 @@ def test_endpoint_of_a_url() -> None:
     assert udpm_endpoint("udpm://") == ("239.255.76.67", 7667, 0)
     with pytest.raises(ValueError):
         udpm_endpoint("memq://")
+
+
+def test_a_receiver_counts_what_its_full_buffer_dropped(lcm_url: str) -> None:
+    """SO_RXQ_OVFL: datagrams the kernel had no room for are counted, so a reader that fell behind (the
+    logger on a busy machine) can say what it never received."""
+    import lcm
+
+    from gentlegrasp.comms.bus import with_recv_buffer
+    from gentlegrasp.comms.udpm import UdpmReceiver
+
+    rx = UdpmReceiver(with_recv_buffer(lcm_url, 4096), timestamps=True)  # room for a few datagrams only
+    try:
+        if not rx.counts_drops:
+            pytest.skip("this kernel does not count a socket's drops (SO_RXQ_OVFL)")
+        pub = lcm.LCM(lcm_url)
+        sent = 500
+        for i in range(sent):
+            pub.publish("FLOOD", struct.pack(">I", i) * 64)
+        got = []
+        while batch := rx.read(1000):
+            got += batch
+        assert 0 < len(got) < sent
+        pub.publish("FLOOD", b"next")  # the kernel reports its count with the next datagram it queues
+        end = time.monotonic() + 5.0
+        while not (batch := rx.read(1000)):
+            assert time.monotonic() < end, "the datagram after the flood never came"
+        assert batch[-1][1] == b"next"
+        assert rx.kernel_dropped == sent - len(got)  # every datagram either read or counted
+    finally:
+        rx.close()

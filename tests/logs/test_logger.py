@@ -375,6 +375,43 @@ def test_queue_overflow_drops_are_counted_and_visible_as_sequence_gaps(procs, lc
     assert [m.msg.seq for m in got] == seqs  # the logger's sequence counts every received message
 
 
+def test_datagrams_lost_in_full_socket_buffers_are_counted_and_said(procs, lcm_url, watch, tmp_path):
+    """A logger that could not read for a while (a busy machine) loses what its socket buffers had no room
+    for: it cannot get those back, but it counts them (kernel_dropped), says so (DEGRADED, a warning, the
+    summary), and every datagram sent is either in the log or counted."""
+    out = tmp_path / "run.mcap"
+    p = start_logger(procs, out)
+    watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+    pub = Bus(lcm_url)
+    sent = 20_000  # more than the logger's socket buffer holds
+    os.kill(p.pid, signal.SIGSTOP)
+    try:
+        for i in range(sent):
+            pub.publish_raw(HAND_STATE, hand_state(i))
+    finally:
+        os.kill(p.pid, signal.SIGCONT)
+    time.sleep(0.5)
+    pub.publish_raw(HAND_STATE, hand_state(sent))  # the kernel reports a loss with the next datagram
+    sent += 1
+    end = time.monotonic() + 10.0
+
+    def counters() -> dict[str, int]:
+        hb = watch.beats[-1]
+        return dict(zip(hb.counter_names, hb.counter_values, strict=True))
+
+    while counters().get("kernel_dropped", 0) == 0:
+        assert time.monotonic() < end, f"no heartbeat counted the lost datagrams: {counters()}"
+        time.sleep(0.05)
+    hb = watch.wait_state(msgs.heartbeat_t.DEGRADED, proc=p)
+    assert "socket buffers full" in hb.detail
+    code, err = stop_logger(p)
+    assert code == 0 and "datagrams lost before the logger read them" in err
+    lost = counters()["kernel_dropped"]
+    logged = sum(1 for _ in ml.iter_messages(out, channels=[HAND_STATE]))
+    assert lost > 0 and logged + lost == sent
+    assert f"lost in full socket buffers {lost}" in err
+
+
 def test_json_copies_are_decimated_raw_messages_are_not(procs, lcm_url, watch, tmp_path):
     """--json-max-hz caps the JSON copies of each channel; every raw message is still recorded."""
     out = tmp_path / "run.mcap"
