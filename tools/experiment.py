@@ -732,6 +732,13 @@ def write_figures(experiment: str, results: list[ex.TrialResult], out: Path, mod
         lost = [r for r in lost if r is not None]
         if lost:
             figs.append(("exp2_failures.png", fig_responses(lost, f"Experiment 2: the handovers that failed, {tag}")))
+    if experiment == "exp1":
+        # the traced grasps that left the band after entering it, most band exits first: the oscillation
+        osc = sorted((r for r in results if r.trace is not None and r.oscillation > 0),
+                     key=lambda r: (-r.oscillation, r.object))[:4]
+        if osc:
+            figs.append(("exp1_oscillation.png",
+                         fig_responses(osc, f"Exp. 1: grasps that left the band, {tag}")))
     figs.append((f"{experiment}_pmc.png", fig_pmc(results, f"Peak motor current per object and category, {tag}")))
     figs.append((f"{experiment}_settle.png", fig_settle(results, f"Settle time per object, {tag}")))
     if experiment == "exp2":
