@@ -5,9 +5,11 @@ from __future__ import annotations
 import struct
 import time
 
+import lcm
 import pytest
 
-from gentlegrasp.comms.udpm import MAGIC_LONG, MAGIC_SHORT, Reassembler, udpm_endpoint
+from gentlegrasp.comms.bus import with_recv_buffer
+from gentlegrasp.comms.udpm import MAGIC_LONG, MAGIC_SHORT, Reassembler, UdpmReceiver, udpm_endpoint
 
 
 def short(channel: str, payload: bytes, seq: int = 1) -> bytes:
@@ -77,11 +79,6 @@ def test_endpoint_of_a_url() -> None:
 def test_a_receiver_counts_what_its_full_buffer_dropped(lcm_url: str) -> None:
     """SO_RXQ_OVFL: datagrams the kernel had no room for are counted, so a reader that fell behind (the
     logger on a busy machine) can say what it never received."""
-    import lcm
-
-    from gentlegrasp.comms.bus import with_recv_buffer
-    from gentlegrasp.comms.udpm import UdpmReceiver
-
     rx = UdpmReceiver(with_recv_buffer(lcm_url, 4096), timestamps=True)  # room for a few datagrams only
     try:
         if not rx.counts_drops:
