@@ -63,9 +63,25 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--exclude", default=None, help="regex of channels not to record")
     ap.add_argument("--max-queue-mb", type=float, default=256,
                     help="received but unwritten data kept in memory before messages are dropped")
-    ap.add_argument("--recv-buf-mb", type=float, default=4, help="LCM socket receive buffer (udpm)")
+    ap.add_argument("--recv-buf-mb", type=float, default=16,
+                    help="socket receive buffer per channel group (udpm), MB: what a busy machine's backlog may "
+                         "reach before messages are lost")
     ap.add_argument("--retry-s", type=float, default=5.0, help="after a write error, retry a new file this often")
     return ap
+
+
+def buffer_shortfall(bus: object) -> str:
+    """A warning when the kernel gave the logger's sockets less receive buffer than asked ('' if not):
+    each socket then holds that much less of a busy moment, and what overflows is lost."""
+    sizes = getattr(bus, "receive_buffers", lambda: [])()
+    short = [(g, asked, got) for g, asked, got in sizes if 0 < got < asked]
+    if not short:
+        return ""
+    asked = max(a for _, a, _ in short)
+    got = min(g for _, _, g in short)
+    return (f"socket receive buffers of {got // 1024} KiB, not the {asked // 1024} KiB asked "
+            f"({len(short)} of {len(sizes)} groups): net.core.rmem_max caps them, so a busy moment of "
+            f"the machine loses messages sooner; raise it: sudo sysctl -w net.core.rmem_max={asked}")
 
 
 def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
@@ -116,6 +132,9 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
         return 2
     rec.start()
     log.info("recording %s to %s%s", args.channels, writer.path, " (+ JSON copies)" if args.json else "")
+    short = buffer_shortfall(bus)
+    if short:
+        log.warning(short)
     hb.set(msgs.heartbeat_t.OK, str(writer.path))
     last_dropped = 0
     last_kernel = 0

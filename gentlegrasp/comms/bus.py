@@ -478,6 +478,13 @@ class Bus:
             return None
         return sum(rx.kernel_dropped for rx in rxs)
 
+    def receive_buffers(self) -> list[tuple[str, int, int]]:
+        """(group, bytes asked, bytes granted) of each subscribed group's socket (polled receivers only:
+        LCM's own do not tell); granted < asked when net.core.rmem_max capped the request."""
+        if not self.polled:
+            return []
+        return [(g, rx.rcvbuf_asked, rx.rcvbuf_bytes) for g, rx in self._rx_order]
+
     def filenos(self) -> list[int]:
         """The descriptors to select on: readable when a subscribed group has a message waiting."""
         if self.polled:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import errno
 import socket
 import struct
+import sys
 from dataclasses import dataclass, field
 from urllib.parse import parse_qsl, urlsplit
 
@@ -137,9 +138,29 @@ def udpm_endpoint(url: str) -> tuple[str, int, int]:
 
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; Python 3.11 does not name it
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux: the socket's count of datagrams it had no room for
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux, CAP_NET_ADMIN: a buffer past net.core.rmem_max
 _TIMESPEC = struct.Struct("@qq")
 _U32 = struct.Struct("@I")
 ANCILLARY_BYTES = 128  # room for both control messages
+
+
+def receive_buffer_bytes(s: socket.socket) -> int:
+    """The socket's receive buffer, in bytes of datagrams it can hold: Linux reports twice the size set
+    (the other half is its bookkeeping), so the figure to compare with a request is half of it."""
+    got = s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    return got // 2 if sys.platform.startswith("linux") else got
+
+
+def _set_receive_buffer(s: socket.socket, size: int) -> None:
+    """SO_RCVBUF, which the kernel caps at net.core.rmem_max (208 KiB on many distributions); if it was
+    capped, SO_RCVBUFFORCE, which a process with CAP_NET_ADMIN may set past the cap. Without it, the
+    socket keeps the capped size, which rcvbuf_bytes shows."""
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+    if receive_buffer_bytes(s) < size:
+        try:
+            s.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, size)
+        except OSError:
+            pass
 
 
 class UdpmReceiver:
@@ -149,7 +170,8 @@ class UdpmReceiver:
     timestamps=True asks the kernel for each datagram's arrival time (SO_TIMESTAMPNS, wall clock): a
     reader that takes its messages in batches still knows when each one came; and for the number of
     datagrams the socket dropped because its buffer was full (SO_RXQ_OVFL, `kernel_dropped`), which no
-    reader could otherwise see."""
+    reader could otherwise see. `rcvbuf_bytes` is the receive buffer the kernel granted, `rcvbuf_asked`
+    the URL's recv_buf_size (0: the kernel's default)."""
 
     def __init__(self, url: str, timestamps: bool = False) -> None:
         group, port, rcvbuf = udpm_endpoint(url)
@@ -158,7 +180,7 @@ class UdpmReceiver:
         try:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             if rcvbuf > 0:
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+                _set_receive_buffer(s, rcvbuf)
             s.bind(("", port))
             mreq = struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton("0.0.0.0"))
             s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
@@ -182,6 +204,8 @@ class UdpmReceiver:
         # datagrams lost in this socket's full buffer (if counts_drops), as of the last datagram read: the
         # kernel reports its count with the next datagram it queues after a loss
         self.kernel_dropped = 0
+        self.rcvbuf_asked = rcvbuf
+        self.rcvbuf_bytes = receive_buffer_bytes(s)
         self.sock = s
         self.reassembler = Reassembler()
         self.datagrams = 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import struct
 import time
 
@@ -99,3 +100,34 @@ def test_a_receiver_counts_what_its_full_buffer_dropped(lcm_url: str) -> None:
         assert rx.kernel_dropped == sent - len(got)  # every datagram either read or counted
     finally:
         rx.close()
+
+
+def rmem_max() -> int | None:
+    try:
+        with open("/proc/sys/net/core/rmem_max") as f:
+            return int(f.read())
+    except OSError:
+        return None
+
+
+def test_a_receiver_gets_the_buffer_it_asks_for_past_the_kernels_cap(lcm_url: str) -> None:
+    """A request over net.core.rmem_max is capped by SO_RCVBUF; a process allowed to (CAP_NET_ADMIN, as
+    root) gets it all through SO_RCVBUFFORCE, any other keeps the cap, and rcvbuf_bytes says which."""
+    cap = rmem_max()
+    if cap is None:
+        pytest.skip("no /proc/sys/net/core/rmem_max (not Linux)")
+    asked = 2 * cap
+    rx = UdpmReceiver(with_recv_buffer(lcm_url, asked))
+    try:
+        assert rx.rcvbuf_asked == asked
+        if os.geteuid() == 0:
+            assert rx.rcvbuf_bytes >= asked
+        else:
+            assert cap <= rx.rcvbuf_bytes < asked
+    finally:
+        rx.close()
+    small = UdpmReceiver(with_recv_buffer(lcm_url, 64 * 1024))  # under the cap: granted as asked
+    try:
+        assert small.rcvbuf_bytes == 64 * 1024
+    finally:
+        small.close()

@@ -380,10 +380,10 @@ def test_datagrams_lost_in_full_socket_buffers_are_counted_and_said(procs, lcm_u
     for: it cannot get those back, but it counts them (kernel_dropped), says so (DEGRADED, a warning, the
     summary), and every datagram sent is either in the log or counted."""
     out = tmp_path / "run.mcap"
-    p = start_logger(procs, out)
+    p = start_logger(procs, out, "--recv-buf-mb", "1")
     watch.wait_state(msgs.heartbeat_t.OK, proc=p)
     pub = Bus(lcm_url)
-    sent = 20_000  # more than the logger's socket buffer holds
+    sent = 20_000  # more than a 1 MB socket buffer holds
     os.kill(p.pid, signal.SIGSTOP)
     try:
         for i in range(sent):
@@ -410,6 +410,53 @@ def test_datagrams_lost_in_full_socket_buffers_are_counted_and_said(procs, lcm_u
     logged = sum(1 for _ in ml.iter_messages(out, channels=[HAND_STATE]))
     assert lost > 0 and logged + lost == sent
     assert f"lost in full socket buffers {lost}" in err
+
+
+def test_the_default_buffers_ride_out_a_stall_that_a_small_one_cannot(procs, lcm_url, watch, tmp_path):
+    """The logger asks for socket buffers that hold seconds of the system's traffic (--recv-buf-mb): a
+    logger stopped while 8,000 messages arrive (~3 s of the hand loop's group) loses none of them; a
+    logger with 1 MB buffers loses some of the same flood."""
+    if os.geteuid() != 0 and int(Path("/proc/sys/net/core/rmem_max").read_text()) < 16 * 1024 * 1024:
+        pytest.skip("net.core.rmem_max caps the logger's buffers here (and it says so at start)")
+    lost = {}
+    for mb in ("16", "1"):
+        out = tmp_path / f"run{mb}.mcap"
+        p = start_logger(procs, out, "--recv-buf-mb", mb)
+        watch.wait_state(msgs.heartbeat_t.OK, proc=p)
+        pub = Bus(lcm_url)
+        sent = 8_000
+        os.kill(p.pid, signal.SIGSTOP)
+        try:
+            for i in range(sent):
+                pub.publish_raw(HAND_STATE, hand_state(i))
+        finally:
+            os.kill(p.pid, signal.SIGCONT)
+        time.sleep(1.0)
+        code, err = stop_logger(p)
+        assert code == 0, err
+        logged = sum(1 for _ in ml.iter_messages(out, channels=[HAND_STATE]))
+        lost[mb] = sent - logged
+        assert "socket receive buffers of" not in err  # granted as asked: no warning
+    assert lost["16"] == 0 and lost["1"] > 0, lost
+
+
+def test_a_capped_buffer_is_warned_about_with_the_fix() -> None:
+    """When net.core.rmem_max held the logger's sockets under what it asked, the logger says so at start,
+    with the sysctl that lifts the cap; granted as asked, it says nothing."""
+    from procs.logger import buffer_shortfall
+
+    class Capped:
+        def __init__(self, got: int) -> None:
+            self.got = got
+
+        def receive_buffers(self) -> list[tuple[str, int, int]]:
+            return [("main", 16 << 20, self.got), ("hand_state", 16 << 20, self.got)]
+
+    text = buffer_shortfall(Capped(212992))
+    assert "208 KiB, not the 16384 KiB asked (2 of 2 groups)" in text
+    assert "sysctl -w net.core.rmem_max=16777216" in text
+    assert buffer_shortfall(Capped(16 << 20)) == ""
+    assert buffer_shortfall(object()) == ""  # a bus that cannot tell (a replay, LCM's receivers)
 
 
 def test_json_copies_are_decimated_raw_messages_are_not(procs, lcm_url, watch, tmp_path):
