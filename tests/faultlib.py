@@ -27,7 +27,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels as C
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.logs import iter_messages, log_gaps, series_paths
-from gentlegrasp.node.runtime import die_with_parent, thread_fifo
+from gentlegrasp.node.runtime import die_with_parent, heartbeat_counters, thread_fifo
 from tools import faults
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -125,7 +125,7 @@ class SystemRun:
         hb = self.heartbeats.get("logger")
         if hb is None:
             return None
-        return dict(zip(hb.counter_names, hb.counter_values, strict=True)).get("queue")
+        return heartbeat_counters(hb).get("queue")
 
     def stop(self, timeout_s: float = 40.0, drain_s: float = 90.0) -> int:
         """SIGINT launch.py (an ordered stop, the hand released) and wait; SIGKILL its group if stuck.

@@ -39,6 +39,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.grasp.control import GRASP, ControlInputs, GraspController, state_message
+from gentlegrasp.node.runtime import heartbeat_counters
 from gentlegrasp.system.hostinfo import cpu_model
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -117,7 +118,7 @@ class Collector:
 
     def _hb(self, m, _c, _r) -> None:
         if m.name == "grasp_controller":
-            self.heartbeat = dict(zip(m.counter_names, m.counter_values, strict=True))
+            self.heartbeat = heartbeat_counters(m)
 
 
 class TactileOnly:

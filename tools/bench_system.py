@@ -29,6 +29,7 @@ import numpy as np
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.logs import iter_messages
+from gentlegrasp.node.runtime import heartbeat_counters
 from gentlegrasp.system.hostinfo import cpu_model
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -220,7 +221,7 @@ def main() -> int:
         if m.channel == "HANDOVER_STATUS" and m.msg is not None:
             phases.append((m.log_time_ns, m.msg.phase))
         if m.channel == "HEARTBEAT" and m.msg is not None and m.msg.name == "logger":
-            logger_counts = dict(zip(m.msg.counter_names, m.msg.counter_values, strict=True))
+            logger_counts = heartbeat_counters(m.msg)
     S = msgs.handover_status_t
     starts = [t for t, ph in phases if ph == S.APPROACH]
     ends = [t for t, ph in phases if ph in (S.DONE, S.ABORTED) and starts and t > starts[0]]

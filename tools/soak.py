@@ -33,6 +33,7 @@ from pathlib import Path
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels as C
 from gentlegrasp.comms.bus import Bus, resolve_url
+from gentlegrasp.node.runtime import heartbeat_counters
 from tools import faults
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -98,7 +99,7 @@ class Soak:
     def _on_hb(self, m: msgs.heartbeat_t, _c: str, _t: int) -> None:
         if m.name == "logger":
             with self.lock:
-                self.logger = dict(zip(m.counter_names, m.counter_values, strict=True))
+                self.logger = heartbeat_counters(m)
 
     # -- the report ------------------------------------------------------------------------------------
     def memory(self) -> dict[str, dict]:

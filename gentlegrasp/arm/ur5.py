@@ -369,20 +369,17 @@ def ik(
     """
     seed = np.asarray(q_seed, dtype=float)
     T06 = _flange_target(T_tcp, tcp)
-    ranked: list[tuple[float, Array]] = []
-    for sol in _ik_candidates(T06, float(seed[5]), model):
-        q = sol + 2 * math.pi * np.round((seed - sol) / (2 * math.pi))  # each joint next to the seed
-        over = np.abs(q) > limit  # wrapping next to the seed may cross a limit: take the other turn
-        if np.any(over):
-            q[over] -= np.copysign(2 * math.pi, q[over])
-            if not within_joint_limits(q, limit):
-                continue
-        d = np.abs(q - seed)
-        ranked.append((float(d.sum() + 0.5 * d.max()), q))
-    ranked.sort(key=lambda cq: cq[0])
-    for _, q in ranked:
-        if _reaches(q, T06, model):
-            return q
+    sols = _ik_candidates(T06, float(seed[5]), model)
+    if sols:  # every branch at once (the emulator solves one pose per control cycle while it moves)
+        Q = np.array(sols)
+        Q += 2 * math.pi * np.round((seed - Q) / (2 * math.pi))  # each joint next to the seed
+        over = np.abs(Q) > limit  # wrapping next to the seed may cross a limit: take the other turn
+        Q[over] -= np.copysign(2 * math.pi, Q[over])
+        ok = np.flatnonzero(np.all(np.abs(Q) <= limit + 1e-9, axis=1))
+        D = np.abs(Q[ok] - seed)
+        for i in ok[np.argsort(D.sum(axis=1) + 0.5 * D.max(axis=1), kind="stable")]:
+            if _reaches(Q[i], T06, model):
+                return Q[i].copy()
     best = ik_numeric(T06, seed, model=model)
     if best is not None and not within_joint_limits(best, limit):
         best = None

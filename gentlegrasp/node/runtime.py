@@ -82,6 +82,11 @@ class GcWatch:
         return {"gc_full": self.full, "gc_max_us": self.max_us, "gc_over_1ms": self.over_1ms}
 
 
+def heartbeat_counters(hb: msgs.heartbeat_t) -> dict[str, int]:
+    """A heartbeat's counters by name (the message carries names and values as two arrays)."""
+    return dict(zip(hb.counter_names, hb.counter_values, strict=False))
+
+
 class Heartbeat:
     """A process's heartbeat on HEARTBEAT: name, pid, state, counters. Call poll() from the main loop,
 

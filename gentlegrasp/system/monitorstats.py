@@ -22,6 +22,7 @@ from typing import Any
 
 from gentlegrasp.comms.bus import decode as lcm_decode
 from gentlegrasp.comms.channels import TYPES_BY_FINGERPRINT
+from gentlegrasp.node.runtime import heartbeat_counters
 
 
 @dataclass(frozen=True)
@@ -268,7 +269,7 @@ def heartbeat_table(beats: Iterable[Any], now_utime: int, width: int = 120) -> l
     out = [f"{'NAME':<20} {'STATE':<9} {'PID':>7} {'AGE':>6} {'ERRORS':>6}  DETAIL / COUNTERS"[:width]]
     for h in beats:
         state = HEARTBEAT_STATES.get(h.state, str(h.state))
-        counters = " ".join(f"{n}={v}" for n, v in zip(h.counter_names, h.counter_values, strict=False))
+        counters = " ".join(f"{n}={v}" for n, v in heartbeat_counters(h).items())
         tail = " | ".join(x for x in (h.detail, counters) if x)
         line = (f"{_fit(h.name, 20):<20} {state:<9} {h.pid:>7} {fmt_age((now_utime - h.utime) * 1e-6):>6} "
                 f"{h.errors:>6}  {tail}")

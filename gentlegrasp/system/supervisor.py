@@ -26,7 +26,7 @@ from gentlegrasp.comms import clock
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import ESTOP, GRASP_REQUEST, HEARTBEAT, PROCESS_TABLE
 from gentlegrasp.comms.estop import REPEAT_S, EstopRepeater
-from gentlegrasp.node.runtime import STATE_NAMES
+from gentlegrasp.node.runtime import STATE_NAMES, heartbeat_counters
 from gentlegrasp.system.profile import ProcessSpec, Profile, expand
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -400,7 +400,7 @@ class Supervisor:
                 mp.first_started_at = mp.started_at = now
         mp.last_heartbeat = now
         mp.hb_state, mp.hb_detail = msg.state, msg.detail
-        mp.counters = dict(zip(msg.counter_names, msg.counter_values, strict=False))
+        mp.counters = heartbeat_counters(msg)
         if mp.state in ("starting", "unhealthy", "remote"):
             mp.state = "running"
             self._table_dirty = True

@@ -31,6 +31,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp.arm.ur5 import ik, pose_to_matrix
 from gentlegrasp.comms import channels as C
 from gentlegrasp.comms.bus import now_utime
+from gentlegrasp.node.runtime import heartbeat_counters
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(900)]  # the shared scenario runs in the first test
 
@@ -71,7 +72,7 @@ def _counter(run: SystemRun, name: str, counter: str, since_utime: int = 0) -> i
 
 
 def _counters(hb: msgs.heartbeat_t) -> dict[str, int]:
-    return dict(zip(hb.counter_names, hb.counter_values, strict=True))
+    return heartbeat_counters(hb)
 
 
 def _logger_state(run: SystemRun) -> dict:

@@ -20,6 +20,7 @@ from faultlib import report
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import HAND_COMMAND, HAND_STATE, HEARTBEAT
+from gentlegrasp.node.runtime import heartbeat_counters
 from gentlegrasp.sim.plant import SoftHandPlant
 from gentlegrasp.sim.softhand_emulator import Firmware, PtyServer, SetInputsRecord, make_contact
 
@@ -115,7 +116,7 @@ class Rig:
     def counter(self, name: str) -> int:
         for hb in reversed(self.beats):
             if hb.name == "hand_driver":
-                return dict(zip(hb.counter_names, hb.counter_values, strict=True)).get(name, -1)
+                return heartbeat_counters(hb).get(name, -1)
         return -1
 
     def close(self) -> None:

@@ -16,6 +16,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.grasp.control import GRASP, HOLD, OPEN, SAFE_ESTOP, SAFE_OK, SAFE_STALE_TACTILE
 from gentlegrasp.grasp.inputs import InputCache
+from gentlegrasp.node.runtime import heartbeat_counters
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ("-m", "procs.grasp_controller")
@@ -102,7 +103,7 @@ def test_process_runs_modes_safety_and_heartbeat(procs, lcm_url, controller):
     rig.wait_for(lambda s: s.safety == SAFE_OK)
     hb = [h for h in rig.heartbeats if h.name == "grasp_controller"]
     assert hb
-    counters = dict(zip(hb[-1].counter_names, hb[-1].counter_values, strict=True))
+    counters = heartbeat_counters(hb[-1])
     assert counters["cycles"] > 500 and counters["stale_tactile_events"] >= 1 and counters["estop_events"] == 1
     assert counters["requests"] == 1
     p.send_signal(signal.SIGTERM)
@@ -120,7 +121,7 @@ def test_real_time_loop_over_its_duty_cap_rests_and_says_so(procs, lcm_url):
 
     def rested() -> int:
         hb = [h for h in rig.heartbeats if h.name == "grasp_controller"]
-        return dict(zip(hb[-1].counter_names, hb[-1].counter_values, strict=True))["rested"] if hb else 0
+        return heartbeat_counters(hb[-1])["rested"] if hb else 0
 
     end = time.monotonic() + 10.0
     while rested() == 0:

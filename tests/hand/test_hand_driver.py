@@ -17,6 +17,7 @@ from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import ESTOP, HAND_COMMAND, HAND_STATE, HEARTBEAT
 from gentlegrasp.hand.qbproto import Cmd
 from gentlegrasp.hand.safety import HandSafety, HandSafetyConfig, current_level
+from gentlegrasp.node.runtime import heartbeat_counters
 from gentlegrasp.sim.plant import SoftHandPlant
 from gentlegrasp.sim.softhand_emulator import Firmware, PtyServer, SetInputsRecord, make_contact, run_realtime
 
@@ -173,7 +174,7 @@ class Listener:
     def counter(self, name: str) -> int:
         for hb in reversed(self.beats):
             if hb.name == "hand_driver":
-                return dict(zip(hb.counter_names, hb.counter_values, strict=True)).get(name, -1)
+                return heartbeat_counters(hb).get(name, -1)
         return -1
 
 

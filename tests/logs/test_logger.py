@@ -23,6 +23,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp import logs as ml
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import HAND_COMMAND, HAND_STATE, HEARTBEAT
+from gentlegrasp.node.runtime import heartbeat_counters
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -336,7 +337,7 @@ def test_channel_filters(procs, lcm_url, watch, tmp_path):
     time.sleep(0.3)
     assert stop_logger(p)[0] == 0
     assert {m.channel for m in ml.iter_messages(out)} == {HAND_STATE}
-    counters = dict(zip(watch.beats[-1].counter_names, watch.beats[-1].counter_values, strict=True))
+    counters = heartbeat_counters(watch.beats[-1])
     assert counters["excluded"] == 30 and counters["written"] == 30 and counters["dropped"] == 0
 
 
@@ -366,7 +367,7 @@ def test_queue_overflow_drops_are_counted_and_visible_as_sequence_gaps(procs, lc
     time.sleep(0.3)
     code, err = stop_logger(p)
     assert code == 0
-    c = dict(zip(watch.beats[-1].counter_names, watch.beats[-1].counter_values, strict=True))
+    c = heartbeat_counters(watch.beats[-1])
     assert c["dropped"] > 0 and c["written"] + c["dropped"] == c["received"]
     got = [m for m in ml.iter_messages(out, channels=[HAND_STATE])]
     seqs = [m.sequence for m in got]
@@ -397,7 +398,7 @@ def test_datagrams_lost_in_full_socket_buffers_are_counted_and_said(procs, lcm_u
 
     def counters() -> dict[str, int]:
         hb = watch.beats[-1]
-        return dict(zip(hb.counter_names, hb.counter_values, strict=True))
+        return heartbeat_counters(hb)
 
     while counters().get("kernel_dropped", 0) == 0:
         assert time.monotonic() < end, f"no heartbeat counted the lost datagrams: {counters()}"

@@ -529,3 +529,33 @@ def test_local_control_from_localhost_times_out(emulator):
     with pytest.raises(RuntimeError, match="Failed to start control script"):
         rtde_control.RTDEControlInterface(host)
     assert "ignored: local control" in _dash(host, "sim events")
+
+
+def test_the_arms_pose_follows_its_joints_and_tcp() -> None:
+    """The emulator computes the TCP pose once per arm transform (the state stream and SIM_ARM read it
+    every cycle): it must still follow every move, teleport and TCP change, and stand still at rest."""
+    from gentlegrasp.sim.ur.arm import Arm
+
+    q0 = np.array([-0.3, -1.6, 1.6, -1.57, -1.57, 0.0])
+    arm = Arm(q0, ur5.Workspace.for_model(ur5.UR5), np.zeros(6))
+
+    def expect() -> np.ndarray:
+        return ur5.matrix_to_pose(ur5.fk(arm.q, arm.tcp, arm.model))
+
+    assert np.allclose(arm.pose, expect())
+    p_rest = arm.pose
+    arm.step(0.008)
+    assert arm.pose is p_rest  # at rest: the same pose, not recomputed
+    target = ur5.pose_to_matrix(p_rest + np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    assert arm.move_l(target, 0.25, 1.2)[0] == ""
+    seen = []
+    for _ in range(200):
+        arm.step(0.008)
+        assert np.allclose(arm.pose, expect(), atol=1e-12)
+        seen.append(arm.pose[0])
+    assert seen[-1] == pytest.approx(p_rest[0] + 0.05, abs=1e-6) and len(set(seen)) > 10
+    before = arm.pose
+    arm.set_tcp(np.array([0.0, 0.0, 0.1, 0.0, 0.0, 0.0]))
+    assert np.allclose(arm.pose, expect()) and not np.allclose(arm.pose, before)
+    arm.teleport(q0)
+    assert np.allclose(arm.pose, expect())

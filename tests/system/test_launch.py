@@ -16,6 +16,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import clock
 from gentlegrasp.comms.bus import Bus
 from gentlegrasp.comms.channels import ESTOP, HEARTBEAT, PROCESS_TABLE
+from gentlegrasp.node.runtime import heartbeat_counters
 from gentlegrasp.system.profile import ProfileError, load_profile, parse_profile
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -312,7 +313,7 @@ def test_wrong_fingerprint_is_counted_and_the_process_goes_on(lcm_url: str, proc
         watch.bus.publish_raw(ESTOP, b"\x01\x02")  # truncated
     def counted() -> bool:
         hb = watch.heartbeats.get("typed")
-        return hb is not None and dict(zip(hb.counter_names, hb.counter_values, strict=True)).get("undecodable") == 10
+        return hb is not None and heartbeat_counters(hb).get("undecodable") == 10
     assert watch.wait_for(counted, 5)
     first = watch.heartbeats["typed"].utime
     assert watch.wait_for(lambda: watch.heartbeats["typed"].utime > first, 2)

@@ -14,6 +14,7 @@ import pytest
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
+from gentlegrasp.node.runtime import heartbeat_counters
 from gentlegrasp.sim.camera import sim_preprocess_config
 from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipRenderer
 from gentlegrasp.tactile.sensor import (
@@ -290,7 +291,7 @@ def test_process_camera_lost_and_back(procs, rig) -> None:
     t_back = time.monotonic()
     rig.wait_for(lambda: len(rig.since(t_back)) >= 10, 5.0, "readings after recovery")
     rig.wait_for(lambda: rig.heartbeats[-1].state == msgs.heartbeat_t.OK, 3.0, "OK again")
-    counters = dict(zip(rig.heartbeats[-1].counter_names, rig.heartbeats[-1].counter_values, strict=True))
+    counters = heartbeat_counters(rig.heartbeats[-1])
     assert counters["lost"] >= 1 and counters["reconnects"] >= 1
     assert rig.since(t_back)[-1].deformation < 0.05  # the same reference still fits
     assert p.poll() is None

@@ -30,6 +30,7 @@ from gentlegrasp.comms import channels as ch
 from gentlegrasp.comms.bus import Bus, decode
 from gentlegrasp.handover import geometry as ho
 from gentlegrasp.logs import LogWriter, iter_messages, read_metadata
+from gentlegrasp.node.runtime import heartbeat_counters
 from gentlegrasp.viz import views as viz
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -456,9 +457,9 @@ def test_bridge_queue_is_bounded_and_counts_what_it_drops(procs):
     end = time.monotonic() + 10
     while time.monotonic() < end:
         bus.handle(0.1)
-        if beats and dict(zip(beats[-1].counter_names, beats[-1].counter_values, strict=True)).get("dropped", 0):
+        if beats and heartbeat_counters(beats[-1]).get("dropped", 0):
             break
-    c = dict(zip(beats[-1].counter_names, beats[-1].counter_values, strict=True))
+    c = heartbeat_counters(beats[-1])
     assert c["dropped"] > 0 and c["queue_peak"] <= 50, c
     assert c["received"] >= c["processed"] + c["dropped"] - 50
     got = asyncio.run(_client(port, {"gentlegrasp.viz.grasp"}, timeout=5))  # still serving

@@ -18,6 +18,7 @@ from gentlegrasp.comms import channels
 from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.grasp.control import SAFE_MISSING_SENSOR, SAFE_OK, GraspController
 from gentlegrasp.grasp.inputs import InputCache
+from gentlegrasp.node.runtime import heartbeat_counters
 from gentlegrasp.system.profile import ProfileError, hosts, load_profile, parse_profile
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -102,7 +103,7 @@ def test_controller_process_takes_a_skewed_fingertip_and_says_so(procs, lcm_url:
         bus.close()
     assert beats, "no heartbeat from the controller"
     hb = beats[-1]
-    counters = dict(zip(hb.counter_names, hb.counter_values, strict=True))
+    counters = heartbeat_counters(hb)
     assert "ring ahead (corrected)" in hb.detail, hb.detail
     assert 30_000 < counters["clock_ring_us"] <= 40_000 and abs(counters["clock_thumb_us"]) < 10_000, counters
     s = states[-1]
@@ -369,7 +370,7 @@ def test_the_papers_deployment_across_hosts_with_one_clock_40_ms_ahead(tmp_path:
     for ch, ls in leads.items():
         best = max(ls)
         assert (30_000 < best <= SKEW_MS * 1000) if ch == channels.tactile_channel(SKEWED) else best <= 0, (ch, best)
-    counters = [dict(zip(h.counter_names, h.counter_values, strict=True)) for h in ctl_beats]
+    counters = [heartbeat_counters(h) for h in ctl_beats]
     last = counters[-1]
     assert 30_000 < last[f"clock_{SKEWED}_us"] <= SKEW_MS * 1000, last
     assert all(-10_000 < last[f"clock_{f}_us"] <= 0 for f in channels.FINGERS if f != SKEWED), last

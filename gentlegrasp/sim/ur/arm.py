@@ -50,6 +50,8 @@ class Arm:
         self.hard_decel = hard_decel
         self.motion: _Motion | None = None
         self._ids = 0
+        self._pose_of: np.ndarray | None = None
+        self._pose = np.zeros(6)
         self.T = self.fk(self.q)
         self.tcp_speed = np.zeros(6)
         self.tcp_accel = np.zeros(3)
@@ -58,7 +60,11 @@ class Arm:
 
     @property
     def pose(self) -> np.ndarray:
-        return ur5.matrix_to_pose(self.T)
+        """The TCP pose of T, computed once per T: T is replaced, never changed in place, when the arm
+        moves, and at rest (most cycles) the state stream and SIM_ARM read the same pose each cycle."""
+        if self._pose_of is not self.T:
+            self._pose, self._pose_of = ur5.matrix_to_pose(self.T), self.T
+        return self._pose
 
     @property
     def moving(self) -> bool:
