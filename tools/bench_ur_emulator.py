@@ -3,8 +3,9 @@ from a moveL call to the first state package that shows motion.
 
     tools/netns.sh python tools/bench_ur_emulator.py [--host 127.0.0.40] [--moves 20]
 
-Starts the emulator as a child process (an e-Series, --model UR5e: 500 Hz; --no-lcm), prints numbers,
-exits. A few seconds.
+Starts the emulator as a child process (an e-Series, --model UR5e: 500 Hz; --model UR5 for the CB3 at
+125 Hz that the simulated demo runs; --no-lcm unless --sim-arm), prints numbers, exits. Its CPU, from
+/proc, at rest with both clients connected and while moveLs run back and forth. A few seconds.
 """
 
 from __future__ import annotations
@@ -28,6 +29,9 @@ def main() -> int:
     ap.add_argument("--host", default="127.0.0.40")
     ap.add_argument("--moves", type=int, default=20)
     ap.add_argument("--stream-s", type=float, default=3.0)
+    ap.add_argument("--model", choices=("UR5", "UR5e"), default="UR5e",
+                    help="UR5e: e-Series, 500 Hz; UR5: CB3, 125 Hz (profiles/sim.toml)")
+    ap.add_argument("--cpu-s", type=float, default=4.0, help="seconds of each CPU phase")
     ap.add_argument("--sim-arm", action="store_true",
                     help="also run with --publish-sim and measure the SIM_ARM rate (needs LCM: run in tools/netns.sh)")
     args = ap.parse_args()
@@ -36,7 +40,7 @@ def main() -> int:
 
     lcm_args = ["--publish-sim"] if args.sim_arm else ["--no-lcm"]
     emu = subprocess.Popen(
-        [sys.executable, "-m", "gentlegrasp.sim.ur_emulator", "--host", args.host, "--model", "UR5e", *lcm_args,
+        [sys.executable, "-m", "gentlegrasp.sim.ur_emulator", "--host", args.host, "--model", args.model, *lcm_args,
          "--log-level", "WARNING"], cwd=ROOT, start_new_session=True,
     )
     try:
@@ -108,6 +112,26 @@ def main() -> int:
         planned = 0.05 / 0.25 + 0.25 / 1.2
         print(f"blocking moveL 5 cm at 0.25 m/s, 1.2 m/s^2: returned after {1e3 * blocking:.0f} ms "
               f"(profile {1e3 * planned:.0f} ms)")
+        # 4. The emulator's CPU (utime + stime of all its threads, /proc), at rest and while moving.
+        def cpu_s() -> float:
+            fields = Path(f"/proc/{emu.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+        def cpu_phase(moving: bool) -> float:
+            t0, c0, k = time.monotonic(), cpu_s(), 0
+            while time.monotonic() - t0 < args.cpu_s:
+                if moving and c.getAsyncOperationProgress() < 0:
+                    target = list(p0)
+                    target[0] += 0.05 if k % 2 == 0 else 0.0
+                    k += 1
+                    assert c.moveL(target, 0.25, 1.2, True)
+                r.getActualTCPPose()
+                time.sleep(0.01)  # a 100 Hz client loop, as the executive's
+            return 100.0 * (cpu_s() - c0) / (time.monotonic() - t0)
+
+        rest, moving = cpu_phase(False), cpu_phase(True)
+        print(f"emulator CPU ({args.model}, both clients connected): {rest:.1f} % of a core at rest, "
+              f"{moving:.1f} % while moveLs run back and forth")
         if args.sim_arm:
             import gentlegrasp_msgs as msgs
             from gentlegrasp.comms.bus import Bus
