@@ -122,7 +122,7 @@ def start_loggers(tmp: Path, tag: str, json_copy: bool, extra: list[str] | None 
     out = tmp / f"{tag}.mcap"
     lcmfile = tmp / f"{tag}.lcm"
     ours = subprocess.Popen(
-        [PY, "-m", "procs.logger", "--out", str(out), "--log-level", "WARNING",
+        [PY, "-m", "procs.logger", "--out", str(out), "--log-level", "WARNING", "--recv-buf-mb", "4",
          "--json" if json_copy else "--no-json", *(extra or [])],
         stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )
@@ -164,7 +164,7 @@ def wait_ready(ours: subprocess.Popen, lcmfile: Path | None = None, timeout: flo
     raise SystemExit(f"loggers did not start within {timeout:.0f} s")
 
 
-LCM_LOGGER_BUF = True  # give lcm-logger the same 4 MB socket buffer as our logger (fair comparison)
+LCM_LOGGER_BUF = True  # both loggers get a 4 MB socket buffer (ours through --recv-buf-mb): a fair comparison
 
 
 def lcm_logger_url() -> str:
