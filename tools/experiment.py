@@ -30,13 +30,16 @@ import time
 from collections import Counter, defaultdict
 from dataclasses import fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from gentlegrasp import ConfigError
 from gentlegrasp.comms.channels import FINGERS
+from gentlegrasp.grasp.control import ControllerConfig, overridden
 from gentlegrasp.node.runtime import die_with_parent
 from gentlegrasp.sim import experiment as ex
-from gentlegrasp.sim.model import MODELS
+from gentlegrasp.sim.model import MODELS, sim_model, with_settings
 from gentlegrasp.sim.objects import CATEGORIES, ObjectSpec, load_objects, object_by_id
 from gentlegrasp.system import pace
 from gentlegrasp.system.hostinfo import cpu_model
@@ -828,6 +831,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="simulation model (gentlegrasp.sim.model): ideal, or calibrated against the real cell")
     ap.add_argument("--latency-ms", type=float, default=None,
                     help="tactile capture -> controller latency, mean (default: the model's sensor path)")
+    ap.add_argument("--set", action="append", default=[], metavar="PART.FIELD=VALUE",
+                    help="batch: change one parameter for a sensitivity study (repeatable): the model's "
+                         "plant.*, world.* or sensor.* (gentlegrasp.sim.model), or controller.* "
+                         "(ControllerConfig), e.g. --set plant.link_stiffness_n=20 --set controller.ki_mu=5000")
     ap.add_argument("--hold-s", type=float, default=None, help="exp1: hold after stable")
     ap.add_argument("--live-timeout", type=float, default=240.0, help="live: seconds per launch.py run")
     ap.add_argument("--time-scale", default="",
@@ -845,6 +852,24 @@ def main(argv: list[str] | None = None) -> int:
     if a.mode == "live" and (a.latency_ms is not None or a.hold_s is not None):
         ap.error("--latency-ms and --hold-s set the batch rig; a live run has its own sensor path and hold "
                  "(the model's, and the executive's)")
+    model_sets: dict[str, str] = {}
+    controller_sets: dict[str, Any] = {}
+    for item in a.set:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            ap.error(f"--set {item!r}: expected PART.FIELD=VALUE")
+        key = key.strip()
+        if key.startswith("controller."):
+            controller_sets[key.removeprefix("controller.")] = value
+        else:
+            model_sets[key] = value
+    if a.set and a.mode == "live":
+        ap.error("--set changes the batch rig's model and controller; a live run takes the profile's")
+    try:
+        with_settings(sim_model(a.model), model_sets)
+        controller_cfg = controller_settings(controller_sets)
+    except (ValueError, ConfigError) as exc:
+        ap.error(f"--set: {exc}")
     if a.time_scale:
         if a.mode != "live":
             ap.error("--time-scale sets a live run's clock; a batch trial runs as fast as it can")
@@ -861,7 +886,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     specs = parse_objects(a.objects)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = ex.TrialConfig(model=a.model, grasp=controllers[0])
+    cfg = ex.TrialConfig(model=a.model, grasp=controllers[0], controller=controller_cfg,
+                         model_settings=tuple(model_sets.items()))
     if a.latency_ms is not None:
         cfg = replace(cfg, tactile=replace(cfg.tactile, latency_s=a.latency_ms / 1000.0))
     if a.hold_s is not None:
@@ -886,7 +912,7 @@ def main(argv: list[str] | None = None) -> int:
         rs = [r for r in results if r.controller == c]
         extra = {"controller": c, "wall_s": wall, "cpu_s": cpu, "jobs": a.jobs if a.mode == "batch" else 1,
                  "seed": a.seed, "machine": machine(),
-                 "config": {"model": cfg.model, "tactile_latency_s": cfg.tactile.latency_s,
+                 "config": {"model": cfg.model, "settings": a.set, "tactile_latency_s": cfg.tactile.latency_s,
                             "tactile_rate_hz": cfg.tactile.rate_hz, "untouched_bank": cfg.tactile.untouched_bank,
                             "image_size": cfg.tactile.image_size, "hold_s": cfg.hold_s, "dt_s": cfg.dt_s},
                  "sim_s": float(sum(r.duration_s for r in rs)),
@@ -896,7 +922,8 @@ def main(argv: list[str] | None = None) -> int:
     doc = summaries[controllers[0]] if len(controllers) == 1 else {"controllers": summaries}
     (out / "summary.json").write_text(json.dumps(_json_clean(doc), indent=1) + "\n")
     table = compare_table(a.experiment, summaries)
-    (out / "compare.md").write_text(f"{a.experiment}, model {a.model}, {len(results)} trials, seed {a.seed}\n\n"
+    sets = f" ({', '.join(a.set)})" if a.set else ""
+    (out / "compare.md").write_text(f"{a.experiment}, model {a.model}{sets}, {len(results)} trials, seed {a.seed}\n\n"
                                     + table + "\n")
     if not a.no_figures:
         write_all_figures(a.experiment, results, out, a.mode)
@@ -906,6 +933,21 @@ def main(argv: list[str] | None = None) -> int:
     if len(controllers) > 1:
         print(table)
     return 0
+
+
+def controller_settings(sets: dict[str, str]) -> ControllerConfig:
+    """ControllerConfig with --set controller.* applied (each value a number, estop_action a word)."""
+    base = ControllerConfig()
+    kw: dict[str, Any] = {}
+    for name, text in sets.items():
+        current = getattr(base, name, None)
+        if current is None:
+            raise ConfigError(f"ControllerConfig has no field {name!r}")
+        try:
+            kw[name] = text.strip() if isinstance(current, str) else float(text)
+        except ValueError:
+            raise ConfigError(f"controller.{name}: {text!r} is not a number") from None
+    return overridden(base, "controller", kw)
 
 
 def _children_cpu() -> float:

@@ -44,7 +44,7 @@ from gentlegrasp.grasp.slip import ShearInput, SlipConfig, SlipController
 from gentlegrasp.hand.safety import HandSafety, HandSafetyConfig
 from gentlegrasp.handover.executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 from gentlegrasp.sim.camera import SimulatedCamera, sim_preprocess_config
-from gentlegrasp.sim.model import SensorPath, sim_model
+from gentlegrasp.sim.model import SensorPath, sim_model, with_settings
 from gentlegrasp.sim.objects import ObjectSpec
 from gentlegrasp.sim.scene import PLACED, Operator, SceneConfig
 from gentlegrasp.sim.tactip import NO_CONTACT, Contact, TacTipConfig, TacTipRenderer
@@ -97,6 +97,8 @@ class TactileConfig:
 class TrialConfig:
     dt_s: float = 0.001  # lockstep: world, hand link and controller
     model: str = "ideal"  # gentlegrasp.sim.model.MODELS: the physics and the sensor path
+    # parameters of that model changed for a sensitivity study (gentlegrasp.sim.model.with_settings)
+    model_settings: tuple[tuple[str, str], ...] = ()
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     grasp: str = "paper"  # CONTROLLERS: the paper's controller, or the slip-aware one around it
     slip: SlipConfig = field(default_factory=SlipConfig)  # the slip-aware layer's settings
@@ -363,7 +365,7 @@ class Rig:
                  sensor_seed: int | None = None) -> None:
         self.cfg = cfg
         self.spec = spec
-        model = sim_model(cfg.model)
+        model = with_settings(sim_model(cfg.model), dict(cfg.model_settings))
         self.model = model
         self.world = World(spec, seed=world_seed(seed), plant_params=model.plant, params=model.world)
         if cfg.grasp not in CONTROLLERS:

@@ -12,7 +12,8 @@ Nothing here is fitted per object or per trial: one set of numbers for the 43 ob
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
 
 from gentlegrasp.sim.plant import SoftHandParams
 
@@ -107,3 +108,47 @@ def sim_model(name: str) -> SimModel:
         return MODELS[name]
     except KeyError:
         raise KeyError(f"unknown model {name!r}; known: {', '.join(MODELS)}") from None
+
+
+SETTING_PARTS = ("plant", "world", "sensor")
+
+
+def with_settings(model: SimModel, settings: Mapping[str, str | float]) -> SimModel:
+    """The model with some parameters changed, named part.field (plant.link_stiffness_n=12,
+    world.skin_viscoelastic_tau_s=1.5, sensor.processing_s=0.03): what a sensitivity study varies. A
+    value is read as the field's own type (a bool as true/false); an unknown part or field, or a value
+    the field cannot take, is a ValueError naming it."""
+    if not settings:
+        return model
+    parts: dict[str, dict[str, object]] = {}
+    for key, raw in settings.items():
+        part, _, name = key.partition(".")
+        if part not in SETTING_PARTS or not name:
+            raise ValueError(f"model setting {key!r}: name it as part.field, part one of {', '.join(SETTING_PARTS)}")
+        current = getattr(model, part)
+        known = {f.name: f for f in fields(current) if f.init}
+        if name not in known:
+            raise ValueError(f"model setting {key!r}: {type(current).__name__} has no field {name!r}")
+        parts.setdefault(part, {})[name] = _parse_like(getattr(current, name), raw, key)
+    try:
+        changed = {part: replace(getattr(model, part), **kw) for part, kw in parts.items()}
+    except ValueError as exc:
+        raise ValueError(f"model settings {dict(settings)}: {exc}") from None
+    label = ",".join(f"{k}={v}" for k, v in settings.items())
+    return replace(model, name=f"{model.name}[{label}]", **changed)
+
+
+def _parse_like(current: object, raw: str | float, key: str) -> object:
+    text = str(raw).strip()
+    try:
+        if isinstance(current, bool):
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            return text.lower() in ("true", "1")
+        if isinstance(current, int):
+            return int(text)
+        if isinstance(current, float):
+            return float(text)
+    except ValueError:
+        raise ValueError(f"model setting {key!r}: {text!r} is not a {type(current).__name__}") from None
+    raise ValueError(f"model setting {key!r}: a {type(current).__name__} field cannot be set here")

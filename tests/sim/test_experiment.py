@@ -306,6 +306,46 @@ def test_figures_have_labelled_axes_with_units(exp1_apple):
     plt.close(fig)
 
 
+def test_set_changes_the_model_and_the_controller_of_every_trial(tmp_path):
+    """--set runs a sensitivity study: the same trials with one parameter changed. Softer elastic links
+    need more motor travel for the same squeeze; a lower integral gain makes the PI slower. Both show in
+    the settle time, and the settings are written beside the results."""
+    settle = {}
+    for name, sets in (("base", []), ("links", ["--set", "plant.link_stiffness_n=12"]),
+                       ("gain", ["--set", "controller.ki_mu=5000"])):
+        out = tmp_path / name
+        argv = ["exp1", "--objects", "2", "--trials", "1", "--model", "calibrated", "--hold-s", "0.5",
+                "--no-figures", "--out", str(out), *sets]
+        assert tool.main(argv) == 0
+        row = next(csv.DictReader(open(out / "trials.csv")))
+        settle[name] = float(row["settle_time_s"])
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["config"]["settings"] == sets[1:]
+    assert settle["links"] > settle["base"] + 0.2 and settle["gain"] > settle["base"] + 0.5, settle
+
+
+def test_bad_settings_are_clear_errors(capsys):
+    for item, says in (("plant.nope=1", "SoftHandParams has no field 'nope'"),
+                       ("hand.x=1", "part one of plant, world, sensor"),
+                       ("world.mindlin_shear=maybe", "'maybe' is not a bool"),
+                       ("controller.ki_mu=abc", "'abc' is not a number"),
+                       ("controller.kp_mu=-1", "kp_mu must be a positive number"),
+                       ("novalue", "expected PART.FIELD=VALUE")):
+        with pytest.raises(SystemExit):
+            tool.main(["exp1", "--objects", "2", "--out", "/nonexistent/never-written", "--set", item])
+        assert says in capsys.readouterr().err
+
+
+def test_model_settings_take_the_fields_type():
+    from gentlegrasp.sim.model import CALIBRATED, with_settings
+
+    m = with_settings(CALIBRATED, {"plant.link_stiffness_n": "12", "world.mindlin_shear": "false",
+                                   "sensor.processing_s": 0.03})
+    assert m.plant.link_stiffness_n == 12.0 and m.world.mindlin_shear is False
+    assert m.sensor.processing_s == 0.03 and m.plant.tendon_friction == CALIBRATED.plant.tendon_friction
+    assert m.name.startswith("calibrated[") and with_settings(CALIBRATED, {}) is CALIBRATED
+
+
 def test_bad_object_list_is_a_clear_error():
     with pytest.raises(SystemExit, match="no object"):
         tool.parse_objects("1,99")
