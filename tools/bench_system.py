@@ -6,7 +6,9 @@ waited for a CPU. Run inside the private namespace:
     tools/netns.sh python tools/bench_system.py [--profile profiles/sim.toml] [--keep run.mcap] [--time-scale auto]
 
 CPU is sampled from /proc (utime + stime of every thread of each process, every 0.5 s), independent of
-what the processes report, over the handover (from its approach to its end). The
+what the processes report, over the handover (from its approach to its end), with each process's
+context switches a second (/proc/<pid>/task/*/status): how often its threads were woken from a sleep,
+and how often another task took the CPU from them. The
 starvation probe is a thread of this tool at normal priority that sleeps 1 ms at a time and records how
 late each wake-up was. CPU is per wall second; the channel rates are in the log's time, which is run
 time in a run slower than real time (--time-scale). The figures and the budget are in docs/perf-system.md.
@@ -94,9 +96,13 @@ class CpuSampler:
                 if name is None:
                     continue
                 f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-                out[name] += (int(f[11]) + int(f[12])) / TICK
+                cpu = (int(f[11]) + int(f[12])) / TICK
+                vol, invol = context_switches(pid)
             except (OSError, IndexError, ValueError):
                 continue
+            out[name] += cpu
+            out[f"{name}/vol"] += vol
+            out[f"{name}/invol"] += invol
         return out
 
     def _run(self) -> None:
@@ -111,15 +117,37 @@ class CpuSampler:
         self._stop.set()
         self._t.join()
 
-    def percent(self, t0: float, t1: float) -> dict[str, float]:
-        """Each process's CPU % of one core between t0 and t1 (the samples nearest inside)."""
+    def rates(self, t0: float, t1: float) -> dict[str, float]:
+        """Each sampled count's rate per second between t0 and t1 (the samples nearest inside)."""
         inside = [(t, s) for t, s in self.samples if t0 <= t <= t1]
         out = {}
         for n in {n for _, s in inside for n in s}:
             seen = [(t, s[n]) for t, s in inside if n in s]
             if len(seen) >= 2 and seen[-1][0] > seen[0][0]:
-                out[n] = 100.0 * (seen[-1][1] - seen[0][1]) / (seen[-1][0] - seen[0][0])
+                out[n] = (seen[-1][1] - seen[0][1]) / (seen[-1][0] - seen[0][0])
         return out
+
+    def percent(self, t0: float, t1: float) -> dict[str, float]:
+        """Each process's CPU % of one core between t0 and t1."""
+        return {n: 100.0 * v for n, v in self.rates(t0, t1).items() if "/" not in n}
+
+
+def context_switches(pid: str) -> tuple[int, int]:
+    """(voluntary, involuntary) context switches of all of a process's threads so far: a thread that sleeps
+    and is woken counts one voluntary switch, one that a higher-priority or fairer task took the CPU from
+    counts an involuntary one. Both cost the process cache refills besides the switch itself."""
+    vol = invol = 0
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            text = Path(f"/proc/{pid}/task/{tid}/status").read_text()
+        except OSError:
+            continue  # the thread ended between the listing and the read
+        for line in text.splitlines():
+            if line.startswith("voluntary_ctxt_switches:"):
+                vol += int(line.split()[1])
+            elif line.startswith("nonvoluntary_ctxt_switches:"):
+                invol += int(line.split()[1])
+    return vol, invol
 
 
 class StarvationProbe:
@@ -192,13 +220,15 @@ def main() -> int:
         if "OUTCOME" in ln or re.search(r"\] +(rates\b.*?:|time: )", ln) or "slow (machine busy)" in ln:
             print("  " + ln.split("] ", 1)[-1].strip())
     cpu = sampler.percent(t_ready, t_done)
-    print("\nprocess              CPU % of a core   budget")
+    switches = sampler.rates(t_ready, t_done)
+    print("\nprocess              CPU % of a core   budget   woken/s   preempted/s (context switches)")
     groups: dict[str, float] = defaultdict(float)
     for name in sorted(cpu, key=lambda n: -cpu[n]):
         key, budget = budget_of(name)
         groups[key] += cpu[name]
         b = f"{budget:6.1f}" if not name.startswith("tactile_") else "  (x5)"
-        print(f"  {name:18s} {cpu[name]:12.1f}   {b}")
+        print(f"  {name:18s} {cpu[name]:12.1f}   {b}   {switches.get(name + '/vol', 0):7.0f}   "
+              f"{switches.get(name + '/invol', 0):7.0f}")
     total = sum(cpu.values())
     verdict = "within" if total <= BUDGET_TOTAL else "OVER"
     print(f"  {'total':18s} {total:12.1f}   {BUDGET_TOTAL:6.1f}  of 200 % ({verdict})")
