@@ -36,7 +36,7 @@ import numpy as np
 
 from gentlegrasp import ConfigError
 from gentlegrasp.comms.channels import FINGERS
-from gentlegrasp.grasp.control import ControllerConfig, overridden
+from gentlegrasp.grasp.control import ControllerConfig
 from gentlegrasp.node.runtime import die_with_parent
 from gentlegrasp.sim import experiment as ex
 from gentlegrasp.sim.model import MODELS, sim_model, with_settings
@@ -940,14 +940,11 @@ def controller_settings(sets: dict[str, str]) -> ControllerConfig:
     base = ControllerConfig()
     kw: dict[str, Any] = {}
     for name, text in sets.items():
-        current = getattr(base, name, None)
-        if current is None:
-            raise ConfigError(f"ControllerConfig has no field {name!r}")
-        try:
-            kw[name] = text.strip() if isinstance(current, str) else float(text)
+        try:  # an unknown name is left to with_overrides, which names it
+            kw[name] = text.strip() if isinstance(getattr(base, name, None), str) else float(text)
         except ValueError:
             raise ConfigError(f"controller.{name}: {text!r} is not a number") from None
-    return overridden(base, "controller", kw)
+    return base.with_overrides(**kw)
 
 
 def _children_cpu() -> float:

@@ -126,8 +126,7 @@ def with_settings(model: SimModel, settings: Mapping[str, str | float]) -> SimMo
         if part not in SETTING_PARTS or not name:
             raise ValueError(f"model setting {key!r}: name it as part.field, part one of {', '.join(SETTING_PARTS)}")
         current = getattr(model, part)
-        known = {f.name: f for f in fields(current) if f.init}
-        if name not in known:
+        if name not in {f.name for f in fields(current) if f.init}:
             raise ValueError(f"model setting {key!r}: {type(current).__name__} has no field {name!r}")
         parts.setdefault(part, {})[name] = _parse_like(getattr(current, name), raw, key)
     try:

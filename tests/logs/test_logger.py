@@ -376,6 +376,17 @@ def test_queue_overflow_drops_are_counted_and_visible_as_sequence_gaps(procs, lc
     assert [m.msg.seq for m in got] == seqs  # the logger's sequence counts every received message
 
 
+def flood_while_stopped(p: subprocess.Popen, pub: Bus, n: int) -> None:
+    """n HAND_STATE messages sent while the logger is stopped (SIGSTOP): a logger that cannot read for a
+    while, as on a busy machine; it runs again after the flood."""
+    os.kill(p.pid, signal.SIGSTOP)
+    try:
+        for i in range(n):
+            pub.publish_raw(HAND_STATE, hand_state(i))
+    finally:
+        os.kill(p.pid, signal.SIGCONT)
+
+
 def test_datagrams_lost_in_full_socket_buffers_are_counted_and_said(procs, lcm_url, watch, tmp_path):
     """A logger that could not read for a while (a busy machine) loses what its socket buffers had no room
     for: it cannot get those back, but it counts them (kernel_dropped), says so (DEGRADED, a warning, the
@@ -385,20 +396,14 @@ def test_datagrams_lost_in_full_socket_buffers_are_counted_and_said(procs, lcm_u
     watch.wait_state(msgs.heartbeat_t.OK, proc=p)
     pub = Bus(lcm_url)
     sent = 20_000  # more than a 1 MB socket buffer holds
-    os.kill(p.pid, signal.SIGSTOP)
-    try:
-        for i in range(sent):
-            pub.publish_raw(HAND_STATE, hand_state(i))
-    finally:
-        os.kill(p.pid, signal.SIGCONT)
+    flood_while_stopped(p, pub, sent)
     time.sleep(0.5)
     pub.publish_raw(HAND_STATE, hand_state(sent))  # the kernel reports a loss with the next datagram
     sent += 1
     end = time.monotonic() + 10.0
 
     def counters() -> dict[str, int]:
-        hb = watch.beats[-1]
-        return heartbeat_counters(hb)
+        return heartbeat_counters(watch.beats[-1])
 
     while counters().get("kernel_dropped", 0) == 0:
         assert time.monotonic() < end, f"no heartbeat counted the lost datagrams: {counters()}"
@@ -415,23 +420,18 @@ def test_datagrams_lost_in_full_socket_buffers_are_counted_and_said(procs, lcm_u
 
 def test_the_default_buffers_ride_out_a_stall_that_a_small_one_cannot(procs, lcm_url, watch, tmp_path):
     """The logger asks for socket buffers that hold seconds of the system's traffic (--recv-buf-mb): a
-    logger stopped while 8,000 messages arrive (~3 s of the hand loop's group) loses none of them; a
+    logger stopped while 8,000 messages arrive (8 s of HAND_STATE at 1 kHz) loses none of them; a
     logger with 1 MB buffers loses some of the same flood."""
     if os.geteuid() != 0 and int(Path("/proc/sys/net/core/rmem_max").read_text()) < 16 * 1024 * 1024:
         pytest.skip("net.core.rmem_max caps the logger's buffers here (and it says so at start)")
     lost = {}
+    pub = Bus(lcm_url)
     for mb in ("16", "1"):
         out = tmp_path / f"run{mb}.mcap"
         p = start_logger(procs, out, "--recv-buf-mb", mb)
         watch.wait_state(msgs.heartbeat_t.OK, proc=p)
-        pub = Bus(lcm_url)
         sent = 8_000
-        os.kill(p.pid, signal.SIGSTOP)
-        try:
-            for i in range(sent):
-                pub.publish_raw(HAND_STATE, hand_state(i))
-        finally:
-            os.kill(p.pid, signal.SIGCONT)
+        flood_while_stopped(p, pub, sent)
         time.sleep(1.0)
         code, err = stop_logger(p)
         assert code == 0, err

@@ -532,8 +532,9 @@ def test_local_control_from_localhost_times_out(emulator):
 
 
 def test_the_arms_pose_follows_its_joints_and_tcp() -> None:
-    """The emulator computes the TCP pose once per arm transform (the state stream and SIM_ARM read it
-    every cycle): it must still follow every move, teleport and TCP change, and stand still at rest."""
+    """The emulator computes the TCP pose (and the elbow) once per arm transform (the state stream and
+    SIM_ARM read them every cycle): they must still follow every move, teleport and TCP change, and stand
+    still at rest."""
     from gentlegrasp.sim.ur.arm import Arm
 
     q0 = np.array([-0.3, -1.6, 1.6, -1.57, -1.57, 0.0])
@@ -552,6 +553,7 @@ def test_the_arms_pose_follows_its_joints_and_tcp() -> None:
     for _ in range(200):
         arm.step(0.008)
         assert np.allclose(arm.pose, expect(), atol=1e-12)
+        assert np.allclose(arm.elbow, ur5.fk_frames(arm.q, arm.model)[2][:3, 3], atol=1e-12)
         seen.append(arm.pose[0])
     assert seen[-1] == pytest.approx(p_rest[0] + 0.05, abs=1e-6) and len(set(seen)) > 10
     before = arm.pose

@@ -16,6 +16,8 @@ import numpy as np
 
 from gentlegrasp.arm import ur5
 
+GRAVITY = np.array([0.0, 0.0, 9.81])  # m/s^2 in the base frame
+
 
 @dataclass
 class _Motion:
@@ -50,21 +52,38 @@ class Arm:
         self.hard_decel = hard_decel
         self.motion: _Motion | None = None
         self._ids = 0
-        self._pose_of: np.ndarray | None = None
-        self._pose = np.zeros(6)
+        self._derived_of: np.ndarray | None = None  # the T that _derived_vals were computed for
+        self._derived_vals: tuple[np.ndarray, list[float], list[float]] = (np.zeros(6), [], [])
         self.T = self.fk(self.q)
         self.tcp_speed = np.zeros(6)
         self.tcp_accel = np.zeros(3)
         self.joint_speed_max = ur5.JOINT_SPEED_MAX
         self.motion_started_at: float | None = None  # monotonic time of the first moving tick
 
+    def _derived(self) -> tuple[np.ndarray, list[float], list[float]]:
+        """(TCP pose, gravity in the tool frame, elbow position) of T, computed once per T: T is replaced,
+        never changed in place, when the arm moves, and at rest (most cycles) the state stream and
+        SIM_ARM read the same values each cycle."""
+        if self._derived_of is not self.T:
+            T = self.T
+            self._derived_vals = (ur5.matrix_to_pose(T), (T[:3, :3].T @ GRAVITY).tolist(),
+                                  ur5.fk_frames(self.q, self.model)[2][:3, 3].tolist())
+            self._derived_of = T
+        return self._derived_vals
+
     @property
     def pose(self) -> np.ndarray:
-        """The TCP pose of T, computed once per T: T is replaced, never changed in place, when the arm
-        moves, and at rest (most cycles) the state stream and SIM_ARM read the same pose each cycle."""
-        if self._pose_of is not self.T:
-            self._pose, self._pose_of = ur5.matrix_to_pose(self.T), self.T
-        return self._pose
+        return self._derived()[0]
+
+    @property
+    def tool_gravity(self) -> list[float]:
+        """Gravity (m/s^2) in the tool frame: what the tool flange's accelerometer reads at rest."""
+        return self._derived()[1]
+
+    @property
+    def elbow(self) -> list[float]:
+        """The elbow's position in the base frame (m)."""
+        return self._derived()[2]
 
     @property
     def moving(self) -> bool:

@@ -64,8 +64,6 @@ class Controller:
         ws = ur5.Workspace.for_model(self.model.arm, tuple(args.workspace[:3]), tuple(args.workspace[3:]))
         self.installation_tcp = np.array(args.tcp, float)  # the default TCP of the installation
         self.arm = Arm(q0, ws, self.installation_tcp, hard_decel=args.hard_decel, model=self.model.arm)
-        self._kin_of: np.ndarray | None = None  # the arm.T that snapshot()'s gravity and elbow were computed for
-        self._kin: tuple[list[float], list[float]] = ([], [])
         self.regs = Registers()
         self.safety = Safety()
         cycle_hz = getattr(args, "cycle_hz", None) or self.model.cycle_hz
@@ -185,11 +183,7 @@ class Controller:
         pose = arm.pose.tolist()
         speed = arm.tcp_speed.tolist()
         zeros6 = [0.0] * 6
-        if self._kin_of is not arm.T:  # the arm moved (T is replaced when it does): recompute
-            self._kin = ((arm.T[:3, :3].T @ np.array([0.0, 0.0, 9.81])).tolist(),
-                         ur5.fk_frames(arm.q, arm.model)[2][:3, 3].tolist())
-            self._kin_of = arm.T
-        grav_tool, elbow = self._kin
+        grav_tool, elbow = arm.tool_gravity, arm.elbow
         running = self.vm.running
         return {
             "timestamp": self.timestamp(),
