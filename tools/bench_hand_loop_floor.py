@@ -5,7 +5,9 @@ multicast), the hand driver writes it to the serial port and waits for the reply
 firmware emulation answers on the pseudo-terminal, and the driver publishes the state back. This
 runs the same wiring (the same sockets, the same pty, the same scheduling as profiles/sim.toml)
 with no logic in any step, and prints each process's CPU from /proc over the measured seconds:
-what the loop would cost if all of its Python were free.
+what the loop would cost if all of its Python were free. Beside it, after it, one process that only
+sleeps to the next millisecond on normal scheduling: what this machine charges for a wake-up alone
+(a virtual machine charges for each wake-up far more than the Python around it).
 
     tools/netns.sh .venv/bin/python tools/bench_hand_loop_floor.py [--seconds 10] [--rate 1000]
 """
@@ -109,6 +111,15 @@ def world(master: int, rate: float, seconds: float) -> None:
             nxt += period
 
 
+def sleeper(rate: float, seconds: float) -> None:
+    """Only wake-ups: sleep to the next period, nothing else."""
+    period, nxt, end = 1.0 / rate, time.monotonic(), time.monotonic() + seconds
+    while (now := time.monotonic()) < end:
+        nxt += period
+        if nxt > now:
+            time.sleep(nxt - now)
+
+
 def _cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
@@ -147,6 +158,15 @@ def main() -> int:
         q = [trips[min(len(trips) - 1, int(f * len(trips)))] * 1e6 for f in (0.5, 0.9, 0.99)]
         print(f"serial round trip (write to reply read), us: p50 {q[0]:.0f}, p90 {q[1]:.0f}, p99 {q[2]:.0f}, "
               f"max {trips[-1] * 1e6:.0f} ({len(trips)} round trips)")
+    alone = Process(target=sleeper, args=(args.rate, args.seconds + 1.0))
+    alone.start()
+    time.sleep(0.5)
+    c0, t0 = _cpu_s(alone.pid), time.monotonic()
+    time.sleep(args.seconds)
+    cpu, wall = _cpu_s(alone.pid) - c0, time.monotonic() - t0
+    alone.join()
+    print(f"a process that only sleeps to the next period at {args.rate:g} Hz: {100 * cpu / wall:.1f} % of a core, "
+          f"{1e6 * cpu / (wall * args.rate):.0f} us a wake-up")
     return 0
 
 
