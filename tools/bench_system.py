@@ -40,11 +40,12 @@ TICK = os.sysconf("SC_CLK_TCK")
 
 # The CPU budget of the simulated system on a 2-core machine of this project's kind (% of one core, while
 # a handover runs): the whole system within 110 % of the machine's 200 %.
-BUDGET = {
-    "sim_world": 30.0, "hand_driver": 14.0, "grasp_controller": 14.0, "tactile_*": 30.0, "aruco_tracker": 10.0,
-    "logger": 8.0, "executive": 6.0, "ur_emulator": 6.0, "launch": 2.0,
+BUDGET = {  # per process, summing to the total: about half of a 2-core machine
+    "sim_world": 28.0, "hand_driver": 14.0, "grasp_controller": 14.0, "tactile_*": 28.0, "aruco_tracker": 7.0,
+    "logger": 7.0, "executive": 5.0, "ur_emulator": 5.0, "launch": 2.0,
 }
 BUDGET_TOTAL = 110.0
+assert abs(sum(BUDGET.values()) - BUDGET_TOTAL) < 1e-9, "the per-process budgets must add up to the total"
 
 # What each channel must carry (Hz), and the rate-keeping processes' targets.
 NOMINAL = {"HAND_STATE": 900.0, "HAND_COMMAND": 950.0, "GRASP_STATE": 950.0, "TACTILE_THUMB": 29.0,
