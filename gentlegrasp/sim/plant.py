@@ -302,7 +302,7 @@ class SoftHandPlant:
 
     def set_reference(self, ticks: float) -> None:
         """Position reference, clipped to the hand's range (as the firmware does)."""
-        self.reference = float(np.clip(float(ticks), 0.0, float(self.params.max_ticks)))
+        self.reference = _clamp(float(ticks), 0.0, float(self.params.max_ticks))  # np.clip's value, cheaper
 
     def set_contact(self, contact: ContactModel | None) -> None:
         """Swap the object model (e.g. the object was taken out of the hand)."""

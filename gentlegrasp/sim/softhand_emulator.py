@@ -103,6 +103,23 @@ class FirmwareRx:
     def next_packet(self) -> tuple[int, bytes] | None:
         """Consume bytes until one packet completes (returned) or the input runs out (None)."""
         buf = self._buf
+        # A whole packet for this device at the head of the input, between packets (the driver's every
+        # request): sliced at once, with the state the byte loop below would leave. The byte before it must
+        # not be ':' (the byte loop would then start the packet one byte early).
+        if self._state == self.WAIT_START and self._queue[2] != 0x3A and len(buf) >= 4 and buf[0] == 0x3A \
+                and buf[1] == 0x3A and 1 < buf[3] <= qb.MAX_LEN and len(buf) >= 4 + buf[3] \
+                and buf[2] in (self.device_id, qb.BROADCAST_ID):
+            self._id, self._len = buf[2], buf[3]
+            end = 4 + self._len
+            self._body = bytearray(buf[4:end])
+            self._queue[:] = (0, 0, 0)
+            del buf[:end]
+            return self._id, bytes(self._body)
+        return self._next_bytewise()
+
+    def _next_bytewise(self) -> tuple[int, bytes] | None:
+        """The firmware's receive interrupt, one byte at a time (``interrupt_manager``)."""
+        buf = self._buf
         i = 0
         try:
             while i < len(buf):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import random
 import signal
 import time
 from pathlib import Path
@@ -13,7 +14,7 @@ import serial
 from gentlegrasp.hand import qbproto as qb
 from gentlegrasp.hand.qbproto import Cmd, Frame, FrameParser
 from gentlegrasp.sim.plant import SoftHandPlant
-from gentlegrasp.sim.softhand_emulator import Firmware, PtyServer, make_contact
+from gentlegrasp.sim.softhand_emulator import Firmware, FirmwareRx, PtyServer, make_contact
 
 
 def frames(data: bytes) -> list[Frame]:
@@ -63,6 +64,33 @@ def test_colon_or_bad_length_before_a_frame_swallows_it(fw: Firmware) -> None:
     assert fw.bad_checksum == 1
     assert fw.feed(qb.ping(1)) == qb.ping_reply(1)
     assert fw.feed(qb.ping(7)) == b"" and fw.other_id == 1  # another device's packet is skipped by its LEN
+
+
+def test_receiver_takes_whole_packets_as_the_byte_loop_does() -> None:
+    """A whole packet at the head of the input is taken in one slice: on any stream (packets for this and
+    other devices, garbage, stray ':', bad LEN, "?\\r\\n", any split) it gives the packets, counters and
+    state that the firmware's byte-by-byte receive loop gives."""
+    rng = random.Random(7)
+    pieces = [qb.ping(1), qb.ping(0), qb.ping(9), qb.get_curr_and_meas(1), qb.set_inputs(1, 9000, 0), b":",
+              b"::", b"::\x01\x01", b"::\x01\xff", b"?\r\n", b"\x00\x13", bytes([0x3A, 0x3A, 1, 128]) + bytes(128)]
+    for _ in range(300):
+        stream = b"".join(rng.choice(pieces) if rng.random() < 0.8 else bytes([rng.randrange(256)])
+                          for _ in range(rng.randrange(1, 30)))
+        fast, ref = FirmwareRx(1), FirmwareRx(1)
+        got, want = [], []
+        i = 0
+        while i < len(stream):
+            n = rng.randrange(1, 24)
+            fast.push(stream[i:i + n])
+            ref.push(stream[i:i + n])
+            i += n
+            while (p := fast.next_packet()) is not None:
+                got.append(p)
+            while (p := ref._next_bytewise()) is not None:
+                want.append(p)
+        assert got == want
+        assert (fast.other_id, fast.bad_length, fast._state, fast._queue, fast.pending) == \
+            (ref.other_id, ref.bad_length, ref._state, ref._queue, ref.pending)
 
 
 def test_activate_switches_at_once_but_get_activate_answers_from_the_cycle_copy(fw: Firmware) -> None:
