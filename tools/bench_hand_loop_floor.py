@@ -5,9 +5,10 @@ multicast), the hand driver writes it to the serial port and waits for the reply
 firmware emulation answers on the pseudo-terminal, and the driver publishes the state back. This
 runs the same wiring (the same sockets, the same pty, the same scheduling as profiles/sim.toml)
 with no logic in any step, and prints each process's CPU from /proc over the measured seconds:
-what the loop would cost if all of its Python were free. Beside it, after it, one process that only
-sleeps to the next millisecond on normal scheduling: what this machine charges for a wake-up alone
-(a virtual machine charges for each wake-up far more than the Python around it).
+what the loop would cost if all of its Python were free. Then this process sleeps to the next
+millisecond for as long on normal scheduling, doing nothing else: what this machine charges for a
+wake-up alone (gentlegrasp.system.hostinfo.wake_cost_us; on a virtual machine far more than the
+Python around it).
 
     tools/netns.sh .venv/bin/python tools/bench_hand_loop_floor.py [--seconds 10] [--rate 1000]
 """
@@ -24,6 +25,8 @@ import time
 import tty
 from multiprocessing import Process, Queue
 from typing import Any
+
+from gentlegrasp.system.hostinfo import wake_cost_us
 
 GROUP = "239.255.76.67"
 PORT_COMMAND, PORT_STATE = 7701, 7702  # the command and the state, each in its own group (docs/channels.md)
@@ -111,15 +114,6 @@ def world(master: int, rate: float, seconds: float) -> None:
             nxt += period
 
 
-def sleeper(rate: float, seconds: float) -> None:
-    """Only wake-ups: sleep to the next period, nothing else."""
-    period, nxt, end = 1.0 / rate, time.monotonic(), time.monotonic() + seconds
-    while (now := time.monotonic()) < end:
-        nxt += period
-        if nxt > now:
-            time.sleep(nxt - now)
-
-
 def _cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
@@ -158,15 +152,9 @@ def main() -> int:
         q = [trips[min(len(trips) - 1, int(f * len(trips)))] * 1e6 for f in (0.5, 0.9, 0.99)]
         print(f"serial round trip (write to reply read), us: p50 {q[0]:.0f}, p90 {q[1]:.0f}, p99 {q[2]:.0f}, "
               f"max {trips[-1] * 1e6:.0f} ({len(trips)} round trips)")
-    alone = Process(target=sleeper, args=(args.rate, args.seconds + 1.0))
-    alone.start()
-    time.sleep(0.5)
-    c0, t0 = _cpu_s(alone.pid), time.monotonic()
-    time.sleep(args.seconds)
-    cpu, wall = _cpu_s(alone.pid) - c0, time.monotonic() - t0
-    alone.join()
-    print(f"a process that only sleeps to the next period at {args.rate:g} Hz: {100 * cpu / wall:.1f} % of a core, "
-          f"{1e6 * cpu / (wall * args.rate):.0f} us a wake-up")
+    us = wake_cost_us(args.seconds, args.rate)  # this process, its children gone
+    print(f"a process that only sleeps to the next period at {args.rate:g} Hz: {us * args.rate / 1e4:.1f} % of a core, "
+          f"{us:.0f} us a wake-up")
     return 0
 
 

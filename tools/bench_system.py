@@ -32,7 +32,7 @@ import numpy as np
 import gentlegrasp_msgs as msgs
 from gentlegrasp.logs import iter_messages
 from gentlegrasp.node.runtime import heartbeat_counters
-from gentlegrasp.system.hostinfo import cpu_model
+from gentlegrasp.system.hostinfo import cpu_model, wake_cost_us
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -189,7 +189,9 @@ def main() -> int:
                          "for this machine, docs/decisions/0009)")
     args = ap.parse_args()
     log = Path(args.keep) if args.keep else Path(tempfile.mkdtemp()) / "bench.mcap"
-    print(f"machine: {os.cpu_count()} cores, {cpu_model()}, load before {os.getloadavg()[0]:.1f}")
+    wake_us = wake_cost_us()  # before any thread of this tool starts
+    print(f"machine: {os.cpu_count()} cores, {cpu_model()}, load before {os.getloadavg()[0]:.1f}, "
+          f"a wake-up alone {wake_us:.0f} us of CPU")
     sampler, probe = CpuSampler(ROOT), StarvationProbe()
     sampler.start()
     probe.start()
@@ -235,6 +237,10 @@ def main() -> int:
     print(f"  {'total':18s} {total:12.1f}   {BUDGET_TOTAL:6.1f}  of 200 % ({verdict})")
     over = [f"{k} {v:.1f} > {BUDGET[k]:g}" for k, v in groups.items() if k in BUDGET and v > BUDGET[k]]
     print(f"  over budget: {', '.join(over) if over else 'none'}")
+    woken = sum(v for k, v in switches.items() if k.endswith("/vol"))
+    preempted = sum(v for k, v in switches.items() if k.endswith("/invol"))
+    print(f"  wake-ups: {woken:.0f} a second (and {preempted:.0f} preemptions); at {wake_us:.0f} us each, waking "
+          f"alone is ~{woken * wake_us / 1e4:.0f} points of the {total:.1f}")
 
     span: dict[str, list[int]] = {}
     periods: list[float] = []
