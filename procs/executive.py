@@ -44,9 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--estop-rearm-s", type=float, default=3.0,
                     help="after an ESTOP is released, the next handover starts only once it has stayed released "
                     "this long: releasing an E-stop must not by itself restart the machine (ISO 13850)")
-    ap.add_argument("--timer-slack-us", type=float, default=1000.0,
-                    help="timer slack for this process's threads, ur_rtde's included (0 = the kernel's default): "
-                    "its receive threads poll the socket, and 1 ms lets the kernel coalesce those wake-ups")
+    ap.add_argument("--timer-slack-us", type=float, default=-1.0,
+                    help="timer slack for this process's threads, ur_rtde's included: its receive threads poll "
+                    "the socket, and slack spares wake-ups. -1 (default): 0.4 of the controller's RTDE period "
+                    "(3.2 ms on a CB3, 0.8 ms on an e-Series); 0: the kernel's default")
     ap.add_argument("--priority", type=int, default=0,
                     help="SCHED_FIFO priority for the main thread (the ESTOP, the state machine, the RTDE "
                     "commands) alone: ur_rtde's threads stay on normal scheduling; 0 = normal scheduling")
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     except ValueError as exc:
         print(f"executive: {exc}", file=sys.stderr)
         return 2
-    if args.timer_slack_us > 0:  # before ur_rtde starts its threads, which inherit it
+    if args.timer_slack_us >= 0:  # before ur_rtde starts its threads, which inherit it (-1: connect sets it)
         set_timer_slack(int(args.timer_slack_us * 1000))
     stop = StopFlag().install()
     if bus is None:
@@ -73,7 +74,8 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
             return 2
     hb = Heartbeat(bus, args.name)
     node = ExecutiveNode(bus, args, tcp, hb, stop)  # subscribes ESTOP before connecting
-    rcv, ctl, identity = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz)
+    rcv, ctl, identity = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz,
+                                 thread_slack=args.timer_slack_us < 0)
     node.attach(rcv, ctl, identity)
     log.info("scheduling: %s", thread_fifo(args.priority))  # after connect: ur_rtde's threads stay normal
     return node.run()

@@ -49,7 +49,8 @@ assert abs(sum(BUDGET.values()) - BUDGET_TOTAL) < 1e-9, "the per-process budgets
 
 # What each channel must carry (Hz), and the rate-keeping processes' targets.
 NOMINAL = {"HAND_STATE": 900.0, "HAND_COMMAND": 950.0, "GRASP_STATE": 950.0, "TACTILE_THUMB": 29.0,
-           "TACTILE_INDEX": 29.0, "TACTILE_MIDDLE": 29.0, "TACTILE_RING": 29.0, "TACTILE_LITTLE": 29.0}
+           "TACTILE_INDEX": 29.0, "TACTILE_MIDDLE": 29.0, "TACTILE_RING": 29.0, "TACTILE_LITTLE": 29.0,
+           "ARM_STATE": 95.0}
 
 
 def budget_of(name: str) -> tuple[str, float]:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import gentlegrasp_msgs as msgs
-from gentlegrasp.node.runtime import Heartbeat, StopFlag
+from gentlegrasp.node.runtime import Heartbeat, StopFlag, set_timer_slack
 
 log = logging.getLogger("executive")
 HB = msgs.heartbeat_t
@@ -63,9 +63,24 @@ def arm_identity(host: str) -> str:
     return f"{model} ({'e-Series' if major >= 5 else 'CB3'}, PolyScope {version})"
 
 
-def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_hz: float):
+def receive_thread_slack_ns(identity: str, receive_hz: float) -> int:
+    """Timer slack for ur_rtde's receive threads: 0.4 of the controller's RTDE period (CB3 125 Hz: 3.2 ms;
+    e-Series 500 Hz, or --receive-hz above it: 0.8 ms or less).
+
+    Each thread tests its socket and, with nothing there, sleeps 0.1 ms, in a loop: thousands of wake-ups a
+    second whatever the stream's rate, each of which costs a virtual machine tens of us of CPU
+    (docs/perf-system.md). With slack the sleeps end up to that much later; at 0.4 of a period a thread
+    still looks at its socket at least twice per package, so a package waits at most 0.4 of a period."""
+    stream_hz = max(receive_hz, 500.0 if "e-Series" in identity else 125.0)
+    return int(0.4e9 / stream_hz)
+
+
+def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_hz: float,
+            thread_slack: bool = True):
     """Connect ur_rtde receive + control interfaces, retrying until timeout; clear error otherwise.
-    Returns (receive, control, what the controller says it is)."""
+    Returns (receive, control, what the controller says it is). thread_slack: this thread's timer slack is
+    set from the controller's RTDE period first (receive_thread_slack_ns); ur_rtde's threads inherit it,
+    and so do those its reconnects start from this thread."""
     import rtde_control
     import rtde_receive
 
@@ -74,6 +89,8 @@ def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_
     while not stop and time.monotonic() < end:
         try:
             identity = arm_identity(host)
+            if thread_slack:
+                set_timer_slack(receive_thread_slack_ns(identity, receive_hz))
             rcv = rtde_receive.RTDEReceiveInterface(host, receive_hz)
             ctl = rtde_control.RTDEControlInterface(host)
             return rcv, ctl, identity

@@ -13,6 +13,7 @@ bus, its heartbeat and the controller's ur_rtde interfaces.
 from __future__ import annotations
 
 import logging
+import math
 import select
 import time
 from typing import Any
@@ -108,14 +109,23 @@ class ExecutiveNode:
         trial = 1
         exe = Executive(ExecutiveConfig(), trial=trial)
         period = 1.0 / args.rate
+        # The RTDE watchdog stops the program when no kick comes within 1 / rtde_watchdog_hz: five kicks in
+        # that time leave room for a late cycle without an RTDE send every cycle.
+        kick_period = 0.2 / args.rtde_watchdog_hz if args.rtde_watchdog_hz > 0 else math.inf
+        next_kick = 0.0
+        next_cycle = time.monotonic()
         next_status = 0
         last_phase = -1
         ended_at = 0.0  # when the current handover ended (monotonic s), 0 while it runs
         motion: AsyncMotion | None = None  # the async move in progress
         grasp_mode: int | None = None
         while not stop:
-            wait_period(bus, time.monotonic() + period)
-            if args.rtde_watchdog_hz > 0 and ctl.isConnected():
+            next_cycle += period  # at --rate, whatever a cycle's work took
+            if next_cycle < time.monotonic() - period:  # a whole period late (a stall): no burst to catch up
+                next_cycle = time.monotonic()
+            wait_period(bus, next_cycle)
+            if args.rtde_watchdog_hz > 0 and time.monotonic() >= next_kick and ctl.isConnected():
+                next_kick = time.monotonic() + kick_period
                 try:
                     ctl.kickWatchdog()
                 except RuntimeError:

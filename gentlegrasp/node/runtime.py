@@ -326,8 +326,8 @@ def set_timer_slack(ns: int) -> bool:
     PR_SET_TIMERSLACK); threads created afterwards inherit it. Waking on data is not delayed.
 
     For processes whose libraries poll: ur_rtde's receive threads test the socket and sleep ~0.1 ms in a
-    loop; with 1 ms of slack the kernel coalesces those wake-ups
-    (docs/decisions/0002-process-scheduling.md). True if it took."""
+    loop; with slack those sleeps end later, and the thread wakes less often
+    (gentlegrasp.arm.rtde_client.receive_thread_slack_ns). 0 resets the kernel's default. True if it took."""
     import ctypes
 
     try:
