@@ -109,9 +109,9 @@ class ExecutiveNode:
         trial = 1
         exe = Executive(ExecutiveConfig(), trial=trial)
         period = 1.0 / args.rate
-        # The RTDE watchdog stops the program when no kick comes within 1 / rtde_watchdog_hz: five kicks in
-        # that time leave room for a late cycle without an RTDE send every cycle.
-        kick_period = 0.2 / args.rtde_watchdog_hz if args.rtde_watchdog_hz > 0 else math.inf
+        # The RTDE watchdog stops the program when no kick comes within 1 / rtde_watchdog_hz: ten kicks in
+        # that time leave a stalled cycle nearly all of it, without an RTDE send every cycle.
+        kick_period = 0.1 / args.rtde_watchdog_hz if args.rtde_watchdog_hz > 0 else math.inf
         next_kick = 0.0
         next_cycle = time.monotonic()
         next_status = 0
