@@ -41,7 +41,7 @@ from gentlegrasp.comms.channels import (
 )
 from gentlegrasp.comms.estop import EstopLatch
 from gentlegrasp.grasp.control import HOLD_FOR_DATA
-from gentlegrasp.node.runtime import Heartbeat, StopFlag
+from gentlegrasp.node.runtime import Heartbeat, RateKeeper, StopFlag
 
 from .executive import Executive, ExecutiveConfig, Grasp, Inputs, Move, MoveJ, Stop
 
@@ -108,23 +108,19 @@ class ExecutiveNode:
         hb.set(HB.OK, f"connected to {args.robot_host}: {self.identity}")
         trial = 1
         exe = Executive(ExecutiveConfig(), trial=trial)
-        period = 1.0 / args.rate
         # The RTDE watchdog stops the program when no kick comes within 1 / rtde_watchdog_hz: ten kicks in
         # that time leave a stalled cycle nearly all of it, without an RTDE send every cycle.
         kick_period = 0.1 / args.rtde_watchdog_hz if args.rtde_watchdog_hz > 0 else math.inf
-        next_kick = 0.0
-        next_cycle = time.monotonic()
+        next_kick = 0.0 if args.rtde_watchdog_hz > 0 else math.inf
+        rk = executive_rate_keeper(bus, args.rate)
         next_status = 0
         last_phase = -1
         ended_at = 0.0  # when the current handover ended (monotonic s), 0 while it runs
         motion: AsyncMotion | None = None  # the async move in progress
         grasp_mode: int | None = None
         while not stop:
-            next_cycle += period  # at --rate, whatever a cycle's work took
-            if next_cycle < time.monotonic() - period:  # a whole period late (a stall): no burst to catch up
-                next_cycle = time.monotonic()
-            wait_period(bus, next_cycle)
-            if args.rtde_watchdog_hz > 0 and time.monotonic() >= next_kick and ctl.isConnected():
+            wait_cycle(bus, rk)
+            if time.monotonic() >= next_kick and ctl.isConnected():
                 next_kick = time.monotonic() + kick_period
                 try:
                     ctl.kickWatchdog()
@@ -246,26 +242,37 @@ def take_grasp_state(x: Inputs, gs: msgs.grasp_state_t, recv_utime: int) -> None
     x.grasp_held = int(gs.safety) in HOLD_FOR_DATA
 
 
-def wait_period(bus: Any, t_end: float) -> None:
-    """Serve the bus until t_end (an ESTOP is acted on as it arrives), then take whatever is already
+def executive_rate_keeper(bus: Any, rate_hz: float) -> RateKeeper:
+    """The executive's cycle at rate_hz, its waits spent serving the safety group (serve_safety)."""
+    return RateKeeper(rate_hz, spin_s=0.0, sleep=lambda s: serve_safety(bus, s))
+
+
+def wait_cycle(bus: Any, rk: RateKeeper) -> None:
+    """Wait for the next cycle (an ESTOP is acted on as it arrives), then take whatever is already
     waiting, even when the loop is late: after a stall (a loaded machine) the newest GRASP_STATE must be
     seen before its age is judged, or a live controller is taken for a silent one."""
+    rk.wait()
+    # All of it: after a stall of 0.5 s the sockets hold more datagrams than drain()'s default limit of
+    # 1,000, and the newest GRASP_STATE must be read before its age is judged.
+    bus.drain(limit=1_000_000)
+
+
+def serve_safety(bus: Any, seconds: float) -> None:
+    """Sleep `seconds`, woken only by the safety group (an ESTOP is handled as it arrives): the 1 kHz hand
+    loop and the rest wait in their sockets until the cycle starts, so the executive does not wake for
+    each of them. Returns at the end of the time, never early."""
+    t_end = time.monotonic() + seconds
     safety = bus.safety_filenos()
     while True:
         left = t_end - time.monotonic()
         if left <= 0:
-            break
+            return
         if not safety:  # nothing of the safety group subscribed: just wait
             time.sleep(left)
-            break
-        # Woken by an ESTOP alone: the 1 kHz hand loop and the rest wait in their sockets until the end
-        # of the period, so the executive does not wake for each of them.
+            return
         ready, _, _ = select.select(safety, [], [], left)
         if ready:
             bus.drain(limit=1_000_000)
-    # All of it: after a stall of 0.5 s the sockets hold more datagrams than drain()'s default limit of
-    # 1,000, and the newest GRASP_STATE must be read before its age is judged.
-    bus.drain(limit=1_000_000)
 
 
 def next_trial_due(phase: int, trial: int, trials: int, estop_engaged: bool, arm_fault: str = "",

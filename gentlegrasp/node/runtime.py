@@ -12,7 +12,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import clock
@@ -202,13 +202,19 @@ class DutyCap:
 
 
 class RateKeeper:
-    """Holds a fixed loop period: sleeps most of it, spins the last bit; measures period jitter."""
+    """Holds a fixed loop period: sleeps most of it, spins the last bit; measures period jitter.
+
+    Absolute schedule: a cycle starts a period after the last one was due, whatever the cycle's work
+    took, and a loop a whole period late starts afresh rather than bursting to catch up. `sleep` sleeps
+    a number of seconds; a loop that must act on something during the wait (the executive serving an
+    ESTOP) passes its own, which must not return early."""
 
     def __init__(self, rate_hz: float, spin_s: float = 0.0003, min_sleep_s: float = 0.0,
-                 max_duty: float | None = None) -> None:
+                 max_duty: float | None = None, sleep: Callable[[float], None] = time.sleep) -> None:
         self.period = 1.0 / rate_hz
         self.spin_s = spin_s
         self.min_sleep_s = min_sleep_s  # slept even when late: a real-time loop never takes the whole core
+        self._sleep = sleep
         self.cap = DutyCap(max_duty) if max_duty else None
         self._next = time.perf_counter() + self.period
         self._last = time.perf_counter()
@@ -222,13 +228,13 @@ class RateKeeper:
         if self.cap is not None:
             rest = self.cap.rest_until(time.monotonic())
             if rest:  # over its share of the core: skip the cycles until the window ends
-                time.sleep(max(0.0, rest - time.monotonic()))
+                self._sleep(max(0.0, rest - time.monotonic()))
                 target = max(target, time.perf_counter())
         remaining = target - time.perf_counter()
         if remaining > self.spin_s:
-            time.sleep(remaining - self.spin_s)
+            self._sleep(remaining - self.spin_s)
         elif remaining <= 0 and self.min_sleep_s > 0:
-            time.sleep(self.min_sleep_s)
+            self._sleep(self.min_sleep_s)
         while time.perf_counter() < target:
             pass
         now = time.perf_counter()

@@ -140,10 +140,12 @@ def test_executive_late_loop_still_takes_waiting_messages() -> None:
 
     bus = Bus("memq://")  # in-process: no network
     latest = Latest(bus).track(C.GRASP_STATE, msgs.grasp_state_t)
+    rk = exe.executive_rate_keeper(bus, 100.0)
     gs = msgs.grasp_state_t()
     gs.utime = now_utime()
     bus.publish(C.GRASP_STATE, gs)
-    exe.wait_period(bus, time.monotonic() - 0.5)  # the period ended long ago
+    time.sleep(0.05)  # a stall: the cycle is due long before the loop gets there
+    exe.wait_cycle(bus, rk)
     msg, recv = latest.get(C.GRASP_STATE)
     assert msg is not None and msg.utime == gs.utime and abs(recv - now_utime()) < 1_000_000
     # a long stall: the whole bus's traffic waits (3,000 datagrams), the newest GRASP_STATE last
@@ -153,7 +155,8 @@ def test_executive_late_loop_still_takes_waiting_messages() -> None:
         bus.publish(C.HAND_COMMAND, other)
     gs.utime += 1
     bus.publish(C.GRASP_STATE, gs)
-    exe.wait_period(bus, time.monotonic() - 0.5)
+    time.sleep(0.05)
+    exe.wait_cycle(bus, rk)
     assert latest.get(C.GRASP_STATE)[0].utime == gs.utime, "the newest GRASP_STATE was left unread"
 
 
@@ -183,7 +186,7 @@ def test_executive_period_wait_does_not_spin() -> None:
     bus = Bus("memq://")
     t0, c0 = time.monotonic(), time.process_time()
     for _ in range(200):
-        exe.wait_period(bus, time.monotonic() + 0.0009)  # the tail of a period: under LCM's 1 ms
+        exe.serve_safety(bus, 0.0009)  # the tail of a period: under LCM's 1 ms
     wall, cpu = time.monotonic() - t0, time.process_time() - c0
     assert wall >= 0.15 and cpu < 0.5 * wall, (wall, cpu)
 
