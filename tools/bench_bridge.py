@@ -28,14 +28,10 @@ import threading
 import time
 from pathlib import Path
 
+from gentlegrasp.system.hostinfo import proc_cpu_s
+
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
-
-
-def cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 class Client(threading.Thread):
@@ -114,12 +110,12 @@ def main(argv: list[str] | None = None) -> int:
         client.start()
         client.ready.wait(10)
     time.sleep(1.0)
-    c0, t0 = cpu_seconds(bridge.pid), time.monotonic()
+    c0, t0 = proc_cpu_s(bridge.pid), time.monotonic()
     speed = ["--fast"] if args.fast else ["--speed", str(args.speed)]
     r = subprocess.run([PY, str(ROOT / "tools/replay.py"), *speed, str(args.log)], cwd=ROOT,
                        capture_output=True, text=True)
     time.sleep(0.5)
-    c1, wall = cpu_seconds(bridge.pid), time.monotonic() - t0
+    c1, wall = proc_cpu_s(bridge.pid), time.monotonic() - t0
     if client is not None:
         client.stop_flag.set()
         client.join(5)

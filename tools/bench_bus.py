@@ -24,11 +24,10 @@ import sys
 import time
 from pathlib import Path
 
-from gentlegrasp.system.hostinfo import cpu_model
+from gentlegrasp.system.hostinfo import cpu_model, proc_cpu_s
 
 ROOT = Path(__file__).resolve().parent.parent
 
-TICK = os.sysconf("SC_CLK_TCK")
 MODES = {
     "thread-other": "thread, other channel",
     "thread-handled": "thread, handled",
@@ -36,12 +35,6 @@ MODES = {
     "poll-5ms": "poll, 5 ms batches",
     "idle-1ms": "(a 1 kHz loop that receives nothing)",
 }
-
-
-def cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICK
 
 
 def receiver(mode: str, url: str, seconds: float) -> int:
@@ -86,7 +79,7 @@ def main() -> int:
              for m in MODES}
     time.sleep(1.0)  # imports and sockets
     lc = lcm.LCM(args.lcm_url)
-    c0 = {m: cpu_s(p.pid) for m, p in procs.items()}
+    c0 = {m: proc_cpu_s(p.pid) for m, p in procs.items()}
     t0 = time.monotonic()
     sent, nxt = 0, t0
     payload = b"x" * 100
@@ -96,7 +89,7 @@ def main() -> int:
         nxt += 1.0 / args.rate
         time.sleep(max(0.0, nxt - time.monotonic()))
     el = time.monotonic() - t0
-    used = {m: cpu_s(p.pid) - c0[m] for m, p in procs.items()}
+    used = {m: proc_cpu_s(p.pid) - c0[m] for m, p in procs.items()}
     print("\n| receiver | CPU % of a core | us per message | messages taken |\n|---|---|---|---|")
     for m, p in procs.items():
         out, _ = p.communicate(timeout=10)

@@ -26,11 +26,10 @@ import tty
 from multiprocessing import Process, Queue
 from typing import Any
 
-from gentlegrasp.system.hostinfo import wake_cost_us
+from gentlegrasp.system.hostinfo import proc_cpu_s, wake_cost_us
 
 GROUP = "239.255.76.67"
 PORT_COMMAND, PORT_STATE = 7701, 7702  # the command and the state, each in its own group (docs/channels.md)
-TICKS = os.sysconf("SC_CLK_TCK")
 
 
 def _rx(port: int) -> socket.socket:
@@ -114,12 +113,6 @@ def world(master: int, rate: float, seconds: float) -> None:
             nxt += period
 
 
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICKS
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds (after 1 s of warm-up)")
@@ -136,11 +129,11 @@ def main() -> int:
     for p in procs.values():
         p.start()
     time.sleep(1.0)
-    before = {n: _cpu_s(p.pid) for n, p in procs.items()}
+    before = {n: proc_cpu_s(p.pid) for n, p in procs.items()}
     t0 = time.monotonic()
     time.sleep(args.seconds)
     wall = time.monotonic() - t0
-    after = {n: _cpu_s(p.pid) for n, p in procs.items()}
+    after = {n: proc_cpu_s(p.pid) for n, p in procs.items()}
     trips = trips_q.get(timeout=30.0)
     for p in procs.values():
         p.join()

@@ -32,11 +32,10 @@ import numpy as np
 import gentlegrasp_msgs as msgs
 from gentlegrasp.logs import iter_messages
 from gentlegrasp.node.runtime import heartbeat_counters
-from gentlegrasp.system.hostinfo import cpu_model, wake_cost_us
+from gentlegrasp.system.hostinfo import cpu_model, proc_cpu_s, wake_cost_us
 
 ROOT = Path(__file__).resolve().parent.parent
 
-TICK = os.sysconf("SC_CLK_TCK")
 
 # The CPU budget of the simulated system on a 2-core machine of this project's kind (% of one core, while
 # a handover runs): the whole system within 110 % of the machine's 200 %.
@@ -97,8 +96,7 @@ class CpuSampler:
                 name = self._name(cmd.strip())
                 if name is None:
                     continue
-                f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-                cpu = (int(f[11]) + int(f[12])) / TICK
+                cpu = proc_cpu_s(int(pid))
                 vol, invol = context_switches(pid)
             except (OSError, IndexError, ValueError):
                 continue

@@ -1,7 +1,9 @@
-"""The machine a benchmark runs on, for its report: figures in docs/ name the machine beside the command."""
+"""The machine a benchmark runs on, for its report (figures in docs/ name the machine beside the command),
+and what a process costs it, read from /proc as the supervisor and the benchmarks read it."""
 
 from __future__ import annotations
 
+import os
 import platform
 import time
 from pathlib import Path
@@ -16,6 +18,26 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine() or "?"
+
+
+_TICK = os.sysconf("SC_CLK_TCK")
+_PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+def proc_usage(pid: int) -> tuple[float, int]:
+    """(CPU seconds, resident bytes) of a process from /proc/<pid>/stat: the user and system time of all
+    its threads, counted by the kernel, whatever the process says of itself. OSError once it is gone."""
+    with open(f"/proc/{pid}/stat") as f:
+        parts = f.read().rsplit(")", 1)[1].split()  # after the command name, which may hold spaces
+    try:
+        return (int(parts[11]) + int(parts[12])) / _TICK, int(parts[21]) * _PAGE
+    except (IndexError, ValueError) as exc:
+        raise OSError(f"/proc/{pid}/stat unreadable: {exc}") from exc
+
+
+def proc_cpu_s(pid: int) -> float:
+    """CPU seconds of a process so far (proc_usage)."""
+    return proc_usage(pid)[0]
 
 
 def wake_cost_us(seconds: float = 2.0, rate_hz: float = 1000.0) -> float:

@@ -27,14 +27,13 @@ from gentlegrasp.comms.bus import Bus, now_utime
 from gentlegrasp.comms.channels import ESTOP, GRASP_REQUEST, HEARTBEAT, PROCESS_TABLE
 from gentlegrasp.comms.estop import REPEAT_S, EstopRepeater
 from gentlegrasp.node.runtime import STATE_NAMES, heartbeat_counters
+from gentlegrasp.system.hostinfo import proc_usage
 from gentlegrasp.system.profile import ProcessSpec, Profile, expand
 
 ROOT = Path(__file__).resolve().parents[2]
 READY_STATES = (msgs.heartbeat_t.OK, msgs.heartbeat_t.DEGRADED)  # a first one of these: the process is ready
 DEGRADED_FRACTION = 0.9  # below this share of its target rate a process is reported slow
 
-_CLK = os.sysconf("SC_CLK_TCK")
-_PAGE = os.sysconf("SC_PAGE_SIZE")
 COLOURS = [31, 32, 33, 34, 35, 36, 91, 92, 93, 94, 95, 96]
 
 
@@ -100,12 +99,8 @@ def set_autogroup_nice(nice: int) -> bool:
 def _proc_usage(pid: int) -> tuple[float, int]:
     """(cpu seconds, rss bytes) of a pid from /proc; zeros when it is gone."""
     try:
-        with open(f"/proc/{pid}/stat") as f:
-            parts = f.read().rsplit(")", 1)[1].split()
-        cpu = (int(parts[11]) + int(parts[12])) / _CLK
-        rss = int(parts[21]) * _PAGE
-        return cpu, rss
-    except (OSError, IndexError, ValueError):
+        return proc_usage(pid)
+    except OSError:
         return 0.0, 0
 
 
