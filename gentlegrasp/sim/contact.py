@@ -329,12 +329,21 @@ class ObjectContact:
         self.present = True
         self._travel = self.hand.travel_mm
         self._palm_c = np.array(self.hand.palm_contact_closure, dtype=float)
-        self._lateral_sine: dict[bool, np.ndarray] = {}
+        self._lateral_sine: dict = {}  # per value of `present` (and its |.| as a list)
         # viscoelastic skin: per finger, the relaxed penetration x and the elastic force there F_e(x)
         self.qlv_gain = float(viscoelastic_gain)
         self.qlv_tau_s = float(viscoelastic_tau_s)
         self._x = [0.0] * N_FINGERS
         self._fx = [0.0] * N_FINGERS
+        # The geometry as lists, for the world's per-step balance in scalars
+        g = self.geometry
+        self.on_object_list: list[bool] = g.on_object.tolist()
+        self.escape_list: list[float] = g.escape_mm.tolist()
+        self.lateral_sign: list[float] = np.sign(g.lateral_mm).tolist()
+        self._support_l: list[float] = g.support.tolist()
+        self._base_l: list[float] = self._base_obj.tolist()
+        self._approach_l: list[float] = self._approach.tolist()
+        self._palm_l: list[float] = self._palm_c.tolist()
 
     # -- geometry of the object's displacement ---------------------------------------------------
     @property
@@ -344,8 +353,17 @@ class ObjectContact:
 
     @delta_mm.setter
     def delta_mm(self, value: float) -> None:
-        self._delta = float(value)
-        self._approach = self.approach_mm(self._delta)
+        self._delta = d = float(value)
+        # approach_mm(d) in scalars (the same operations), kept as a list and an array
+        if d <= 0.0:
+            appr = [s * d for s in self._support_l]
+        else:
+            appr = []
+            for s, e in zip(self._support_l, self.escape_list, strict=True):
+                dd = d if d < e else e
+                appr.append(s * (dd - dd * dd / (2.0 * e)))
+        self._approach_l = appr
+        self._approach = np.array(appr)
 
     def support_at(self, delta_mm: float | None = None) -> np.ndarray:
         """s_i(delta): the share of each contact normal that faces the palm, fading as the object
@@ -355,6 +373,28 @@ class ObjectContact:
         if d <= 0.0:
             return g.support.copy()
         return g.support * np.minimum(np.maximum(1.0 - d / g.escape_mm, 0.0), 1.0)
+
+    def support_list_at(self, d: float) -> list[float]:
+        """support_at(d) as a list, in scalars (the same operations)."""
+        if d <= 0.0:
+            return list(self._support_l)
+        out = []
+        for s, e in zip(self._support_l, self.escape_list, strict=True):
+            x = 1.0 - d / e
+            x = x if x > 0.0 else 0.0
+            out.append(s * (x if x < 1.0 else 1.0))
+        return out
+
+    def object_penetration(self, closure: np.ndarray) -> list[float]:
+        """penetration_mm(closure)[0] as a list, in scalars (the same operations)."""
+        if not self.present:
+            return [0.0] * N_FINGERS
+        travel = self._travel
+        out = []
+        for on, q, b, a in zip(self.on_object_list, closure.tolist(), self._base_l, self._approach_l, strict=True):
+            raw = q * travel + b + a
+            out.append((0.0 if 0.0 > raw else raw) if on else 0.0)
+        return out
 
     def support_grid(self, deltas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(support, approach) for many deltas at once, shape (len(deltas), 5)."""
@@ -396,7 +436,7 @@ class ObjectContact:
         only, so solving them one at a time changes nothing), without numpy's per-call cost."""
         on = (self.geometry.on_object & self.present).tolist()
         travel, k = self._travel, link_stiffness_n
-        base, appr = self._base_obj.tolist(), np.broadcast_to(self._approach, (N_FINGERS,)).tolist()
+        base, appr = self._base_l, self._approach_l
         palm_c = self._palm_c.tolist()
         obj, palm = self.object_spring, self.palm_spring
         free_l = np.asarray(free, dtype=float).tolist()
@@ -489,12 +529,17 @@ class ObjectContact:
         """Advance the viscoelastic skin by h seconds at these finger closures (no-op for an elastic skin)."""
         if not self.qlv_gain:
             return
-        p_obj, p_palm = self.penetration_mm(closure)
         a = 1.0 - math.exp(-h / self.qlv_tau_s)
-        on = (self.geometry.on_object & self.present).tolist()
-        po, pp = p_obj.tolist(), p_palm.tolist()
+        present, travel = self.present, self._travel
+        qs = closure.tolist()
+        po = self.object_penetration(closure)
+        on = [o and present for o in self.on_object_list]
         for i in range(N_FINGERS):
-            target = po[i] if on[i] else pp[i]
+            if on[i]:
+                target = po[i]
+            else:  # penetration_mm's palm penetration, in scalars
+                v = (qs[i] - self._palm_l[i]) * travel
+                target = 0.0 if 0.0 > v else v
             x = self._x[i] + a * (max(0.0, target) - self._x[i])
             self._x[i] = x
             self._fx[i] = (self.object_spring if on[i] else self.palm_spring).force1(x) if x > 0.0 else 0.0
@@ -513,6 +558,15 @@ class ObjectContact:
         """dF/dp of each finger's contact with the object (N/mm), 0 where it does not press."""
         p_obj, _ = self.penetration_mm(closure)
         return np.where(p_obj > 0.0, self.object_spring.stiffness(p_obj), 0.0)
+
+    def lateral_sine_abs(self) -> list[float]:
+        """|lateral_sine()| as a list, cached as it is."""
+        key = (bool(self.present), "abs")
+        cached = self._lateral_sine.get(key)
+        if cached is None:
+            cached = np.abs(self.lateral_sine()).tolist()
+            self._lateral_sine[key] = cached
+        return cached
 
     def lateral_sine(self) -> np.ndarray:
         """Sine of each contact normal's tilt across the palm (0 = square on, 1 = on the object's side).

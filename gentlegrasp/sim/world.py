@@ -173,6 +173,18 @@ def matrix_quaternion(r: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
+def _sum(xs: list[float]) -> float:
+    """Left to right from 0.0: how numpy sums fewer than eight numbers, so list code gives its result."""
+    t = 0.0
+    for x in xs:
+        t += x
+    return t
+
+
+def _sign(x: float) -> float:
+    return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
+
+
 def _ratio(demand: float, capacity: float) -> float:
     """demand / capacity, inf when something must be held by nothing."""
     if capacity > 0.0:
@@ -266,6 +278,11 @@ class World:
         self.grip_margin_n = 0.0
         self._utilisation = 0.0
         self.load_hand_n = np.zeros(3)
+        self._frame: tuple | None = None  # _hand_frame's cache
+        ext = np.asarray(spec.extent_mm) * 1e-3
+        m = spec.mass_kg
+        self._inertia = (m / 12.0 * np.array([ext[1] ** 2 + ext[2] ** 2, ext[0] ** 2 + ext[2] ** 2,
+                                              ext[0] ** 2 + ext[1] ** 2])).tolist()
         self._palm_force = 0.0
         self._shear = np.zeros((N_FINGERS, 2))
         self.slip_episodes: list[SlipEpisode] = []  # ground truth for scoring slip detection
@@ -341,41 +358,63 @@ class World:
         f, k = c.object_forces_and_stiffness(p_obj.tolist())  # scalar lookups, less overhead than arrays
         return np.array(f), np.array(k), q
 
-    def _in_hand(self, h: float) -> None:
-        p, c, spec = self.params, self.contact, self.spec
-        m = spec.mass_kg
-        r = self.motion.rotation
-        g_hand = r.T @ np.array([0.0, 0.0, -p.gravity_m_s2])
-        a_hand = r.T @ self.motion.accel_m_s2
+    def _hand_frame(self, m: float) -> tuple[np.ndarray, list[float], list[float]]:
+        """(load on the object in the hand frame (N), the same as floats, angular acceleration in the hand
+        frame), computed once per motion: the motion changes at the arm's rate, the step runs at 1 kHz."""
+        mo = self.motion
+        cached = self._frame
+        if (cached is not None and cached[0] is mo and cached[1] is mo.rotation and cached[2] is mo.accel_m_s2
+                and cached[3] is mo.angular_accel_rad_s2 and cached[4] == m):
+            return cached[5], cached[6], cached[7]
+        r = mo.rotation
+        g_hand = r.T @ np.array([0.0, 0.0, -self.params.gravity_m_s2])
+        a_hand = r.T @ mo.accel_m_s2
         load = m * (g_hand - a_hand)  # N, hand frame
+        load.setflags(write=False)
+        alpha = (r.T @ mo.angular_accel_rad_s2).tolist()
+        self._frame = (mo, r, mo.accel_m_s2, mo.angular_accel_rad_s2, m, load, load.tolist(), alpha)
+        return load, self._frame[6], alpha
+
+    def _in_hand(self, h: float) -> None:
+        # Five fingers: plain floats and lists, not numpy arrays, whose per-call cost on five elements is
+        # most of a step. Every expression keeps the array form's operations and order (sums left to
+        # right, as numpy adds fewer than eight numbers; np.maximum's choice between equal zeros), so
+        # the numbers are the same.
+        p, c, spec = self.params, self.contact, self.spec
+        g = c.geometry
+        m = spec.mass_kg
+        load, (l0, l1, l2), alpha = self._hand_frame(m)
         self.load_hand_n = load
-        f, kc, _ = self._object_forces()
+        pen = c.object_penetration(self.plant.finger_closure)
+        f, kc = c.object_forces_and_stiffness(pen)
         k_link = self.plant.params.link_stiffness_n / self.hand.travel_mm  # N/mm at the tip
-        k_ser = np.where(kc > 0, kc * k_link / np.maximum(kc + k_link, 1e-12), 0.0)
+        k_ser = [(k * k_link / (k + k_link if k + k_link > 1e-12 else 1e-12)) if k > 0 else 0.0 for k in kc]
+        esc_l = c.escape_list
 
         # --- normal balance (z): palm + fingertips' support vs the load -------------------------------
         delta = c.delta_mm
-        s_now = c.support_at(delta)
+        s_now = c.support_list_at(delta)
         k_palm = 1.0 / (1.0 / self.hand.palm_stiffness_n_per_mm + 1.0 / spec.stiffness_n_per_mm)
         palm = k_palm * max(0.0, -delta)
-        fz = float(load[2])
-        support = float(np.sum(s_now * f))
+        fz = l2
+        support = _sum([s * fi for s, fi in zip(s_now, f, strict=True)])
         # Largest support reachable by moving further out (the tips follow through their links); only
         # needed when the present support does not already carry the load.
         if fz > support:
-            esc = c.geometry.escape_mm[np.isfinite(c.geometry.escape_mm)]
+            esc = g.escape_mm[np.isfinite(g.escape_mm)]
             far = max(delta, float(np.max(esc))) if esc.size else delta
             cand = np.linspace(delta, far, 24)
             a_now = c.approach_mm(delta)
             sup_g, app_g = c.support_grid(cand)
-            sup_cand = np.sum(sup_g * np.maximum(0.0, f + k_ser * (app_g - a_now)), axis=1)
+            fa, ka = np.array(f), np.array(k_ser)
+            sup_cand = np.sum(sup_g * np.maximum(0.0, fa + ka * (app_g - a_now)), axis=1)
             best = int(np.argmax(sup_cand))
             sup_max, best_delta = float(sup_cand[best]), float(cand[best])
         else:
             sup_max, best_delta = support, delta
         leftover = 0.0
         net_out = palm + fz - support  # net force pushing the object out of the palm (N)
-        kz = float(np.sum(s_now**2 * k_ser)) + (k_palm if delta <= 0.0 else 0.0) + 1e-3
+        kz = _sum([s * s * k for s, k in zip(s_now, k_ser, strict=True)]) + (k_palm if delta <= 0.0 else 0.0) + 1e-3
         if fz > sup_max and net_out > 0.0:
             # No balance: the tips hold what they can at the best delta, friction must take the rest.
             leftover = fz - sup_max
@@ -387,44 +426,43 @@ class World:
 
         # --- friction: tangential load + unbalanced normal load + torques ----------------------------
         mu = spec.friction
-        f_tot = float(np.sum(f))
+        f_tot = _sum(f)
         palm_f = self._palm_force
         mu_palm = mu * p.palm_friction_factor
         if p.friction_load_exponent > 0.0:
             # load-dependent coefficients: each contact's capacity is mu(N) N; mu is then the tips' mean
-            tip_cap = sum(mu * self._load_factor(fi) * fi for fi in f.tolist())
+            tip_cap = _sum([mu * self._load_factor(fi) * fi for fi in f])
             mu = tip_cap / f_tot if f_tot > 0.0 else mu
             mu_palm *= self._load_factor(palm_f)
         cap_lin = mu * f_tot + mu_palm * palm_f
         # Enclosure: fingers touching the object's side (lateral offset on a round section) push back
         # on lateral loads with a share of their normal force; only the rest is left to friction.
-        sin_phi = c.lateral_sine()
-        side = -np.sign(load[1])  # fingers on the side the load pushes towards have lateral < 0 for +y
-        resisting = (np.sign(c.geometry.lateral_mm) == side) & (f > 0.0)
-        cap_y = p.enclosure_gain * float(np.sum(np.where(resisting, f * np.abs(sin_phi), 0.0)))
-        f_y = math.copysign(max(0.0, abs(float(load[1])) - cap_y), float(load[1]))
-        lin = np.array([load[0], f_y, leftover])
-        ys = np.asarray(self.hand.finger_y_mm)
+        side = -_sign(l1)  # fingers on the side the load pushes towards have lateral < 0 for +y
+        cap_y = p.enclosure_gain * _sum([fi * a if (sl == side and fi > 0.0) else 0.0
+                                         for fi, a, sl in zip(f, c.lateral_sine_abs(), c.lateral_sign, strict=True)])
+        f_y = math.copysign(max(0.0, abs(l1) - cap_y), l1)
+        lin = [l0, f_y, leftover]
+        ys = self.hand.finger_y_mm
         if f_tot > 0:
-            yc = float(np.sum(f * ys) / f_tot)
-            spread = math.sqrt(float(np.sum(f * (ys - yc) ** 2) / f_tot))
+            yc = _sum([fi * y for fi, y in zip(f, ys, strict=True)]) / f_tot
+            spread = math.sqrt(_sum([fi * ((y - yc) * (y - yc)) for fi, y in zip(f, ys, strict=True)]) / f_tot)
         else:
             yc, spread = 0.0, 0.0
         r_grip = max(p.grip_radius_min_mm, spread) * 1e-3
-        ex = (c.placement.x_mm + self.slip_xy_mm[0]) * 1e-3  # COM offset from the contact centroid, m
-        ey = (c.placement.y_mm + self.slip_xy_mm[1] - yc) * 1e-3
-        ext = np.asarray(spec.extent_mm) * 1e-3
-        inertia = m / 12.0 * np.array([ext[1] ** 2 + ext[2] ** 2, ext[0] ** 2 + ext[2] ** 2, ext[0] ** 2 + ext[1] ** 2])
-        alpha = r.T @ self.motion.angular_accel_rad_s2
+        sx, sy = self.slip_xy_mm.tolist()
+        ex = (c.placement.x_mm + sx) * 1e-3  # COM offset from the contact centroid, m
+        ey = (c.placement.y_mm + sy - yc) * 1e-3
+        i0, i1, i2 = self._inertia
         # in-plane rotation (about the palm normal): friction of the spread contacts and the palm
-        tau_z = abs(ex * load[1] - ey * load[0] + inertia[2] * alpha[2])
+        tau_z = abs(ex * l1 - ey * l0 + i2 * alpha[2])
         cap_z = mu * f_tot * r_grip + mu_palm * palm_f * p.palm_radius_mm * 1e-3
-        lin_n = math.sqrt(float(lin[0] * lin[0] + lin[1] * lin[1] + lin[2] * lin[2]))
+        lin_n = math.sqrt(lin[0] * lin[0] + lin[1] * lin[1] + lin[2] * lin[2])
         util = math.hypot(_ratio(lin_n, cap_lin), _ratio(tau_z, cap_z))
         # tilting (about in-plane axes): the palm takes it when loaded; else the fingertips' couple
         if palm_f <= 0.0:
-            tau_t = math.hypot(ey * max(0.0, fz) + inertia[0] * alpha[0], ex * max(0.0, fz) + inertia[1] * alpha[1])
-            cap_t = float(np.sum(f * s_now * np.abs(ys - yc))) * 1e-3 + mu * f_tot * r_grip
+            tau_t = math.hypot(ey * max(0.0, fz) + i0 * alpha[0], ex * max(0.0, fz) + i1 * alpha[1])
+            cap_t = _sum([fi * s * abs(y - yc) for fi, s, y in zip(f, s_now, ys, strict=True)]) * 1e-3 \
+                + mu * f_tot * r_grip
             util = max(util, _ratio(tau_t, cap_t))
         self.grip_margin_n = cap_lin * (1.0 - util) if math.isfinite(util) else -lin_n
         self._utilisation = util
@@ -452,9 +490,10 @@ class World:
             self.slip_episodes[-1].end_s = self.time_s
         ds = self._slip_speed * h
         if ds > 0.0:
-            direction = lin / lin_n if lin_n > 1e-9 else np.array([1.0, 0.0, 0.0])
-            self.slip_xy_mm = self.slip_xy_mm + ds * direction[:2]
-            delta_new += ds * float(direction[2])
+            direction = [v / lin_n for v in lin] if lin_n > 1e-9 else [1.0, 0.0, 0.0]
+            sx, sy = sx + ds * direction[0], sy + ds * direction[1]
+            self.slip_xy_mm = np.array([sx, sy])
+            delta_new += ds * direction[2]
             self.slip_mm += ds
             self._episode_slip += ds
             if self.slip_episodes:
@@ -473,9 +512,9 @@ class World:
 
         # --- shear on each skin (renderer): the fingertips' share of the friction load ------------
         if f_tot > 0 and cap_lin > 0:
-            tips = lin * min(1.0, mu * f_tot / cap_lin)  # the palm's friction carries the rest
-            t0, t1 = float(tips[0] + tips[2]), float(tips[1])  # normal load carried by friction runs along the finger
-            # per finger, in scalars (the same operations as the array form, in the same order)
+            share = min(1.0, mu * f_tot / cap_lin)  # the palm's friction carries the rest
+            # the normal load carried by friction runs along the finger
+            t0, t1 = lin[0] * share + lin[2] * share, lin[1] * share
             k_skin = p.skin_shear_stiffness_n_per_mm
             rows = []
             if p.mindlin_shear:
@@ -490,7 +529,7 @@ class World:
                     rt = self.hand.tip_radius_mm
                     ks = [max(0.05, gk * math.sqrt(rt * max(d, 0.0)))
                           for d in c.skin_indentation_mm(self.plant.finger_closure).tolist()]
-                for fi, k_skin in zip(f.tolist(), ks, strict=True):
+                for fi, k_skin in zip(f, ks, strict=True):
                     s0, s1 = fi / f_tot * t0, fi / f_tot * t1
                     cap = mu * fi
                     mag = math.sqrt(s0 * s0 + s1 * s1)
@@ -501,26 +540,27 @@ class World:
                     disp = 1.5 * cap / k_skin * (1.0 - (1.0 - ratio) ** (2.0 / 3.0))  # Mindlin's tangential compliance
                     rows.append((s0 / mag * disp, s1 / mag * disp))
             else:
-                for fi in f.tolist():
+                for fi in f:
                     s0, s1 = fi / f_tot * t0, fi / f_tot * t1
                     cap = mu * fi
                     mag = math.sqrt(s0 * s0 + s1 * s1)
                     if mag > cap:
-                        m = max(mag, 1e-12)
-                        s0, s1 = s0 * cap / m, s1 * cap / m
+                        mm = max(mag, 1e-12)
+                        s0, s1 = s0 * cap / mm, s1 * cap / mm
                     rows.append((s0 / k_skin, s1 / k_skin))
             self._shear = np.array(rows)
         else:
             self._shear = np.zeros((N_FINGERS, 2))
 
         # --- has it left the hand? ------------------------------------------------------------
-        along = math.hypot(float(self.slip_xy_mm[0]), float(self.slip_xy_mm[1]))
-        d_xy = self.slip_xy_mm / max(along, 1e-12)
-        half_len = 0.5 * float(abs(d_xy[0]) * spec.extent_mm[0] + abs(d_xy[1]) * spec.extent_mm[1])
+        along = math.hypot(sx, sy)
+        d0, d1 = sx / max(along, 1e-12), sy / max(along, 1e-12)
+        half_len = 0.5 * (abs(d0) * spec.extent_mm[0] + abs(d1) * spec.extent_mm[1])
         out_slip = along > max(p.slip_escape_min_mm, half_len)
-        holding = c.geometry.on_object & (c.delta_mm < c.geometry.escape_mm)
-        out_tips = c.delta_mm > 0.0 and not np.any(holding & (c.support_at() > 0.0))
-        off_palm = c.delta_mm > 0.0 and f_tot <= 0.0 and fz > 0.0
+        d = c.delta_mm
+        out_tips = d > 0.0 and not any(on and d < e and s > 0.0
+                                       for on, e, s in zip(c.on_object_list, esc_l, c.support_list_at(d), strict=True))
+        off_palm = d > 0.0 and f_tot <= 0.0 and fz > 0.0
         self._update_pose()
         if out_slip or out_tips or off_palm:
             why = "slipped out" if out_slip else ("passed the fingertips" if out_tips else "nothing holds it")
