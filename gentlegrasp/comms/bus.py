@@ -87,8 +87,8 @@ def with_recv_buffer(url: str, size: int) -> str:
 
 def group_url(url: str, group: str) -> str:
     """The URL of one channel group (channels.GROUPS): a udpm URL with its port raised by the group's
-    index (LCM's default 7667 for main, 7668 hand_state, ... 7678 views), same address, ttl and
-    options. The port, not the address, must differ: on Linux a socket bound to a port receives
+    index (LCM's default 7667 for main, 7668 hand_state, ... 7679 grasp_slip_state), same address, ttl
+    and options. The port, not the address, must differ: on Linux a socket bound to a port receives
     that port's datagrams of every group joined on the host. Other providers (memq://, file://) carry
     every group in one instance."""
     parts = urlsplit(url)

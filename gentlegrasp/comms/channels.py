@@ -3,12 +3,13 @@
 The logger, monitor, replay, staleness checks and docs/channels.md all read this table, so a
 channel is named in exactly one place. `python -m gentlegrasp.comms.channels` prints the markdown table.
 
-Groups: the channels travel in twelve LCM multicast groups (same address, consecutive UDP ports; see
+Groups: the channels travel in thirteen LCM multicast groups (same address, consecutive UDP ports; see
 gentlegrasp.comms.bus.group_url). A socket receives every datagram of the groups it joined, wanted or not
 (~14 us of CPU each here, tools/bench_bus.py), and the sender pays for each delivery. So each kind of
 traffic has its own group and each process joins only the groups of what it reads: the 1 kHz hand loop
 is three groups, one per channel (the driver reads HAND_COMMAND, the controller HAND_STATE, the
-executive GRASP_STATE); the tactile frames, their shear fields, the arm and tracker channels and each
+executive GRASP_STATE, and the slip-aware controller's GRASP_SLIP_STATE, which the executive does not
+read, travels apart from it); the tactile frames, their shear fields, the arm and tracker channels and each
 simulation truth channel travel apart, so that a sensor (on a LAN: its own computer) receives only the
 main group's few events and, in simulation, SIM_CONTACT. ESTOP has its own group, so that an actuator
 learns of it before anything else waiting. docs/channels.md has the table of groups and readers.
@@ -85,15 +86,17 @@ MAIN, HAND_STATE_GROUP, SAFETY = "main", "hand_state", "safety"
 HAND_COMMAND_GROUP, GRASP_STATE_GROUP = "hand_command", "grasp_state"
 TACTILE_GROUP, SHEAR_GROUP, HANDOVER_GROUP = "tactile", "tactile_shear", "handover"
 SIM_CONTACT_GROUP, SIM_MARKERS_GROUP, SIM_ARM_GROUP, VIEWS_GROUP = "sim_contact", "sim_markers", "sim_arm", "views"
+GRASP_SLIP_GROUP = "grasp_slip_state"
 # The order is the UDP port offset (bus.group_url): main +0, hand_state +1, safety +2, hand_command +3,
 # grasp_state +4, tactile +5, tactile_shear +6, handover +7, sim_contact +8, sim_markers +9, sim_arm +10,
-# views +11. New groups go at the end, so that the ports of the others stay where they are.
+# views +11, grasp_slip_state +12. New groups go at the end, so that the ports of the others stay where
+# they are.
 GROUPS: tuple[str, ...] = (MAIN, HAND_STATE_GROUP, SAFETY, HAND_COMMAND_GROUP, GRASP_STATE_GROUP, TACTILE_GROUP,
                            SHEAR_GROUP, HANDOVER_GROUP, SIM_CONTACT_GROUP, SIM_MARKERS_GROUP, SIM_ARM_GROUP,
-                           VIEWS_GROUP)
+                           VIEWS_GROUP, GRASP_SLIP_GROUP)
 SERVE_ORDER: tuple[str, ...] = (SAFETY, HAND_STATE_GROUP, HAND_COMMAND_GROUP, GRASP_STATE_GROUP, TACTILE_GROUP,
                                 SHEAR_GROUP, SIM_ARM_GROUP, SIM_CONTACT_GROUP, HANDOVER_GROUP, SIM_MARKERS_GROUP,
-                                MAIN, VIEWS_GROUP)  # first
+                                MAIN, GRASP_SLIP_GROUP, VIEWS_GROUP)  # first
 
 _TABLE: list[Channel] = [
     *(Channel(tactile_channel(f), msgs.tactile_state_t, f"tactile_{f}", 30.0, group=TACTILE_GROUP) for f in FINGERS),
@@ -104,7 +107,7 @@ _TABLE: list[Channel] = [
     Channel(HAND_COMMAND, msgs.hand_command_t, "grasp_controller", 1000.0, group=HAND_COMMAND_GROUP),
     Channel(GRASP_STATE, msgs.grasp_state_t, "grasp_controller", 1000.0, group=GRASP_STATE_GROUP),
     Channel(GRASP_SLIP_STATE, msgs.grasp_slip_state_t, "grasp_controller (--controller slip)", 1000.0,
-            group=GRASP_STATE_GROUP),
+            group=GRASP_SLIP_GROUP),
     Channel(GRASP_REQUEST, msgs.grasp_request_t, "executive (or operator)", 0),
     Channel(ARUCO_MARKERS, msgs.aruco_markers_t, "aruco_tracker", 30.0, group=HANDOVER_GROUP),
     Channel(HANDOVER_TARGET, msgs.handover_target_t, "aruco_tracker", 30.0, group=HANDOVER_GROUP),

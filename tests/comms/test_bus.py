@@ -14,6 +14,7 @@ from gentlegrasp.comms.bus import Bus, BusError, Latest, age_s, decode, group_ur
 from gentlegrasp.comms.channels import (
     CHANNELS,
     ESTOP,
+    GRASP_SLIP_GROUP,
     GRASP_STATE_GROUP,
     GROUPS,
     HAND_COMMAND,
@@ -140,7 +141,8 @@ def test_group_urls_are_the_same_address_on_consecutive_ports() -> None:
     assert group_url(base, SAFETY) == "udpm://239.255.76.67:7669?ttl=1"
     assert group_url(base, HAND_COMMAND_GROUP) == "udpm://239.255.76.67:7670?ttl=1"
     assert group_url(base, GRASP_STATE_GROUP) == "udpm://239.255.76.67:7671?ttl=1"
-    assert group_url(base, VIEWS_GROUP) == "udpm://239.255.76.67:7678?ttl=1"  # the last of twelve
+    assert group_url(base, VIEWS_GROUP) == "udpm://239.255.76.67:7678?ttl=1"
+    assert group_url(base, GRASP_SLIP_GROUP) == "udpm://239.255.76.67:7679?ttl=1"  # the last of thirteen
     assert group_url("udpm://?ttl=0", SAFETY) == "udpm://239.255.76.67:7669?ttl=0"  # LCM's default address
     assert group_url("memq://", SAFETY) == "memq://"  # one instance carries every group
     with pytest.raises(BusError, match="port"):
