@@ -454,7 +454,8 @@ class SoftHandPlant:
         return _clamp(vmax * drive, -vmax, vmax)
 
     def _filter_estimate(self, h: float) -> None:
-        a = 1.0 - np.exp(-h / self.params.current_estimate_tau_s) if h > 0 else 0.0
+        # a float, not numpy's scalar: the estimate is read (rounded) for every serial request
+        a = float(1.0 - np.exp(-h / self.params.current_estimate_tau_s)) if h > 0 else 0.0
         self.current_estimate_ma += a * (self.current_ma - self.current_estimate_ma)
 
     # -- measurements ---------------------------------------------------------------------------
