@@ -19,6 +19,7 @@ import numpy as np
 import gentlegrasp_msgs as msgs
 from gentlegrasp import ConfigError
 from gentlegrasp.comms import channels
+from gentlegrasp.comms.bus import Latest
 from gentlegrasp.tactile.sensor_node import parse_ints, parse_size
 from gentlegrasp.vision.camera import Preprocess, PreprocessConfig
 
@@ -67,18 +68,32 @@ def sim_source(args: Any, contact_fn: Any) -> SimulatedCamera:
 
 
 class SimInputs:
-    """This finger's contact from SIM_CONTACT, and camera faults from SIM_EVENT (bus thread)."""
+    """This finger's contact from SIM_CONTACT, and camera faults from SIM_EVENT (bus thread).
+
+    SIM_CONTACT comes at 100 Hz for a 30 Hz camera: its newest bytes are kept and decoded when a frame
+    asks for the contact (Latest's lazy tracking, which also counts and logs undecodable data)."""
 
     def __init__(self, finger: str) -> None:
         self.finger = finger
         self.index = channels.FINGERS.index(finger)
-        self.contact: Contact = NO_CONTACT
+        self._contact: Contact = NO_CONTACT
+        self._from: Any = None  # the SIM_CONTACT message _contact was taken from
+        self._latest: Latest | None = None
         self.fault: str | None = None  # a fault asked for on the bus, until taken
-        self.contacts = 0
 
-    def on_contact(self, msg, _ch: str, _recv: int) -> None:
-        self.contact = Contact.from_msg(msg.fingers[self.index])
-        self.contacts += 1
+    @property
+    def contact(self) -> Contact:
+        """This finger's contact in the newest SIM_CONTACT (none until the first)."""
+        if self._latest is not None:
+            msg, _ = self._latest.get(channels.SIM_CONTACT)
+            if msg is not None and msg is not self._from:
+                self._contact, self._from = Contact.from_msg(msg.fingers[self.index]), msg
+        return self._contact
+
+    @property
+    def contacts(self) -> int:
+        """SIM_CONTACT messages received."""
+        return self._latest.counts.get(channels.SIM_CONTACT, 0) if self._latest is not None else 0
 
     def on_event(self, msg, _ch: str, _recv: int) -> None:
         if msg.kind != FAULT_EVENT:
@@ -90,7 +105,7 @@ class SimInputs:
             log.warning("ignored camera_fault event with detail %r", msg.detail)
 
     def subscribe(self, bus: Any) -> None:
-        bus.subscribe(channels.SIM_CONTACT, msgs.sim_contact_t, self.on_contact, queue=200)
+        self._latest = Latest(bus).track(channels.SIM_CONTACT, msgs.sim_contact_t, lazy=True)
         bus.subscribe(channels.SIM_EVENT, msgs.sim_event_t, self.on_event)
 
 
