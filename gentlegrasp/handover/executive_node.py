@@ -108,10 +108,7 @@ class ExecutiveNode:
         hb.set(HB.OK, f"connected to {args.robot_host}: {self.identity}")
         trial = 1
         exe = Executive(ExecutiveConfig(), trial=trial)
-        # The RTDE watchdog stops the program when no kick comes within 1 / rtde_watchdog_hz: ten kicks in
-        # that time leave a stalled cycle nearly all of it, without an RTDE send every cycle.
-        kick_period = 0.1 / args.rtde_watchdog_hz if args.rtde_watchdog_hz > 0 else math.inf
-        next_kick = 0.0 if args.rtde_watchdog_hz > 0 else math.inf
+        kicks = WatchdogKicks(args.rtde_watchdog_hz)
         rk = executive_rate_keeper(bus, args.rate)
         next_status = 0
         last_phase = -1
@@ -120,8 +117,7 @@ class ExecutiveNode:
         grasp_mode: int | None = None
         while not stop:
             wait_cycle(bus, rk)
-            if time.monotonic() >= next_kick and ctl.isConnected():
-                next_kick = time.monotonic() + kick_period
+            if kicks.due(time.monotonic()) and ctl.isConnected():
                 try:
                     ctl.kickWatchdog()
                 except RuntimeError:
@@ -240,6 +236,25 @@ def take_grasp_state(x: Inputs, gs: msgs.grasp_state_t, recv_utime: int) -> None
     x.contact, x.stable, x.settle_time_s = bool(gs.epsilon), bool(gs.stable), float(gs.settle_time_s)
     x.grasp_utime, x.grasp_mode = recv_utime, int(gs.mode)
     x.grasp_held = int(gs.safety) in HOLD_FOR_DATA
+
+
+class WatchdogKicks:
+    """When to kick the RTDE watchdog, which stops the control script when no kick comes within
+    1 / hz: ten kicks in that time leave a stalled cycle nearly all of it, without an RTDE send every
+    cycle. hz <= 0 (the watchdog off): never."""
+
+    PER_PERIOD = 10
+
+    def __init__(self, hz: float) -> None:
+        self.interval = 1.0 / (self.PER_PERIOD * hz) if hz > 0 else math.inf
+        self._next = 0.0 if hz > 0 else math.inf
+
+    def due(self, now: float) -> bool:
+        """True if a kick is due at monotonic time now (and counts it as sent)."""
+        if now < self._next:
+            return False
+        self._next = now + self.interval
+        return True
 
 
 def executive_rate_keeper(bus: Any, rate_hz: float) -> RateKeeper:
