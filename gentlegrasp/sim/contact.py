@@ -324,12 +324,12 @@ class ObjectContact:
         self.object_spring = SeriesSpring(spec.stiffness_n_per_mm, law)
         self.palm_spring = SeriesSpring(self.hand.palm_pad_stiffness_n_per_mm, law)
         self._delta = 0.0
-        self._approach = self.approach_mm(0.0)
         self._base_obj = -self.geometry.contact_closure * self.hand.travel_mm  # penetration offset at q=0
         self.present = True
         self._travel = self.hand.travel_mm
         self._palm_c = np.array(self.hand.palm_contact_closure, dtype=float)
-        self._lateral_sine: dict = {}  # per value of `present` (and its |.| as a list)
+        self._lateral_sine: dict[bool, np.ndarray] = {}
+        self._lateral_abs: dict[bool, list[float]] = {}
         # viscoelastic skin: per finger, the relaxed penetration x and the elastic force there F_e(x)
         self.qlv_gain = float(viscoelastic_gain)
         self.qlv_tau_s = float(viscoelastic_tau_s)
@@ -342,8 +342,9 @@ class ObjectContact:
         self.lateral_sign: list[float] = np.sign(g.lateral_mm).tolist()
         self._support_l: list[float] = g.support.tolist()
         self._base_l: list[float] = self._base_obj.tolist()
-        self._approach_l: list[float] = self._approach.tolist()
         self._palm_l: list[float] = self._palm_c.tolist()
+        self._approach_l = self._approach_list(0.0)
+        self._approach = np.array(self._approach_l)
 
     # -- geometry of the object's displacement ---------------------------------------------------
     @property
@@ -353,29 +354,19 @@ class ObjectContact:
 
     @delta_mm.setter
     def delta_mm(self, value: float) -> None:
-        self._delta = d = float(value)
-        # approach_mm(d) in scalars (the same operations), kept as a list and an array
-        if d <= 0.0:
-            appr = [s * d for s in self._support_l]
-        else:
-            appr = []
-            for s, e in zip(self._support_l, self.escape_list, strict=True):
-                dd = d if d < e else e
-                appr.append(s * (dd - dd * dd / (2.0 * e)))
-        self._approach_l = appr
-        self._approach = np.array(appr)
+        self._delta = float(value)
+        self._approach_l = self._approach_list(self._delta)  # per step: kept as a list and an array
+        self._approach = np.array(self._approach_l)
 
+    # The per-finger geometry is computed in plain floats: the world asks for it every step, and numpy's
+    # per-call cost on five elements would be most of the work. The array forms are made from them.
     def support_at(self, delta_mm: float | None = None) -> np.ndarray:
         """s_i(delta): the share of each contact normal that faces the palm, fading as the object
         moves out past the tips."""
-        d = self._delta if delta_mm is None else delta_mm
-        g = self.geometry
-        if d <= 0.0:
-            return g.support.copy()
-        return g.support * np.minimum(np.maximum(1.0 - d / g.escape_mm, 0.0), 1.0)
+        return np.array(self.support_list_at(self._delta if delta_mm is None else delta_mm))
 
     def support_list_at(self, d: float) -> list[float]:
-        """support_at(d) as a list, in scalars (the same operations)."""
+        """support_at(d) as a list."""
         if d <= 0.0:
             return list(self._support_l)
         out = []
@@ -386,7 +377,7 @@ class ObjectContact:
         return out
 
     def object_penetration(self, closure: np.ndarray) -> list[float]:
-        """penetration_mm(closure)[0] as a list, in scalars (the same operations)."""
+        """Penetration of each finger into the object at these closures, mm (0 where it meets the palm)."""
         if not self.present:
             return [0.0] * N_FINGERS
         travel = self._travel
@@ -394,6 +385,18 @@ class ObjectContact:
         for on, q, b, a in zip(self.on_object_list, closure.tolist(), self._base_l, self._approach_l, strict=True):
             raw = q * travel + b + a
             out.append((0.0 if 0.0 > raw else raw) if on else 0.0)
+        return out
+
+    def palm_penetration(self, closure: np.ndarray) -> list[float]:
+        """Penetration of each finger's tip into the palm, mm (0 where it meets the object)."""
+        present, travel = self.present, self._travel
+        out = []
+        for on, q, c in zip(self.on_object_list, closure.tolist(), self._palm_l, strict=True):
+            if on and present:
+                out.append(0.0)
+            else:
+                v = (q - c) * travel
+                out.append(0.0 if 0.0 > v else v)
         return out
 
     def support_grid(self, deltas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -408,26 +411,22 @@ class ObjectContact:
 
     def approach_mm(self, delta_mm: float | None = None) -> np.ndarray:
         """How far the object's displacement pushes into each finger: integral of s_i over delta."""
-        d = self._delta if delta_mm is None else delta_mm
-        g = self.geometry
+        return np.array(self._approach_list(self._delta if delta_mm is None else delta_mm))
+
+    def _approach_list(self, d: float) -> list[float]:
         if d <= 0.0:
-            return g.support * d
-        dd = np.minimum(d, g.escape_mm)
-        return g.support * (dd - dd * dd / (2.0 * g.escape_mm))
+            return [s * d for s in self._support_l]
+        out = []
+        for s, e in zip(self._support_l, self.escape_list, strict=True):
+            dd = d if d < e else e
+            out.append(s * (dd - dd * dd / (2.0 * e)))
+        return out
 
     # -- ContactModel -------------------------------------------------------------------------
     def penetration_mm(self, closure: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(penetration into the object, penetration into the palm) per finger, mm."""
         q = np.asarray(closure, dtype=float)
-        g = self.geometry
-        if self.present:
-            raw = q * self._travel + self._base_obj + self._approach
-            p_obj = np.where(g.on_object, np.maximum(0.0, raw), 0.0)
-            p_palm = np.where(g.on_object, 0.0, np.maximum(0.0, (q - self._palm_c) * self._travel))
-        else:
-            p_obj = np.zeros(N_FINGERS)
-            p_palm = np.maximum(0.0, (q - self._palm_c) * self._travel)
-        return p_obj, p_palm
+        return np.array(self.object_penetration(q)), np.array(self.palm_penetration(q))
 
     def solve_links(self, free: np.ndarray, link_stiffness_n: float, guess: np.ndarray | None,
                     tol_n: float) -> tuple[np.ndarray, np.ndarray]:
@@ -530,16 +529,10 @@ class ObjectContact:
         if not self.qlv_gain:
             return
         a = 1.0 - math.exp(-h / self.qlv_tau_s)
-        present, travel = self.present, self._travel
-        qs = closure.tolist()
-        po = self.object_penetration(closure)
-        on = [o and present for o in self.on_object_list]
+        po, pp = self.object_penetration(closure), self.palm_penetration(closure)
+        on = [o and self.present for o in self.on_object_list]
         for i in range(N_FINGERS):
-            if on[i]:
-                target = po[i]
-            else:  # penetration_mm's palm penetration, in scalars
-                v = (qs[i] - self._palm_l[i]) * travel
-                target = 0.0 if 0.0 > v else v
+            target = po[i] if on[i] else pp[i]
             x = self._x[i] + a * (max(0.0, target) - self._x[i])
             self._x[i] = x
             self._fx[i] = (self.object_spring if on[i] else self.palm_spring).force1(x) if x > 0.0 else 0.0
@@ -561,11 +554,10 @@ class ObjectContact:
 
     def lateral_sine_abs(self) -> list[float]:
         """|lateral_sine()| as a list, cached as it is."""
-        key = (bool(self.present), "abs")
-        cached = self._lateral_sine.get(key)
+        key = bool(self.present)
+        cached = self._lateral_abs.get(key)
         if cached is None:
-            cached = np.abs(self.lateral_sine()).tolist()
-            self._lateral_sine[key] = cached
+            cached = self._lateral_abs[key] = np.abs(self.lateral_sine()).tolist()
         return cached
 
     def lateral_sine(self) -> np.ndarray:

@@ -350,30 +350,21 @@ class World:
         else:
             self._update_pose()
 
-    def _object_forces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(force on the object, contact stiffness, closures) per finger."""
-        c = self.contact
-        q = self.plant.finger_closure
-        p_obj, _ = c.penetration_mm(q)
-        f, k = c.object_forces_and_stiffness(p_obj.tolist())  # scalar lookups, less overhead than arrays
-        return np.array(f), np.array(k), q
-
-    def _hand_frame(self, m: float) -> tuple[np.ndarray, list[float], list[float]]:
+    def _hand_frame(self) -> tuple[np.ndarray, list[float], list[float]]:
         """(load on the object in the hand frame (N), the same as floats, angular acceleration in the hand
         frame), computed once per motion: the motion changes at the arm's rate, the step runs at 1 kHz."""
         mo = self.motion
-        cached = self._frame
-        if (cached is not None and cached[0] is mo and cached[1] is mo.rotation and cached[2] is mo.accel_m_s2
-                and cached[3] is mo.angular_accel_rad_s2 and cached[4] == m):
-            return cached[5], cached[6], cached[7]
+        key = (mo, mo.rotation, mo.accel_m_s2, mo.angular_accel_rad_s2)  # held, so no identity is reused
+        if self._frame is not None and all(a is b for a, b in zip(self._frame[0], key, strict=True)):
+            return self._frame[1]
         r = mo.rotation
         g_hand = r.T @ np.array([0.0, 0.0, -self.params.gravity_m_s2])
         a_hand = r.T @ mo.accel_m_s2
-        load = m * (g_hand - a_hand)  # N, hand frame
+        load = self.spec.mass_kg * (g_hand - a_hand)  # N, hand frame
         load.setflags(write=False)
-        alpha = (r.T @ mo.angular_accel_rad_s2).tolist()
-        self._frame = (mo, r, mo.accel_m_s2, mo.angular_accel_rad_s2, m, load, load.tolist(), alpha)
-        return load, self._frame[6], alpha
+        out = (load, load.tolist(), (r.T @ mo.angular_accel_rad_s2).tolist())
+        self._frame = (key, out)
+        return out
 
     def _in_hand(self, h: float) -> None:
         # Five fingers: plain floats and lists, not numpy arrays, whose per-call cost on five elements is
@@ -383,7 +374,7 @@ class World:
         p, c, spec = self.params, self.contact, self.spec
         g = c.geometry
         m = spec.mass_kg
-        load, (l0, l1, l2), alpha = self._hand_frame(m)
+        load, (l0, l1, l2), alpha = self._hand_frame()
         self.load_hand_n = load
         pen = c.object_penetration(self.plant.finger_closure)
         f, kc = c.object_forces_and_stiffness(pen)
@@ -653,7 +644,8 @@ class World:
     def object_truth(self) -> ObjectTruth:
         total = 0.0
         if self.contact is not None and self.state in (IN_HAND, SLIPPING):
-            total = float(np.sum(self._object_forces()[0]))
+            c = self.contact
+            total = _sum(c.object_forces_and_stiffness(c.object_penetration(self.plant.finger_closure))[0])
         return ObjectTruth(
             object_id=self.spec.id,
             name=self.spec.name,
