@@ -267,7 +267,9 @@ class Server:
         self.ctl = ctl
         self.dashboard = Dashboard(ctl)
         self.bus = bus
-        self.sel = selectors.DefaultSelector()
+        # select(2), not epoll: its timeout is to the microsecond (epoll's to the millisecond), so the wait
+        # for the next tick needs no second, finer sleep; the emulator has a handful of sockets
+        self.sel = selectors.SelectSelector()
         self.conns: list[Conn] = []
         self.listeners: dict[socket.socket, type[Conn]] = {}
         for port, cls in ((args.dashboard_port, DashboardConn), (args.rtde_port, RTDEConn),
@@ -347,16 +349,10 @@ class Server:
     def run(self, stop: StopFlag, on_tick: Callable[[int], None]) -> None:
         next_tick = time.monotonic()
         while not stop:
-            now = time.monotonic()
-            wait = next_tick - now
-            if wait > 0.0012:
-                self._io(wait - 0.001)  # epoll rounds to ms: leave the last ms to a fine sleep
+            wait = next_tick - time.monotonic()
+            if wait > 0:  # the cycle's one wake-up: the tick itself, unless a client's data comes first
+                self._io(wait)
                 continue
-            if wait > 0:
-                self._io(0)
-                rem = next_tick - time.monotonic()
-                if rem > 0:
-                    time.sleep(rem)
             if self.bus is not None:
                 # ESTOP is read once a cycle (a real UR samples its E-stop input each cycle too); woken by
                 # every datagram, the emulator spent its time on the whole group's ~3,000 messages/s.
