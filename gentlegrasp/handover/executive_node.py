@@ -275,11 +275,12 @@ def wait_cycle(bus: Any, rk: RateKeeper) -> None:
 def serve_safety(bus: Any, seconds: float) -> None:
     """Sleep `seconds`, woken only by the safety group (an ESTOP is handled as it arrives): the 1 kHz hand
     loop and the rest wait in their sockets until the cycle starts, so the executive does not wake for
-    each of them. Returns at the end of the time, never early."""
-    t_end = time.monotonic() + seconds
+    each of them. Returns at the end of the time, never early. The deadline is on time.perf_counter,
+    RateKeeper's clock, so that a RateKeeper sleeping through this never spins out a gap between clocks."""
+    t_end = time.perf_counter() + seconds
     safety = bus.safety_filenos()
     while True:
-        left = t_end - time.monotonic()
+        left = t_end - time.perf_counter()
         if left <= 0:
             return
         if not safety:  # nothing of the safety group subscribed: just wait

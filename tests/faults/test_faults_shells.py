@@ -191,6 +191,28 @@ def test_executive_period_wait_does_not_spin() -> None:
     assert wall >= 0.15 and cpu < 0.5 * wall, (wall, cpu)
 
 
+def test_executive_period_wait_never_returns_early_on_the_rate_keepers_clock(lcm_url: str) -> None:
+    """RateKeeper sleeps through serve_safety with spin_s=0 and no final spin: a wait that returned before
+    its time on RateKeeper's clock (time.perf_counter) would start the executive's cycle early. Both
+    paths: waiting on the safety group's socket, and a plain sleep when nothing of it is subscribed."""
+    from gentlegrasp.handover import executive_node as exe
+
+    bus = Bus(lcm_url)
+    bus.subscribe(C.ESTOP, msgs.estop_t, lambda m, c, r: None)
+    assert bus.safety_filenos()
+    for seconds in (0.0004, 0.0013, 0.004, 0.011):
+        for _ in range(5):
+            t0 = time.perf_counter()
+            exe.serve_safety(bus, seconds)
+            assert time.perf_counter() - t0 >= seconds
+    bus = Bus("memq://")
+    for seconds in (0.0004, 0.0013, 0.004, 0.011):
+        for _ in range(5):
+            t0 = time.perf_counter()
+            exe.serve_safety(bus, seconds)
+            assert time.perf_counter() - t0 >= seconds
+
+
 @pytest.mark.timeout(90)
 def test_logger_survives_garbage_of_unknown_types(tmp_path: Path, lcm_url: str, procs) -> None:
     """Random bytes carry random 'fingerprints'; the writer registered an MCAP schema and channel for each,
