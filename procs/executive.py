@@ -16,7 +16,7 @@ import sys
 from gentlegrasp.arm.rtde_client import connect, parse_tcp
 from gentlegrasp.comms.bus import SAFETY_RX_PRIORITY, Bus, BusError
 from gentlegrasp.handover.executive_node import ExecutiveNode
-from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, set_timer_slack, setup_logging, thread_fifo
+from gentlegrasp.node.runtime import Heartbeat, StopFlag, base_parser, setup_logging, thread_fifo
 
 log = logging.getLogger("executive")
 
@@ -63,8 +63,6 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     except ValueError as exc:
         print(f"executive: {exc}", file=sys.stderr)
         return 2
-    if args.timer_slack_us >= 0:  # before ur_rtde starts its threads, which inherit it (-1: connect sets it)
-        set_timer_slack(int(args.timer_slack_us * 1000))
     stop = StopFlag().install()
     if bus is None:
         try:
@@ -75,7 +73,7 @@ def main(argv: list[str] | None = None, bus: Bus | None = None) -> int:
     hb = Heartbeat(bus, args.name)
     node = ExecutiveNode(bus, args, tcp, hb, stop)  # subscribes ESTOP before connecting
     rcv, ctl, identity = connect(args.robot_host, stop, hb, args.connect_timeout, args.receive_hz,
-                                 thread_slack=args.timer_slack_us < 0)
+                                 slack_ns=None if args.timer_slack_us < 0 else int(args.timer_slack_us * 1000))
     node.attach(rcv, ctl, identity)
     log.info("scheduling: %s", thread_fifo(args.priority))  # after connect: ur_rtde's threads stay normal
     return node.run()

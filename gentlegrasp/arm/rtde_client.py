@@ -76,11 +76,12 @@ def receive_thread_slack_ns(identity: str, receive_hz: float) -> int:
 
 
 def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_hz: float,
-            thread_slack: bool = True):
+            slack_ns: int | None = None):
     """Connect ur_rtde receive + control interfaces, retrying until timeout; clear error otherwise.
-    Returns (receive, control, what the controller says it is). thread_slack: this thread's timer slack is
-    set from the controller's RTDE period first (receive_thread_slack_ns); ur_rtde's threads inherit it,
-    and so do those its reconnects start from this thread."""
+    Returns (receive, control, what the controller says it is). Before the interfaces start their
+    threads, this thread's timer slack is set to slack_ns, or with None to the controller's own
+    (receive_thread_slack_ns, once its identity is known); ur_rtde's threads inherit it, and so do those
+    its reconnects start from this thread. 0: the kernel's default."""
     import rtde_control
     import rtde_receive
 
@@ -89,8 +90,7 @@ def connect(host: str, stop: StopFlag, hb: Heartbeat, timeout_s: float, receive_
     while not stop and time.monotonic() < end:
         try:
             identity = arm_identity(host)
-            if thread_slack:
-                set_timer_slack(receive_thread_slack_ns(identity, receive_hz))
+            set_timer_slack(receive_thread_slack_ns(identity, receive_hz) if slack_ns is None else slack_ns)
             rcv = rtde_receive.RTDEReceiveInterface(host, receive_hz)
             ctl = rtde_control.RTDEControlInterface(host)
             return rcv, ctl, identity
