@@ -344,7 +344,6 @@ class ObjectContact:
         self._base_l: list[float] = self._base_obj.tolist()
         self._palm_l: list[float] = self._palm_c.tolist()
         self._approach_l = self._approach_list(0.0)
-        self._approach = np.array(self._approach_l)
 
     # -- geometry of the object's displacement ---------------------------------------------------
     @property
@@ -355,8 +354,7 @@ class ObjectContact:
     @delta_mm.setter
     def delta_mm(self, value: float) -> None:
         self._delta = float(value)
-        self._approach_l = self._approach_list(self._delta)  # per step: kept as a list and an array
-        self._approach = np.array(self._approach_l)
+        self._approach_l = self._approach_list(self._delta)  # once per step, read by object_penetration
 
     # The per-finger geometry is computed in plain floats: the world asks for it every step, and numpy's
     # per-call cost on five elements would be most of the work. The array forms are made from them.
