@@ -105,6 +105,23 @@ class Procs:
         self.procs.append(p)
         return p
 
+    def ur_emulator(self, host: str, log_path: Path, *extra: str, ready_s: float = 20.0) -> subprocess.Popen:
+        """The UR controller emulator on host (its output to log_path), once its dashboard port accepts."""
+        import socket
+
+        log = open(log_path, "w")  # noqa: SIM115 (the child keeps it)
+        p = self.start("-m", "gentlegrasp.sim.ur_emulator", "--host", host, *extra, stdout=log,
+                       stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + ready_s
+        while time.monotonic() < deadline:
+            assert p.poll() is None, log_path.read_text()
+            try:
+                socket.create_connection((host, 29999), timeout=0.2).close()
+                return p
+            except OSError:
+                time.sleep(0.05)
+        raise AssertionError(f"emulator did not start on {host} (log: {log_path})")
+
     def stop_all(self) -> None:
         for p in self.procs:
             if p.poll() is None:

@@ -59,18 +59,7 @@ class Cell:
         self.exe: subprocess.Popen | None = None
 
     def emulator(self, *extra: str) -> None:
-        log = open(self.tmp / "emulator.log", "w")  # noqa: SIM115 (the child keeps it)
-        p = self.procs.start("-m", "gentlegrasp.sim.ur_emulator", "--host", self.host, "--no-lcm",
-                             "--unlock-delay", "0", *extra, stdout=log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 20
-        while True:
-            assert p.poll() is None, (self.tmp / "emulator.log").read_text()
-            try:
-                socket.create_connection((self.host, 29999), timeout=0.2).close()
-                return
-            except OSError:
-                assert time.monotonic() < deadline, "emulator did not start"
-                time.sleep(0.05)
+        self.procs.ur_emulator(self.host, self.tmp / "emulator.log", "--no-lcm", "--unlock-delay", "0", *extra)
 
     def executive(self, *extra: str) -> subprocess.Popen:
         log = open(self.tmp / "executive.log", "w")  # noqa: SIM115

@@ -5,9 +5,6 @@ from __future__ import annotations
 
 import ctypes
 import os
-import socket
-import subprocess
-import time
 from pathlib import Path
 
 import pytest
@@ -45,18 +42,7 @@ def test_connect_gives_its_thread_the_slack_that_ur_rtdes_threads_inherit(tmp_pa
                                                                         slack_ns: int | None,
                                                                         expected_ns: int) -> None:
     host = f"127.0.{_NET}.{next(_addr)}"
-    log = open(tmp_path / "emulator.log", "w")  # noqa: SIM115 (the child keeps it)
-    p = procs.start("-m", "gentlegrasp.sim.ur_emulator", "--host", host, "--no-lcm", "--model", model,
-                    stdout=log, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 20
-    while True:
-        assert p.poll() is None, (tmp_path / "emulator.log").read_text()
-        try:
-            socket.create_connection((host, 29999), timeout=0.2).close()
-            break
-        except OSError:
-            assert time.monotonic() < deadline, "emulator did not start"
-            time.sleep(0.05)
+    procs.ur_emulator(host, tmp_path / "emulator.log", "--no-lcm", "--model", model)
     before = _thread_slack_ns()
     try:
         rcv, ctl, identity = connect(host, StopFlag(), Heartbeat(Bus("memq://"), "test"), 15.0, 125.0, slack_ns)

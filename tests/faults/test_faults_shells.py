@@ -82,21 +82,7 @@ def test_controller_without_any_request_opens_after_the_wait(lcm_url: str, procs
 
 
 def _start_emulator(procs, tmp_path: Path, host: str, *extra: str):  # noqa: ANN001, ANN202
-    import socket
-    import subprocess
-
-    log = open(tmp_path / f"emu-{host}.log", "w")  # noqa: SIM115 (the child keeps it)
-    p = procs.start("-m", "gentlegrasp.sim.ur_emulator", "--host", host, "--unlock-delay", "0", *extra,
-                    stdout=log, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        assert p.poll() is None, (tmp_path / f"emu-{host}.log").read_text()
-        try:
-            socket.create_connection((host, 29999), timeout=0.2).close()
-            return p
-        except OSError:
-            time.sleep(0.05)
-    raise AssertionError("emulator did not start")
+    return procs.ur_emulator(host, tmp_path / f"emu-{host}.log", "--unlock-delay", "0", *extra)
 
 
 @pytest.mark.timeout(60)

@@ -9,7 +9,6 @@ import json
 import math
 import os
 import socket
-import subprocess
 import time
 from pathlib import Path
 
@@ -50,20 +49,11 @@ def emulator(procs, tmp_path: Path):
 
     def start(*extra: str, publish_sim: bool = False, host: str | None = None) -> str:
         host = host or _next_host()
-        log = open(tmp_path / f"emu-{host}.log", "w")  # the child keeps it open
-        args = ["-m", "gentlegrasp.sim.ur_emulator", "--host", host, "--unlock-delay", "0", *extra]
+        args = ["--unlock-delay", "0", *extra]
         if publish_sim:
             args.append("--publish-sim")
-        p = procs.start(*args, stdout=log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            assert p.poll() is None, (tmp_path / f"emu-{host}.log").read_text()
-            try:
-                socket.create_connection((host, 29999), timeout=0.2).close()
-                return host
-            except OSError:
-                time.sleep(0.05)
-        raise AssertionError("emulator did not start")
+        procs.ur_emulator(host, tmp_path / f"emu-{host}.log", *args, ready_s=10.0)
+        return host
 
     return start
 
