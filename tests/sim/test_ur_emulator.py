@@ -551,3 +551,37 @@ def test_the_arms_pose_follows_its_joints_and_tcp() -> None:
     assert np.allclose(arm.pose, expect()) and not np.allclose(arm.pose, before)
     arm.teleport(q0)
     assert np.allclose(arm.pose, expect())
+
+
+def test_a_data_package_packs_every_field_at_its_width_with_its_values() -> None:
+    """The packer lays the unchanging fields out once per recipe and fills in the rest each cycle: the
+    body must equal every field of the recipe packed in order from this cycle's values, and every
+    output variable the emulator names must have a value (unchanging or per cycle, not both)."""
+    import struct
+
+    from gentlegrasp.sim.ur.cli import build_parser
+    from gentlegrasp.sim.ur.controller import STATIC_OUTPUTS, Controller
+    from gentlegrasp.sim.ur.rtde import FMT, OUTPUT_TYPES
+    from gentlegrasp.sim.ur.server import OutputPacker
+
+    ctl = Controller(build_parser().parse_args(["--no-lcm"]))
+    snap = ctl.snapshot()
+    named = [n for n in OUTPUT_TYPES if not n[-1].isdigit() or "registers" in n]
+    assert not [n for n in named if (n in snap) == (n in STATIC_OUTPUTS)]
+    ctl.regs.out_int[5], ctl.regs.out_double[2] = 7, 0.25
+    ctl.arm.step(0.008)
+    ctl.tick()
+    recipe = ["timestamp", "actual_q", "joint_temperatures", "output_int_register_5", "robot_mode",
+              "actual_TCP_pose", "output_double_register_2", "joint_mode", "payload_cog", "runtime_state"]
+    types = [OUTPUT_TYPES[n] for n in recipe]
+    snap = ctl.snapshot()
+    body = OutputPacker(ctl, recipe, types).pack(snap)
+    every = dict(STATIC_OUTPUTS, **snap)
+    expected = struct.pack(">B", 1)
+    for name, t in zip(recipe, types, strict=True):
+        value = ctl.value_getter(name)(every)
+        expected += struct.pack(">" + FMT[t], *(value if isinstance(value, list | tuple) else [value]))
+    assert body == expected
+    fields = struct.unpack(">B" + "".join(FMT[t] for t in types), body)
+    assert fields[1] == pytest.approx(ctl.timestamp()) and fields[14] == 7 and 0.25 in fields
+    assert list(fields[2:8]) == ctl.arm.q.tolist()

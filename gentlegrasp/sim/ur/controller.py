@@ -55,6 +55,30 @@ CONTROLLERS = {
 }
 
 
+_Z6 = (0.0,) * 6
+# Output fields whose values never change in this emulator (no force sensor, joint currents or tool
+# I/O; fixed voltages and temperatures): a client's recipe lays them out once, not every cycle.
+STATIC_OUTPUTS: dict[str, Any] = {
+    "target_current": _Z6, "actual_current": _Z6, "actual_current_as_torque": _Z6,
+    "target_moment": _Z6, "actual_moment": _Z6, "joint_control_output": _Z6,
+    "actual_TCP_force": _Z6, "ft_raw_wrench": _Z6, "payload_inertia": _Z6,
+    "joint_temperatures": (32.0,) * 6, "actual_joint_voltage": (48.0,) * 6,
+    "actual_execution_time": 0.3, "actual_momentum": 0.0,
+    "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0, "actual_robot_current": 0.6,
+    "standard_analog_input0": 0.0, "standard_analog_input1": 0.0,
+    "io_current": 0.0, "tool_analog_input0": 0.0, "tool_analog_input1": 0.0,
+    "tool_output_current": 0.0, "tool_temperature": 30.0, "payload": 0.0, "tcp_force_scalar": 0.0,
+    "actual_robot_energy_consumed": 0.0, "actual_robot_braking_energy_dissipated": 0.0,
+    "payload_cog": (0.0, 0.0, 0.0), "elbow_velocity": (0.0, 0.0, 0.0),
+    "actual_digital_input_bits": 0, "robot_mode": ROBOT_MODE_RUNNING,
+    "joint_mode": (JOINT_RUNNING_MODE,) * 6,
+    "analog_io_types": 0, "euromap67_input_bits": 0, "euromap67_output_bits": 0, "tool_mode": 0,
+    "tool_analog_input_types": 0, "tool_output_voltage": 0,
+    "script_control_line": 0, "tool_output_mode": 0,
+    "tool_digital_output0_mode": 0, "tool_digital_output1_mode": 0,
+}
+
+
 class Controller:
     """Everything the controller knows: arm, registers, safety, program; stepped once per cycle."""
 
@@ -177,51 +201,37 @@ class Controller:
         return self.ticks * self.dt
 
     def snapshot(self) -> dict[str, Any]:
-        """Every non-register output field, for this cycle."""
+        """The output fields that change, for this cycle (the rest: STATIC_OUTPUTS)."""
         arm, s, regs = self.arm, self.safety, self.regs
         q = arm.q.tolist()
+        qd = arm.qd.tolist()
+        qdd = arm.qdd.tolist()
         pose = arm.pose.tolist()
         speed = arm.tcp_speed.tolist()
-        zeros6 = [0.0] * 6
-        grav_tool, elbow = arm.tool_gravity, arm.elbow
         running = self.vm.running
         return {
             "timestamp": self.timestamp(),
-            "target_q": q, "actual_q": q,
-            "target_qd": arm.qd.tolist(), "actual_qd": arm.qd.tolist(),
-            "target_qdd": arm.qdd.tolist(), "actual_qdd": arm.qdd.tolist(),
-            "target_current": zeros6, "actual_current": zeros6, "actual_current_as_torque": zeros6,
-            "target_moment": zeros6, "actual_moment": zeros6, "joint_control_output": zeros6,
-            "actual_TCP_pose": pose, "target_TCP_pose": pose,
-            "actual_TCP_speed": speed, "target_TCP_speed": speed,
-            "actual_TCP_force": zeros6, "ft_raw_wrench": zeros6,
-            "joint_temperatures": [32.0] * 6, "actual_joint_voltage": [48.0] * 6,
-            "payload_inertia": zeros6, "tcp_offset": arm.tcp.tolist(),
-            "actual_execution_time": 0.3, "speed_scaling": 1.0 if not s.stopped else 0.0,
-            "target_speed_fraction": regs.speed_slider, "actual_momentum": 0.0,
-            "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0, "actual_robot_current": 0.6,
-            "standard_analog_input0": 0.0, "standard_analog_input1": 0.0,
+            "target_q": q, "actual_q": q, "target_qd": qd, "actual_qd": qd, "target_qdd": qdd, "actual_qdd": qdd,
+            "actual_TCP_pose": pose, "target_TCP_pose": pose, "actual_TCP_speed": speed, "target_TCP_speed": speed,
+            "tcp_offset": arm.tcp.tolist(), "speed_scaling": 1.0 if not s.stopped else 0.0,
+            "target_speed_fraction": regs.speed_slider,
             "standard_analog_output0": regs.analog_out[0], "standard_analog_output1": regs.analog_out[1],
-            "io_current": 0.0, "tool_analog_input0": 0.0, "tool_analog_input1": 0.0,
-            "tool_output_current": 0.0, "tool_temperature": 30.0, "payload": 0.0, "tcp_force_scalar": 0.0,
-            "actual_robot_energy_consumed": 0.0, "actual_robot_braking_energy_dissipated": 0.0,
-            "actual_tool_accelerometer": grav_tool, "payload_cog": [0.0, 0.0, 0.0],
-            "elbow_position": elbow, "elbow_velocity": [0.0, 0.0, 0.0],
-            "actual_digital_input_bits": 0, "actual_digital_output_bits": regs.digital_out,
-            "robot_mode": ROBOT_MODE_RUNNING, "safety_mode": s.mode, "safety_status": s.mode,
-            "joint_mode": [JOINT_RUNNING_MODE] * 6,
+            "actual_tool_accelerometer": arm.tool_gravity, "elbow_position": arm.elbow,
+            "actual_digital_output_bits": regs.digital_out,
+            "safety_mode": s.mode, "safety_status": s.mode,
             "runtime_state": self.runtime_state,
             "robot_status_bits": 1 | (2 if running else 0),
             "safety_status_bits": s.status_bits,
-            "analog_io_types": 0, "euromap67_input_bits": 0, "euromap67_output_bits": 0, "tool_mode": 0,
-            "tool_analog_input_types": 0, "tool_output_voltage": 0,
             "output_bit_registers0_to_31": regs.out_bits & 0xFFFFFFFF,
             "output_bit_registers32_to_63": regs.out_bits >> 32,
             "input_bit_registers0_to_31": regs.in_bits & 0xFFFFFFFF,
             "input_bit_registers32_to_63": regs.in_bits >> 32,
-            "script_control_line": 0, "tool_output_mode": 0,
-            "tool_digital_output0_mode": 0, "tool_digital_output1_mode": 0,
         }
+
+    @staticmethod
+    def static_output(name: str) -> Any:
+        """The value of an output field that never changes here, else None."""
+        return STATIC_OUTPUTS.get(name)
 
     def value_getter(self, name: str) -> Callable[[dict[str, Any]], Any]:
         regs = self.regs

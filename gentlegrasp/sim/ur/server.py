@@ -96,6 +96,33 @@ class Conn:
                 pass
 
 
+class OutputPacker:
+    """One client's output recipe as a data package's body: the recipe id, then each field at its
+    width. The fields that never change are laid into a template once; a cycle fills in the rest."""
+
+    def __init__(self, ctl: Controller, names: list[str], types: list[str]) -> None:
+        self.struct = struct.Struct(">B" + "".join(FMT[t] for t in types))
+        self.template: list[Any] = [1]  # the recipe id (one recipe a connection)
+        self.dynamic: list[tuple[int, int, Callable[[dict[str, Any]], Any]]] = []  # start, width, getter
+        for name, t in zip(names, types, strict=True):
+            width = int(FMT[t][:-1] or 1)
+            value = ctl.static_output(name)
+            if value is None:
+                self.dynamic.append((len(self.template), width, ctl.value_getter(name)))
+                self.template.extend([0] * width)
+            else:
+                self.template.extend(value if width > 1 else [value])
+
+    def pack(self, snap: dict[str, Any]) -> bytes:
+        vals = self.template.copy()
+        for i, width, get in self.dynamic:
+            if width == 1:
+                vals[i] = get(snap)
+            else:
+                vals[i:i + width] = get(snap)
+        return self.struct.pack(*vals)
+
+
 class RTDEConn(Conn):
     MAX_BACKLOG = 256 * 1024  # a client that stops reading loses data packages, never framing
 
@@ -103,8 +130,7 @@ class RTDEConn(Conn):
         super().__init__(sock, server)
         self.inputs: list[tuple[list[str], struct.Struct]] = []
         self.out_names: list[str] = []
-        self.out_struct: struct.Struct | None = None
-        self.out_getters: list[Callable[[dict[str, Any]], Any]] = []
+        self.out: OutputPacker | None = None
         self.period = server.ctl.dt
         self.started = False
         self.next_send = 0.0
@@ -144,8 +170,7 @@ class RTDEConn(Conn):
                 log.warning("RTDE: output variables not emulated: %s", ", ".join(missing))
             else:
                 self.out_names = names
-                self.out_struct = struct.Struct(">B" + "".join(FMT[t] for t in types))
-                self.out_getters = [ctl.value_getter(n) for n in names]
+                self.out = OutputPacker(ctl, names, types)
                 self.period = max(ctl.dt, 1.0 / max(1.0, freq))  # at most one packet a cycle
             self._reply(mtype, struct.pack(">B", 0 if missing else 1) + ",".join(types).encode())
         elif mtype == RTDE_CONTROL_PACKAGE_SETUP_INPUTS:
@@ -159,7 +184,7 @@ class RTDEConn(Conn):
             self.inputs.append((names, struct.Struct(">" + "".join(FMT[t] for t in types))))
             self._reply(mtype, struct.pack(">B", len(self.inputs)) + ",".join(types).encode())
         elif mtype == RTDE_CONTROL_PACKAGE_START:
-            ok = self.out_struct is not None or not self.out_names
+            ok = self.out is not None or not self.out_names
             self.started = True
             self.next_send = time.monotonic()
             self._reply(mtype, struct.pack(">B", int(ok)))
@@ -197,7 +222,7 @@ class RTDEConn(Conn):
         self.server.ctl.regs.apply_inputs(values, time.monotonic())
 
     def maybe_stream(self, now: float, snap_fn: Callable[[], dict[str, Any]]) -> None:
-        if not self.started or self.out_struct is None or now < self.next_send:
+        if not self.started or self.out is None or now < self.next_send:
             return
         self.next_send += self.period
         if now - self.next_send > 10 * self.period:  # fell far behind: do not burst
@@ -205,16 +230,7 @@ class RTDEConn(Conn):
         if len(self.outbuf) > self.MAX_BACKLOG:
             self.dropped += 1
             return
-        snap = snap_fn()
-        vals: list[Any] = [1]
-        for g in self.out_getters:
-            v = g(snap)
-            if isinstance(v, list | tuple):
-                vals.extend(v)
-            else:
-                vals.append(v)
-        body = self.out_struct.pack(*vals)
-        self.send(frame(RTDE_DATA_PACKAGE, body))
+        self.send(frame(RTDE_DATA_PACKAGE, self.out.pack(snap_fn())))
         self.sent += 1
 
 
