@@ -20,5 +20,6 @@ fi
 stamp=.venv/.installed${extra:+-$extra}
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/python -m pip install -q -e ".${extra:+[$extra]}"
+  .venv/bin/python -m gentlegrasp.arm.kinematics  # compile the arm's kernels into numba's cache once
   touch "$stamp"
 fi

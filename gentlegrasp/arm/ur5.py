@@ -1,4 +1,4 @@
-"""UR5 kinematics and motion profiles: pure numpy, deterministic, no I/O.
+"""UR5 kinematics and motion profiles: pure, deterministic, no I/O.
 
 Used by the UR controller emulator (so that joint angles and TCP pose always agree, as on a
 robot) and by anything that plans arm motion. Conventions follow the UR controller:
@@ -13,7 +13,8 @@ Kinematics: standard DH with UR's published parameters for the UR5 (CB3) and the
 the two differ (d1 0.089159 vs 0.1625 m, ...), so every kinematic function takes the arm model
 (``UR5`` by default); an analytic inverse (the 8-solution closed form for UR arms; solutions verified
 by forward kinematics before they are returned) and a damped least-squares numeric inverse seeded
-from the current joints, used as a fallback.
+from the current joints, used as a fallback. The forward and the closed-form inverse are compiled
+kernels (gentlegrasp.arm.kinematics).
 
 Motion: a 1-D piecewise-constant-acceleration profile (trapezoid / triangle, or a deceleration to
 rest from any state), a Cartesian straight line (linear position + slerp orientation on one path
@@ -23,6 +24,7 @@ the speed and acceleration limits), each of which can be told to stop with a giv
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -55,14 +57,17 @@ class ArmModel:
     def dh_a(self) -> tuple[float, ...]:
         return (0.0, self.a2, self.a3, 0.0, 0.0, 0.0)
 
+    @functools.cached_property
+    def dh(self) -> np.ndarray:
+        """(4, 6): rows d, a, cos(alpha), sin(alpha), the DH table as gentlegrasp.arm.kinematics takes it."""
+        return np.array([self.dh_d, self.dh_a, [math.cos(x) for x in DH_ALPHA], [math.sin(x) for x in DH_ALPHA]])
+
 
 UR5 = ArmModel("UR5", 0.089159, -0.425, -0.39225, 0.10915, 0.09465, 0.0823, 0.85)  # CB3
 UR5E = ArmModel("UR5e", 0.1625, -0.425, -0.3922, 0.1333, 0.0997, 0.0996, 0.85)  # e-Series
 MODELS = {m.name: m for m in (UR5, UR5E)}
 
 D1, A2, A3, D4, D5, D6 = UR5.d1, UR5.a2, UR5.a3, UR5.d4, UR5.d5, UR5.d6  # the UR5 (CB3), the default
-DH_D = np.array(UR5.dh_d)
-DH_A = np.array(UR5.dh_a)
 
 JOINT_LIMIT = 2 * math.pi  # every UR5 joint turns +-360 deg
 JOINT_SPEED_MAX = math.pi  # rad/s (UR5: 180 deg/s on every joint)
@@ -173,18 +178,6 @@ def pose_distance(T0: Array, T1: Array) -> tuple[float, float]:
 
 
 # ========================================================================== kinematics ======
-def dh_matrix(theta: float, d: float, a: float, alpha: float) -> Array:
-    ct, st, ca, sa = math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha)
-    return np.array(
-        [
-            [ct, -st * ca, st * sa, a * ct],
-            [st, ct * ca, -ct * sa, a * st],
-            [0.0, sa, ca, d],
-            [0.0, 0.0, 0.0, 1.0],
-        ]
-    )
-
-
 def _tcp_matrix(tcp: Sequence[float] | Array | None) -> Array | None:
     if tcp is None:
         return None
@@ -196,27 +189,33 @@ def _tcp_matrix(tcp: Sequence[float] | Array | None) -> Array | None:
     return pose_to_matrix(t)
 
 
+def _kin():
+    """The compiled kernels, imported on first use: most importers of this module (the executive, the
+    handover geometry, the batch world) never solve kinematics and need not load numba."""
+    from gentlegrasp.arm import kinematics
+
+    return kinematics
+
+
 def fk_frames(q: Sequence[float], model: ArmModel = UR5) -> list[Array]:
     """Base-frame transforms of DH frames 0..6 (frame 6 = tool flange)."""
-    q = np.asarray(q, dtype=float)
-    d, a = model.dh_d, model.dh_a
-    frames = [np.eye(4)]
-    T = np.eye(4)
-    for i in range(6):
-        T = T @ dh_matrix(q[i], d[i], a[i], DH_ALPHA[i])
-        frames.append(T)
-    return frames
+    out = np.empty((7, 4, 4))
+    _kin().frames(_joints(q), model.dh, out)
+    return list(out)
+
+
+def _joints(q: Sequence[float]) -> Array:
+    """q as the kernels take it (float64, contiguous: another layout would compile another kernel)."""
+    q = np.ascontiguousarray(q, dtype=float)
+    if q.shape != (6,):
+        raise ValueError(f"a UR arm has 6 joints, got q of shape {q.shape}")
+    return q
 
 
 def fk(q: Sequence[float], tcp: Sequence[float] | Array | None = None, model: ArmModel = UR5) -> Array:
     """4x4 base-frame transform of the TCP (the flange when tcp is None or all zero)."""
-    q = np.asarray(q, dtype=float)
-    if q.shape != (6,):
-        raise ValueError(f"a UR arm has 6 joints, got q of shape {q.shape}")
-    d, a = model.dh_d, model.dh_a
-    T = np.eye(4)
-    for i in range(6):
-        T = T @ dh_matrix(q[i], d[i], a[i], DH_ALPHA[i])
+    T = np.empty((4, 4))
+    _kin().flange(_joints(q), model.dh, T)
     Tt = _tcp_matrix(tcp)
     return T if Tt is None else T @ Tt
 
@@ -242,64 +241,11 @@ def jacobian(q: Sequence[float], tcp: Sequence[float] | Array | None = None, mod
     return J
 
 
-def _acos_checked(x: float, tol: float = 1e-9) -> float | None:
-    if x > 1.0 + tol or x < -1.0 - tol:
-        return None
-    return math.acos(max(-1.0, min(1.0, x)))
-
-
 def _ik_candidates(T06: Array, q6_default: float, model: ArmModel = UR5) -> list[Array]:
     """The closed-form UR inverse (up to 8 branches) for a flange transform, unverified."""
-    D1, A2, A3, D4, D5, D6 = model.d1, model.a2, model.a3, model.d4, model.d5, model.d6  # noqa: N806
-    R, p = T06[:3, :3], T06[:3, 3]
-    p05 = p - D6 * R[:, 2]
-    r = math.hypot(p05[0], p05[1])
-    sols: list[Array] = []
-    if r < 1e-9:
-        return sols  # wrist centre on the base axis: shoulder singularity, no unique q1
-    c = _acos_checked(D4 / r)
-    if c is None:
-        return sols  # wrist centre inside the D4 cylinder
-    phi = math.atan2(p05[1], p05[0])
-    for s1 in (1.0, -1.0):
-        q1 = phi + s1 * c + math.pi / 2
-        sn1, cs1 = math.sin(q1), math.cos(q1)
-        c5 = _acos_checked((p[0] * sn1 - p[1] * cs1 - D4) / D6)
-        if c5 is None:
-            continue
-        T10 = inv_transform(dh_matrix(q1, D1, 0.0, DH_ALPHA[0]))
-        for s5 in (1.0, -1.0):
-            q5 = s5 * c5
-            sn5 = math.sin(q5)
-            if abs(sn5) < 1e-10:
-                q6 = q6_default
-            else:
-                q6 = math.atan2((-R[0, 1] * sn1 + R[1, 1] * cs1) / sn5, (R[0, 0] * sn1 - R[1, 0] * cs1) / sn5)
-            T46 = dh_matrix(q5, D5, 0.0, DH_ALPHA[4]) @ dh_matrix(q6, D6, 0.0, DH_ALPHA[5])
-            T14 = T10 @ T06 @ inv_transform(T46)
-            p13 = T14[:3, 3] - D4 * T14[:3, 1]
-            n13 = math.sqrt(float(p13 @ p13))
-            if n13 < 1e-12:
-                continue
-            c3 = _acos_checked((n13 * n13 - A2 * A2 - A3 * A3) / (2 * A2 * A3))
-            if c3 is None:
-                continue
-            for s3 in (1.0, -1.0):
-                q3 = s3 * c3
-                arg = A3 * math.sin(q3) / n13
-                if abs(arg) > 1.0:
-                    continue
-                q2 = -math.atan2(p13[1], -p13[0]) + math.asin(arg)
-                # q4 from the x axis of frame 4 seen in frame 3: T34 = (T12 T23)^-1 T14, and
-                # the rotation of T12 T23 about z is q2 + q3.
-                q23 = q2 + q3
-                c23, s23 = math.cos(q23), math.sin(q23)
-                x4x = c23 * T14[0, 0] + s23 * T14[1, 0]
-                x4y = -s23 * T14[0, 0] + c23 * T14[1, 0]
-                q4 = math.atan2(x4y, x4x)
-                q = np.array([q1, q2, q3, q4, q5, q6])
-                sols.append((q + math.pi) % (2 * math.pi) - math.pi)
-    return sols
+    out = np.empty((8, 6))
+    n = _kin().branches(np.ascontiguousarray(T06, dtype=float), float(q6_default), model.dh, out)
+    return list(out[:n])
 
 
 def _flange_target(T_tcp: Array, tcp: Sequence[float] | Array | None) -> Array:
@@ -309,7 +255,7 @@ def _flange_target(T_tcp: Array, tcp: Sequence[float] | Array | None) -> Array:
 
 
 def _reaches(q: Array, T06: Array, model: ArmModel = UR5, atol: float = 1e-7) -> bool:
-    return float(np.max(np.abs(fk(q, None, model) - T06))) <= atol
+    return _kin().flange_error(_joints(q), model.dh, np.ascontiguousarray(T06, dtype=float)) <= atol
 
 
 def ik_all(T_tcp: Array, tcp: Sequence[float] | Array | None = None, q6_default: float = 0.0,
@@ -367,19 +313,11 @@ def ik(
     the closed form); the numeric inverse from the seed when no closed-form branch is valid
     (e.g. exactly at a singularity). None if the pose is out of reach.
     """
-    seed = np.asarray(q_seed, dtype=float)
-    T06 = _flange_target(T_tcp, tcp)
-    sols = _ik_candidates(T06, float(seed[5]), model)
-    if sols:  # every branch at once (the emulator solves one pose per control cycle while it moves)
-        Q = np.array(sols)
-        Q += 2 * math.pi * np.round((seed - Q) / (2 * math.pi))  # each joint next to the seed
-        over = np.abs(Q) > limit  # wrapping next to the seed may cross a limit: take the other turn
-        Q[over] -= np.copysign(2 * math.pi, Q[over])
-        ok = np.flatnonzero(np.all(np.abs(Q) <= limit + 1e-9, axis=1))
-        D = np.abs(Q[ok] - seed)
-        for i in ok[np.argsort(D.sum(axis=1) + 0.5 * D.max(axis=1), kind="stable")]:
-            if _reaches(Q[i], T06, model):
-                return Q[i].copy()
+    seed = _joints(q_seed)
+    T06 = np.ascontiguousarray(_flange_target(T_tcp, tcp), dtype=float)
+    q = np.empty(6)
+    if _kin().nearest(T06, seed, float(limit), model.dh, 1e-7, q):
+        return q
     best = ik_numeric(T06, seed, model=model)
     if best is not None and not within_joint_limits(best, limit):
         best = None

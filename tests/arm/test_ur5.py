@@ -73,6 +73,20 @@ def test_ik_seeded_returns_the_nearest_branch_and_round_trips_with_tcp():
         np.testing.assert_allclose(ur5.fk_pose(qs, tcp), ur5.fk_pose(q, tcp), atol=1e-8)
 
 
+@pytest.mark.parametrize("model", [ur5.UR5, ur5.UR5E])
+def test_ik_keeps_each_joint_on_the_seeds_turn_within_the_limits(model):
+    """Each joint comes back on the seed's turn, unless that turn is past +-2 pi: then the other one."""
+    q = np.array([0.4, -1.2, 1.3, 1.7, 1.1, 0.5])
+    T = ur5.fk(q, None, model)
+    seed = q + np.array([0.0, 0.0, 0.0, -2 * math.pi, 0.0, 0.0]) + 0.01
+    seed[0] = 2 * math.pi + 0.02  # q1's turn next to this seed would be 2 pi + 0.4: past the limit
+    qs = ur5.ik(T, seed, model=model)
+    np.testing.assert_allclose(qs, [q[0], q[1], q[2], q[3] - 2 * math.pi, q[4], q[5]], atol=1e-9)
+    np.testing.assert_allclose(ur5.fk(qs, None, model), T, atol=1e-12)
+    other = ur5.UR5E if model is ur5.UR5 else ur5.UR5
+    assert np.linalg.norm(ur5.fk(qs, None, other)[:3, 3] - T[:3, 3]) > 0.01  # each model its own table
+
+
 def test_ik_out_of_reach_is_none():
     T = ur5.pose_to_matrix([1.5, 0.0, 0.3, 0.0, math.pi, 0.0])
     assert ur5.ik_all(T) == []
