@@ -6,10 +6,10 @@ import argparse
 import gc
 import logging
 import os
+import select
 import signal
 import socket
 import sys
-import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -29,28 +29,46 @@ STATE_NAMES = {
 
 
 class StopFlag:
-    """Set by SIGINT/SIGTERM so loops end cleanly; a second signal exits at once."""
+    """Set by SIGINT/SIGTERM so loops end cleanly; a second signal exits at once.
+
+    The signal handler takes no lock. Python runs it in the main thread between two bytecodes, which
+    may be inside this flag's own wait: a threading.Event's set() there deadlocks on the lock that its
+    wait() holds, and the process then ignores every further SIGINT and SIGTERM. So the handler sets a
+    plain attribute and writes a byte into a pipe, and wait() selects on the pipe."""
 
     def __init__(self) -> None:
-        self.event = threading.Event()
         self.signum: int | None = None
+        self._set = False
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._w, False)
 
     def install(self) -> StopFlag:
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, self._on_signal)
         return self
 
+    def set(self) -> None:
+        """Stop (from any thread, or a signal handler): every wait() returns, now and from now on."""
+        self._set = True
+        try:
+            os.write(self._w, b"\0")  # never read: the pipe stays readable
+        except BlockingIOError:
+            pass  # already full of earlier bytes: readable anyway
+
     def _on_signal(self, signum: int, _frame: object) -> None:
-        if self.event.is_set():
+        if self._set:
             os._exit(128 + signum)
         self.signum = signum
-        self.event.set()
+        self.set()
 
     def __bool__(self) -> bool:
-        return self.event.is_set()
+        return self._set
 
     def wait(self, timeout: float) -> bool:
-        return self.event.wait(timeout)
+        """Sleep up to timeout s or until set; True if set."""
+        if not self._set:
+            select.select([self._r], [], [], max(0.0, timeout))
+        return self._set
 
 
 class GcWatch:
