@@ -23,6 +23,7 @@ import gentlegrasp_msgs as msgs
 from gentlegrasp.comms import clock
 from gentlegrasp.comms.bus import Bus, BusError
 from gentlegrasp.comms.channels import HANDOVER_STATUS, SIM_EVENT
+from gentlegrasp.node.runtime import handle_signals_in_thread
 from gentlegrasp.system import pace
 from gentlegrasp.system.profile import Profile, ProfileError, hosts, load_profile, restrict_after
 from gentlegrasp.system.supervisor import Supervisor
@@ -256,14 +257,13 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     reason = ["duration elapsed"]
 
-    def on_signal(signum: int, _f: object) -> None:
+    def on_signal(signum: int) -> None:
         if stop.is_set():
             return
         reason[0] = signal.Signals(signum).name
         stop.set()
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    handle_signals_in_thread({signal.SIGINT: on_signal, signal.SIGTERM: on_signal})
     elsewhere = sorted({p.host or "main" for p in profile.processes if p.host != args.host})
     sup.say(f"profile {profile.name}: {len(profile.processes)} processes, bus {bus.url}" + (
         f"; on host {args.host or 'main'}: {len(here)}, the others on {', '.join(elsewhere)}" if elsewhere else ""))

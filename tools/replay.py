@@ -28,6 +28,7 @@ from pathlib import Path
 
 from gentlegrasp import logs
 from gentlegrasp.comms.bus import Bus, BusError, resolve_url
+from gentlegrasp.node.runtime import handle_signals_in_thread
 
 
 class Control:
@@ -242,8 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"replay: error: {exc}", file=sys.stderr)
         return 2
     ctl = Control(paused=args.paused)
-    signal.signal(signal.SIGUSR1, lambda *_: ctl.toggle())
-    signal.signal(signal.SIGTERM, lambda *_: ctl.stop())
+    handle_signals_in_thread({signal.SIGUSR1: lambda _s: ctl.toggle(), signal.SIGTERM: lambda _s: ctl.stop()})
     stdin_tty = sys.stdin is not None and sys.stdin.isatty()
     old_tty = None
     if stdin_tty:

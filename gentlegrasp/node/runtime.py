@@ -10,6 +10,7 @@ import select
 import signal
 import socket
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -69,6 +70,30 @@ class StopFlag:
         if not self._set:
             select.select([self._r], [], [], max(0.0, timeout))
         return self._set
+
+
+def handle_signals_in_thread(handlers: dict[int, Callable[[int], None]]) -> None:
+    """Run each signal's handler in a thread, not in the signal handler itself: Python runs a signal
+    handler in the main thread between two bytecodes, possibly while that thread holds a lock the
+    handler's work needs (a threading.Event's, inside its wait), which deadlocks. The handler only
+    writes the signal's number into a pipe; a daemon thread reads it and calls handlers[signum](signum)."""
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        try:
+            os.write(w, bytes([signum]))
+        except BlockingIOError:
+            pass  # 64 KB of signals not yet handled: this one can wait for them
+
+    def run() -> None:
+        while True:
+            for signum in os.read(r, 64):
+                handlers[signum](signum)
+
+    threading.Thread(target=run, name="signals", daemon=True).start()
+    for signum in handlers:
+        signal.signal(signum, on_signal)
 
 
 class GcWatch:

@@ -1,4 +1,5 @@
-"""StopFlag: SIGINT/SIGTERM end a process's loops, whatever the main thread is doing when they come."""
+"""StopFlag and handle_signals_in_thread: a signal ends a process's loops (or runs its handler), whatever
+the main thread is doing when it comes."""
 
 from __future__ import annotations
 
@@ -40,6 +41,28 @@ def test_a_signal_during_the_flags_own_wait_stops_the_loop():
         out, _ = p.communicate()
         raise AssertionError(f"the process hung on a signal (deadlocked in its handler): {out[-1000:]}") from None
     assert p.returncode == 0 and "300 signals, 300 stops" in out, out[-2000:]
+
+
+_EVENT_STRESS = textwrap.dedent("""
+    import os, signal, sys, threading
+    from gentlegrasp.node.runtime import handle_signals_in_thread
+    got = []
+    for k in range(300):
+        ev = threading.Event()
+        handle_signals_in_thread({signal.SIGINT: lambda s, ev=ev: (got.append(s), ev.set())})
+        threading.Timer(0.002 + (k % 7) * 0.0013, os.kill, (os.getpid(), signal.SIGINT)).start()
+        while not ev.wait(0):
+            pass
+    assert got == [signal.SIGINT] * 300
+    print("300 signals, 300 handlers run")
+""")
+
+
+def test_a_handler_run_in_the_signal_thread_may_set_what_the_main_thread_waits_on():
+    """launch.py and tools/replay.py set threading.Events from their handlers, which the main thread waits
+    on: run in the signal handler itself that deadlocks (the same loop as above hangs within a few rounds)."""
+    p = subprocess.run([sys.executable, "-c", _EVENT_STRESS], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and "300 signals, 300 handlers run" in p.stdout, (p.stdout + p.stderr)[-2000:]
 
 
 def test_set_ends_every_wait_now_and_later():
