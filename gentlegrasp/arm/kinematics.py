@@ -244,18 +244,7 @@ def nearest(T06, seed, limit, dh, atol, out):  # pragma: no cover - compiled
     return False
 
 
-def compile_all() -> None:
-    """Compile every kernel now (or load it from numba's disk cache), not at its first call: a first
-    compile takes seconds, and the emulator's first move must not wait for it. tools/setup.sh runs
-    this once after installing; the emulated arm runs it when it is made."""
-    dh = np.array([[0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823], [0.0, -0.425, -0.39225, 0.0, 0.0, 0.0],
-                   [0.0, 1.0, 1.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 1.0, -1.0, 0.0]])
-    q = np.array([0.1, -1.5, 1.5, -1.5, -1.5, 0.1])
-    T = np.empty((4, 4))
-    flange(q, dh, T)
-    frames(q, dh, np.empty((7, 4, 4)))
-    nearest(T, q, TWO_PI, dh, 1e-7, np.empty(6))
+if __name__ == "__main__":  # tools/setup.sh: compile every kernel into numba's disk cache once
+    from gentlegrasp.arm import ur5
 
-
-if __name__ == "__main__":
-    compile_all()
+    ur5.warm_up()

@@ -197,6 +197,15 @@ def _kin():
     return kinematics
 
 
+def warm_up() -> None:
+    """Compile the kernels now (or load them from numba's disk cache), not at their first use: a first
+    compile takes seconds, and the emulator's first move must not wait for it. The emulated arm calls
+    this when it is made; tools/setup.sh once after installing (python -m gentlegrasp.arm.kinematics)."""
+    T = fk(HOME_Q)
+    fk_frames(HOME_Q)
+    ik(T, HOME_Q)
+
+
 def fk_frames(q: Sequence[float], model: ArmModel = UR5) -> list[Array]:
     """Base-frame transforms of DH frames 0..6 (frame 6 = tool flange)."""
     out = np.empty((7, 4, 4))

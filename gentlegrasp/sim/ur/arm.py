@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from gentlegrasp.arm import kinematics, ur5
+from gentlegrasp.arm import ur5
 
 GRAVITY = np.array([0.0, 0.0, 9.81])  # m/s^2 in the base frame
 
@@ -43,7 +43,7 @@ class Arm:
         hard_decel: float = 8.0,
         model: ur5.ArmModel = ur5.UR5,
     ) -> None:
-        kinematics.compile_all()  # here, not at the first move: a first compile takes seconds
+        ur5.warm_up()  # here, not at the first move: a first compile takes seconds
         self.model = model
         self.q = np.array(q, dtype=float)
         self.qd = np.zeros(6)
