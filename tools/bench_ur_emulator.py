@@ -132,6 +132,9 @@ def main() -> int:
         rest, moving = cpu_phase(False), cpu_phase(True)
         print(f"emulator CPU ({args.model}, both clients connected): {rest:.1f} % of a core at rest, "
               f"{moving:.1f} % while moveLs run back and forth")
+        rss_kb = next(int(line.split()[1]) for line in Path(f"/proc/{emu.pid}/status").read_text().splitlines()
+                      if line.startswith("VmRSS:"))
+        print(f"emulator resident memory: {rss_kb / 1024:.0f} MB")
         if args.sim_arm:
             import gentlegrasp_msgs as msgs
             from gentlegrasp.comms.bus import Bus
