@@ -375,6 +375,9 @@ def summarise(experiment: str, results: list[ex.TrialResult], mode: str, extra: 
     pmc = [r.pmc_ma for r in results]
     fin_settle = [s for s in settle if math.isfinite(s)]
     n_all = max(1, len(results))
+    # the same settles measured from the GRASP request: the hand's approach to first contact, then the settle
+    from_request = [r.first_contact_s + r.settle_time_s for r in results]
+    fin_request = [x for x in from_request if math.isfinite(x)]
     obj_pmc = {o: statistics.mean([r.pmc_ma for r in rs if math.isfinite(r.pmc_ma)] or [math.nan])
                for o, rs in by_obj.items()}
     fin_obj = {o: v for o, v in obj_pmc.items() if math.isfinite(v)}
@@ -385,7 +388,13 @@ def summarise(experiment: str, results: list[ex.TrialResult], mode: str, extra: 
         "outcomes": dict(Counter(r.outcome for r in results)),
         "settle_time_s": {**_stats(settle), "settled": len(fin_settle),
                           "frac_within_1_3_s": sum(1.0 <= x <= 3.0 for x in fin_settle) / n_all,
-                          "frac_under_3_s": sum(x <= 3.0 for x in fin_settle) / n_all},
+                          "frac_under_3_s": sum(x <= 3.0 for x in fin_settle) / n_all,
+                          "under_1_s": sum(x < 1.0 for x in fin_settle), "over_3_s": sum(x > 3.0 for x in fin_settle)},
+        "settle_from_request_s": {**_stats(from_request),
+                                  "frac_within_1_3_s": sum(1.0 <= x <= 3.0 for x in fin_request) / n_all,
+                                  "under_1_s": sum(x < 1.0 for x in fin_request),
+                                  "over_3_s": sum(x > 3.0 for x in fin_request)},
+        "approach_s": _stats([r.first_contact_s for r in results]),
         "pmc_ma": {**_stats(pmc), "frac_below_350": sum(x < GENTLE_MA for x in pmc if math.isfinite(x)) / n_all,
                    "object_mean_min": min(fin_obj.values(), default=math.nan),
                    "object_mean_max": max(fin_obj.values(), default=math.nan),
@@ -766,10 +775,12 @@ def save_traces(path: Path, results: list[ex.TrialResult]) -> None:
 
 
 def load_results(out: Path) -> list[ex.TrialResult]:
-    """TrialResults back from a run's trials.csv and traces.npz (to re-make the figures)."""
+    """TrialResults back from a run's trials.csv and traces.npz (to re-make the figures); out is the run's
+    directory, or a trials CSV (then without traces)."""
     types = {f.name: f.type for f in fields(ex.TrialResult)}
     traces: dict[tuple[str, int, int], dict] = defaultdict(dict)
-    if (out / "traces.npz").exists():
+    table = out if out.is_file() else out / "trials.csv"
+    if not out.is_file() and (out / "traces.npz").exists():
         with np.load(out / "traces.npz") as z:
             for key in z.files:
                 if key.startswith("o"):  # written before traces named their controller: the paper's
@@ -777,7 +788,7 @@ def load_results(out: Path) -> list[ex.TrialResult]:
                 c, o, t, name = key.split("_", 3)
                 traces[(c, int(o[1:]), int(t[1:]))][name] = z[key]
     res = []
-    for row in csv.DictReader(open(out / "trials.csv")):
+    for row in csv.DictReader(open(table)):
         kw = {}
         for k, v in row.items():
             if k not in types:
@@ -842,6 +853,8 @@ def main(argv: list[str] | None = None) -> int:
                          "real time, 0.5 for half speed; default: the profile's)")
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--replot", action="store_true", help="only re-make the figures from --out's trials.csv")
+    ap.add_argument("--summary", action="store_true",
+                    help="only print the summary of --out's trials.csv (--out may name the CSV itself)")
     a = ap.parse_args(argv)
     if a.trials < 1 or a.jobs < 1:
         ap.error("--trials and --jobs must be >= 1")
@@ -852,22 +865,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.mode == "live" and (a.latency_ms is not None or a.hold_s is not None):
         ap.error("--latency-ms and --hold-s set the batch rig; a live run has its own sensor path and hold "
                  "(the model's, and the executive's)")
-    model_sets: dict[str, str] = {}
-    controller_sets: dict[str, Any] = {}
-    for item in a.set:
-        key, eq, value = item.partition("=")
-        if not eq or not key.strip():
-            ap.error(f"--set {item!r}: expected PART.FIELD=VALUE")
-        key = key.strip()
-        if key.startswith("controller."):
-            controller_sets[key.removeprefix("controller.")] = value
-        else:
-            model_sets[key] = value
     if a.set and a.mode == "live":
         ap.error("--set changes the batch rig's model and controller; a live run takes the profile's")
     try:
-        with_settings(sim_model(a.model), model_sets)
-        controller_cfg = controller_settings(controller_sets)
+        cfg = trial_config(a.model, controllers[0], a.set, a.hold_s, a.latency_ms)
     except (ValueError, ConfigError) as exc:
         ap.error(f"--set: {exc}")
     if a.time_scale:
@@ -878,6 +879,17 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             ap.error(f"--time-scale: {exc}")
     out = Path(a.out)
+    if a.summary:
+        if not (out.is_file() or (out / "trials.csv").is_file()):
+            ap.error(f"--summary: no trials.csv in {out}")
+        res = [r for r in load_results(out) if r.experiment == a.experiment]
+        if not res:
+            ap.error(f"--summary: no {a.experiment} trials in {out}")
+        for c in dict.fromkeys(r.controller for r in res):
+            rs = [r for r in res if r.controller == c]
+            _print_summary(summarise(a.experiment, rs, a.mode, {"controller": c,
+                                                                 "trials_cpu_s": sum(r.cpu_s for r in rs)}))
+        return 0
     if a.replot:
         res = [r for r in load_results(out) if r.experiment == a.experiment]
         mode = next(iter(csv.DictReader(open(out / "trials.csv"))), {}).get("mode", a.mode)
@@ -886,12 +898,6 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     specs = parse_objects(a.objects)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = ex.TrialConfig(model=a.model, grasp=controllers[0], controller=controller_cfg,
-                         model_settings=tuple(model_sets.items()))
-    if a.latency_ms is not None:
-        cfg = replace(cfg, tactile=replace(cfg.tactile, latency_s=a.latency_ms / 1000.0))
-    if a.hold_s is not None:
-        cfg = replace(cfg, hold_s=a.hold_s)
     t0 = time.perf_counter()
     c0 = _children_cpu()
     if a.mode == "batch":
@@ -935,6 +941,31 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def trial_config(model: str, controller: str, sets: list[str], hold_s: float | None = None,
+                 latency_ms: float | None = None) -> ex.TrialConfig:
+    """The batch trials' configuration from the command line's model, controller, --set PART.FIELD=VALUE
+    items, --hold-s and --latency-ms (ValueError / ConfigError naming a bad setting)."""
+    model_sets: dict[str, str] = {}
+    controller_sets: dict[str, str] = {}
+    for item in sets:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise ValueError(f"{item!r}: expected PART.FIELD=VALUE")
+        key = key.strip()
+        if key.startswith("controller."):
+            controller_sets[key.removeprefix("controller.")] = value
+        else:
+            model_sets[key] = value
+    with_settings(sim_model(model), model_sets)
+    cfg = ex.TrialConfig(model=model, grasp=controller, controller=controller_settings(controller_sets),
+                         model_settings=tuple(model_sets.items()))
+    if latency_ms is not None:
+        cfg = replace(cfg, tactile=replace(cfg.tactile, latency_s=latency_ms / 1000.0))
+    if hold_s is not None:
+        cfg = replace(cfg, hold_s=hold_s)
+    return cfg
+
+
 def controller_settings(sets: dict[str, str]) -> ControllerConfig:
     """ControllerConfig with --set controller.* applied (each value a number, estop_action a word)."""
     base = ControllerConfig()
@@ -974,12 +1005,19 @@ def write_all_figures(experiment: str, results: list[ex.TrialResult], out: Path,
 
 def _print_summary(s: dict) -> None:
     st, pm = s["settle_time_s"], s["pmc_ma"]
+    run = f"{s['jobs']} jobs, {s['machine']['nproc']} cores; " if "machine" in s else ""
     print(f"{s['experiment']} {s['mode']}, {s.get('controller', 'paper')} controller: {s['trials']} trials on "
-          f"{s['objects']} objects ({s['jobs']} jobs, {s['machine']['nproc']} cores); trials' CPU "
-          f"{s.get('trials_cpu_s', 0):.0f} s")
+          f"{s['objects']} objects ({run}trials' CPU {s.get('trials_cpu_s', 0):.0f} s)")
     if st.get("n"):
-        print(f"  settle time: median {st['median']:.2f} s (p10 {st['p10']:.2f}, p90 {st['p90']:.2f}), "
-              f"settled {st['settled']}/{s['trials']}, within 1-3 s {100 * st['frac_within_1_3_s']:.0f} %")
+        print(f"  settle time from first contact: median {st['median']:.2f} s (p10 {st['p10']:.2f}, p90 "
+              f"{st['p90']:.2f}), settled {st['settled']}/{s['trials']}, within 1-3 s "
+              f"{100 * st['frac_within_1_3_s']:.0f} %, {st['under_1_s']} under 1 s, {st['over_3_s']} over 3 s")
+    sr, ap_ = s["settle_from_request_s"], s["approach_s"]
+    if sr.get("n"):
+        print(f"  from the GRASP request (approach median {ap_['median']:.2f} s, p10 {ap_['p10']:.2f}, p90 "
+              f"{ap_['p90']:.2f}, then the settle): median {sr['median']:.2f} s (p10 {sr['p10']:.2f}, p90 "
+              f"{sr['p90']:.2f}), within 1-3 s {100 * sr['frac_within_1_3_s']:.0f} %, {sr['under_1_s']} under 1 s, "
+              f"{sr['over_3_s']} over 3 s")
     if pm.get("n"):
         print(f"  PMC: max {pm['max']:.0f} mA, {100 * pm['frac_below_350']:.0f} % below 350 mA, object means "
               f"{pm['object_mean_min']:.0f}..{pm['object_mean_max']:.0f} mA")

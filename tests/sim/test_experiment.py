@@ -260,6 +260,52 @@ def test_tool_writes_a_summary(exp1_run):
     assert s["machine"]["nproc"] >= 1 and s["wall_s"] > 0
 
 
+def test_summary_measures_the_settle_also_from_the_grasp_request(exp1_run):
+    s = json.loads((exp1_run / "summary.json").read_text())
+    rows = list(csv.DictReader(open(exp1_run / "trials.csv")))
+    from_request = sorted(float(r["first_contact_s"]) + float(r["settle_time_s"]) for r in rows)
+    assert s["settle_from_request_s"]["n"] == 2
+    assert s["settle_from_request_s"]["median"] == pytest.approx(sum(from_request) / 2)
+    assert s["approach_s"]["max"] == max(float(r["first_contact_s"]) for r in rows)
+    within = sum(1.0 <= x <= 3.0 for x in from_request) / 2
+    assert s["settle_from_request_s"]["frac_within_1_3_s"] == within
+
+
+def test_summary_again_from_a_trials_csv(exp1_run, capsys):
+    assert tool.main(["exp1", "--summary", "--out", str(exp1_run / "trials.csv")]) == 0
+    text = capsys.readouterr().out
+    s = json.loads((exp1_run / "summary.json").read_text())
+    assert f"settle time from first contact: median {s['settle_time_s']['median']:.2f} s" in text
+    assert f"from the GRASP request (approach median {s['approach_s']['median']:.2f} s" in text
+    assert tool.main(["exp1", "--summary", "--out", str(exp1_run)]) == 0
+    assert capsys.readouterr().out == text
+    with pytest.raises(SystemExit):
+        tool.main(["exp2", "--summary", "--out", str(exp1_run)])  # no exp2 trials there
+    assert "no exp2 trials" in capsys.readouterr().err
+
+
+def test_trace_trial_reports_the_batch_trial(exp1_run, capsys, tmp_path):
+    from tools import trace_trial
+
+    row = next(r for r in csv.DictReader(open(exp1_run / "trials.csv")) if r["object"] == "13")
+    assert trace_trial.main(["exp1", "--object", "13", "--trial", "0", "--hold-s", "0.5",
+                             "--csv", str(tmp_path / "t.csv")]) == 0
+    text = capsys.readouterr().out
+    # the same trial as the tool's (its seed, its outcome, its peak current) and every cycle in the CSV
+    assert f"seed {row['seed']}" in text and f"outcome {row['outcome']}" in text
+    assert f"PMC {float(row['pmc_ma']):.0f} mA in the grasp" in text
+    lines = list(csv.DictReader(open(tmp_path / "t.csv")))
+    assert max(float(x["current"]) for x in lines) == float(row["pmc_ma"])
+    assert {x["phase_name"] for x in lines} == {"placed", "grasp"}
+
+
+def test_trace_trial_phase_spans():
+    from tools.trace_trial import phase_spans
+
+    names = np.array(["a", "a", "b", "a"], dtype=object)
+    assert phase_spans(names) == [("a", 0, 2), ("b", 2, 3), ("a", 3, 4)]
+
+
 def test_tool_writes_the_figures(exp1_run):
     for name in ("exp1_responses.png", "exp1_pmc.png", "exp1_settle.png"):
         p = exp1_run / name
