@@ -8,8 +8,8 @@ The trial is the one `tools/experiment.py` runs for the same experiment, object,
 controller and --set / --hold-s: the same seed, so the same placement and the same outcome. Prints the
 trial's row, the cycle of the peak motor current (each fingertip's Delta, the mean mu, the command, the
 motor), one line per phase (the executive's phases in Exp. 2; before and after the GRASP request in
-Exp. 1) and the object's state in the world over time (held, slipping, falling, ...). --every S adds
-the trace every S seconds of the trial; --csv writes every cycle.
+Exp. 1), the object's state in the world over time (held, slipping, falling, ...) and which tips
+press on it. --every S adds the trace every S seconds of the trial; --csv writes every cycle.
 """
 
 from __future__ import annotations
@@ -58,9 +58,16 @@ def _deltas(tr: dict[str, np.ndarray], i: int) -> str:
     return " ".join(f"{f} {tr[d][i]:.2f}" for f, d in zip(FINGERS, DELTAS, strict=True))
 
 
+def on_object(mask: float) -> str:
+    """The tips on the object (world truth), from the trace's bit mask: "index middle", or "none"."""
+    m = int(mask)
+    return " ".join(f for i, f in enumerate(FINGERS) if m >> i & 1) or "none"
+
+
 def cycle_line(tr: dict[str, np.ndarray], names: np.ndarray, i: int) -> str:
     line = (f"t {tr['t'][i]:7.3f} s  {names[i]:<11} mu {tr['mu'][i]:.3f}  {_deltas(tr, i)}  "
             f"command {tr['command'][i]:6.0f}  motor {tr['position'][i]:6.0f}  {tr['current'][i]:4.0f} mA")
+    line += f"  on the object: {on_object(tr['on_object'][i])}"
     if tr["floor"][i] >= 0:
         line += f"  floor {tr['floor'][i]:6.0f}  load {tr['load'][i]:.2f}"
     return line + ("  slip flag" if tr["slip"][i] > 0.5 else "")
@@ -92,6 +99,9 @@ def report(r: ex.TrialResult, every_s: float = 0.0) -> list[str]:
     states = np.array([STATE_NAMES.get(int(x), "?") for x in tr["state"]], dtype=object)
     out += ["", "the object (world truth): " + ", ".join(
         f"{name} from {tr['t'][a]:.2f} s" for name, a, _b in phase_spans(states))]
+    tips = np.array([on_object(x) for x in tr["on_object"]], dtype=object)
+    out += ["tips on the object (world truth; the others press on the palm or touch nothing): " + ", ".join(
+        f"{name} from {tr['t'][a]:.2f} s" for name, a, _b in phase_spans(tips))]
     if every_s > 0:
         dt = float(tr["t"][1] - tr["t"][0]) if n > 1 else 1.0
         step = max(1, int(round(every_s / dt)))

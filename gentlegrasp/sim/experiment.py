@@ -355,7 +355,8 @@ class Arm:
 
 # ---------------------------------------------------------------------------------------- rig ----
 TRACE_FIELDS = ("t", "mu", "d0", "d1", "d2", "d3", "d4", "command", "reference", "position", "current",
-                "epsilon", "mode", "stable", "phase", "state", "floor", "load", "slip")
+                "epsilon", "mode", "stable", "phase", "state", "floor", "load", "slip", "on_object")
+# on_object: the world's truth of which tips press on the object (bit i: finger i), as the cameras see it
 
 
 class Rig:
@@ -428,6 +429,7 @@ class Rig:
         if isinstance(self.ctl, SlipController) and self.ctl.last is not None:
             r[16], r[17] = self.ctl.last.floor, self.ctl.last.load
         r[18] = any(sh.slip for sh in s.shear)
+        r[19] = sum(1 << i for i, fc in enumerate(self.contacts) if fc.on_object)
         self.n += 1
         w.step(self.dt, motion)
         for ev in w.pop_events():

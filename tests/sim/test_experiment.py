@@ -181,6 +181,9 @@ def test_exp1_trial_settles_gently(exp1_apple):
     tr = r.trace
     assert set(ex.TRACE_FIELDS) <= set(tr) and np.all(np.diff(tr["t"]) > 0)
     assert np.nanmax(tr["current"]) == r.pmc_ma
+    # the tips on the object (world truth) as a bit mask per cycle: at the end, the trial's own on_object
+    assert "".join("1" if int(tr["on_object"][-1]) >> i & 1 else "0" for i in range(5)) == r.on_object
+    assert tr["on_object"][0] == 0 and "11" in r.on_object  # nothing touched before the grasp
 
 
 def test_exp1_is_deterministic():
