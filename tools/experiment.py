@@ -30,16 +30,14 @@ import time
 from collections import Counter, defaultdict
 from dataclasses import fields, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from gentlegrasp import ConfigError
 from gentlegrasp.comms.channels import FINGERS
-from gentlegrasp.grasp.control import ControllerConfig
 from gentlegrasp.node.runtime import die_with_parent
 from gentlegrasp.sim import experiment as ex
-from gentlegrasp.sim.model import MODELS, sim_model, with_settings
+from gentlegrasp.sim.model import MODELS
 from gentlegrasp.sim.objects import CATEGORIES, ObjectSpec, load_objects, object_by_id
 from gentlegrasp.system import pace
 from gentlegrasp.system.hostinfo import cpu_model
@@ -868,7 +866,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.set and a.mode == "live":
         ap.error("--set changes the batch rig's model and controller; a live run takes the profile's")
     try:
-        cfg = trial_config(a.model, controllers[0], a.set, a.hold_s, a.latency_ms)
+        cfg = ex.trial_config(a.model, controllers[0], a.set, a.hold_s, a.latency_ms)
     except (ValueError, ConfigError) as exc:
         ap.error(f"--set: {exc}")
     if a.time_scale:
@@ -939,43 +937,6 @@ def main(argv: list[str] | None = None) -> int:
     if len(controllers) > 1:
         print(table)
     return 0
-
-
-def trial_config(model: str, controller: str, sets: list[str], hold_s: float | None = None,
-                 latency_ms: float | None = None) -> ex.TrialConfig:
-    """The batch trials' configuration from the command line's model, controller, --set PART.FIELD=VALUE
-    items, --hold-s and --latency-ms (ValueError / ConfigError naming a bad setting)."""
-    model_sets: dict[str, str] = {}
-    controller_sets: dict[str, str] = {}
-    for item in sets:
-        key, eq, value = item.partition("=")
-        if not eq or not key.strip():
-            raise ValueError(f"{item!r}: expected PART.FIELD=VALUE")
-        key = key.strip()
-        if key.startswith("controller."):
-            controller_sets[key.removeprefix("controller.")] = value
-        else:
-            model_sets[key] = value
-    with_settings(sim_model(model), model_sets)
-    cfg = ex.TrialConfig(model=model, grasp=controller, controller=controller_settings(controller_sets),
-                         model_settings=tuple(model_sets.items()))
-    if latency_ms is not None:
-        cfg = replace(cfg, tactile=replace(cfg.tactile, latency_s=latency_ms / 1000.0))
-    if hold_s is not None:
-        cfg = replace(cfg, hold_s=hold_s)
-    return cfg
-
-
-def controller_settings(sets: dict[str, str]) -> ControllerConfig:
-    """ControllerConfig with --set controller.* applied (each value a number, estop_action a word)."""
-    base = ControllerConfig()
-    kw: dict[str, Any] = {}
-    for name, text in sets.items():
-        try:  # an unknown name is left to with_overrides, which names it
-            kw[name] = text.strip() if isinstance(getattr(base, name, None), str) else float(text)
-        except ValueError:
-            raise ConfigError(f"controller.{name}: {text!r} is not a number") from None
-    return base.with_overrides(**kw)
 
 
 def _children_cpu() -> float:

@@ -23,15 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from gentlegrasp import ConfigError  # noqa: E402
-from gentlegrasp.comms.channels import FINGERS  # noqa: E402
-from gentlegrasp.sim import experiment as ex  # noqa: E402
-from gentlegrasp.sim.model import MODELS  # noqa: E402
-from gentlegrasp.sim.objects import load_objects  # noqa: E402
-from gentlegrasp.sim.world import STATE_NAMES  # noqa: E402
-from tools.experiment import trial_config  # noqa: E402
+from gentlegrasp import ConfigError
+from gentlegrasp.comms.channels import FINGERS
+from gentlegrasp.sim import experiment as ex
+from gentlegrasp.sim.model import MODELS
+from gentlegrasp.sim.objects import load_objects
+from gentlegrasp.sim.world import STATE_NAMES
 
 DELTAS = tuple(f"d{i}" for i in range(len(FINGERS)))
 
@@ -139,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.trial < 0 or a.every < 0:
         ap.error("--trial and --every must be >= 0")
     try:
-        cfg = replace(trial_config(a.model, a.controller, a.set, a.hold_s), trace_every=1)
+        cfg = replace(ex.trial_config(a.model, a.controller, a.set, a.hold_s), trace_every=1)
     except (ValueError, ConfigError) as exc:
         ap.error(f"--set: {exc}")
     run = ex.run_exp1 if a.experiment == "exp1" else ex.run_exp2

@@ -29,11 +29,12 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
 import gentlegrasp_msgs as msgs
+from gentlegrasp import ConfigError
 from gentlegrasp.arm.ur5 import HOME_Q, CartesianTrajectory, JointTrajectory, matrix_to_pose, pose_to_matrix
 from gentlegrasp.arm.ur5 import fk as ur5_fk
 from gentlegrasp.arm.ur5 import ik as ur5_ik
@@ -119,6 +120,44 @@ class TrialConfig:
     land_wait_s: float = 2.0  # after the executive is done, wait this long for a falling object
     # Traces (figures): keep every n-th cycle; 0 = no trace
     trace_every: int = 0
+
+
+def trial_config(model: str, controller: str, sets: list[str] | tuple[str, ...] = (), hold_s: float | None = None,
+                 latency_ms: float | None = None) -> TrialConfig:
+    """A batch trial's configuration as a command line gives it: the model, the controller, PART.FIELD=VALUE
+    settings (the model's plant.* / world.* / sensor.*, or controller.*), the Exp. 1 hold and the tactile
+    latency. A bad setting is a ValueError (ConfigError for the controller's) naming it."""
+    model_sets: dict[str, str] = {}
+    controller_sets: dict[str, str] = {}
+    for item in sets:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise ValueError(f"{item!r}: expected PART.FIELD=VALUE")
+        key = key.strip()
+        if key.startswith("controller."):
+            controller_sets[key.removeprefix("controller.")] = value
+        else:
+            model_sets[key] = value
+    with_settings(sim_model(model), model_sets)
+    cfg = TrialConfig(model=model, grasp=controller, controller=controller_settings(controller_sets),
+                      model_settings=tuple(model_sets.items()))
+    if latency_ms is not None:
+        cfg = replace(cfg, tactile=replace(cfg.tactile, latency_s=latency_ms / 1000.0))
+    if hold_s is not None:
+        cfg = replace(cfg, hold_s=hold_s)
+    return cfg
+
+
+def controller_settings(sets: dict[str, str]) -> ControllerConfig:
+    """ControllerConfig with controller.* settings applied (each value a number, estop_action a word)."""
+    base = ControllerConfig()
+    kw: dict[str, float | str] = {}
+    for name, text in sets.items():
+        try:  # an unknown name is left to with_overrides, which names it
+            kw[name] = text.strip() if isinstance(getattr(base, name, None), str) else float(text)
+        except ValueError:
+            raise ConfigError(f"controller.{name}: {text!r} is not a number") from None
+    return base.with_overrides(**kw)
 
 
 # ------------------------------------------------------------------------------------ sensors ----
