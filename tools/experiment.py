@@ -428,9 +428,17 @@ def detection_summary(results: list[ex.TrialResult]) -> dict:
     detected = sum(r.gt_detected for r in results)
     steady_min = sum(r.steady_s for r in results) / 60.0
     fa = sum(r.false_alarms for r in results)
+    unseen = sum(r.gt_unseen for r in results)
+    seen_detected = sum(r.gt_seen_detected for r in results)
+    holding_min = sum(r.holding_s for r in results) / 60.0
+    unconfirmed = sum(r.unconfirmed_flags for r in results)
     return {"events": events, "detected": detected, "detected_pct": 100.0 * detected / events if events else None,
             "latency_ms": _stats(lat), "within_frames": 2, "false_alarms": fa, "steady_min": steady_min,
-            "false_alarms_per_min": fa / steady_min if steady_min > 0 else None}
+            "false_alarms_per_min": fa / steady_min if steady_min > 0 else None,
+            "unseen": unseen, "seen": events - unseen, "seen_detected": seen_detected,
+            "flag_runs": sum(r.flag_runs for r in results), "unconfirmed_flags": unconfirmed,
+            "holding_min": holding_min,
+            "unconfirmed_per_min": unconfirmed / holding_min if holding_min > 0 else None}
 
 
 def _nanmedian(v: list[float]) -> float:
@@ -711,6 +719,11 @@ def compare_table(experiment: str, summaries: dict[str, dict], paper: bool = Tru
     add("  false alarms / min steady", "< 1", lambda s: "" if s["slip_detection"]["false_alarms_per_min"] is None
         else f"{s['slip_detection']['false_alarms_per_min']:.2f} ({s['slip_detection']['false_alarms']} in "
              f"{s['slip_detection']['steady_min']:.1f} min)")
+    add("  of them, felt by a tip on the object: flagged", "", lambda s: f"{s['slip_detection']['seen_detected']}/"
+        f"{s['slip_detection']['seen']}")
+    add("  flag runs with no slip near them / min held", "", lambda s: "" if s["slip_detection"]["unconfirmed_per_min"]
+        is None else f"{s['slip_detection']['unconfirmed_per_min']:.2f} ({s['slip_detection']['unconfirmed_flags']} of "
+                     f"{s['slip_detection']['flag_runs']} runs in {s['slip_detection']['holding_min']:.1f} min)")
     head = "| measure | Ford et al. (the real cell) |" if paper else "| measure |"
     lines = [head + "".join(f" {CONTROLLER_LABELS.get(c, c)} |" for c in ctls),
              "|---|" + ("---|" if paper else "") + "---|" * len(ctls)]
@@ -984,11 +997,15 @@ def _print_summary(s: dict) -> None:
               f"{pm['object_mean_min']:.0f}..{pm['object_mean_max']:.0f} mA")
     print(f"  outcomes: {s['outcomes']}")
     d = s.get("slip_detection")
-    if d and d["events"]:
+    if d and (d["events"] or d["flag_runs"]):
         fa = d["false_alarms_per_min"]
-        print(f"  slip detection: {d['detected']}/{d['events']} slips flagged within 2 frames; false alarms "
+        print(f"  slip detection: {d['detected']}/{d['events']} slips flagged within 2 frames ({d['seen_detected']}/"
+              f"{d['seen']} of those a tip on the object could feel); false alarms "
               f"{d['false_alarms']} in {d['steady_min']:.1f} min of steady holding"
               + (f" ({fa:.2f}/min)" if fa is not None else ""))
+        if d["holding_min"] > 0:
+            print(f"  flag runs while held: {d['flag_runs']}, of which {d['unconfirmed_flags']} with no slip starting "
+                  f"near them ({d['unconfirmed_per_min']:.2f}/min over {d['holding_min']:.1f} min of holding)")
     if "score" in s:
         sc = s["score"]
         print(f"  handover: {sc['full_pct']:.0f} % full, {sc['with_partial_pct']:.0f} % with partial "

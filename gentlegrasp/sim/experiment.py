@@ -544,37 +544,71 @@ class SlipDetection:
     latencies_s: list[float] = field(default_factory=list)  # first flag - onset, of the detected ones
     false_alarms: int = 0  # flags raised during steady holding (no slip, hand still)
     steady_s: float = 0.0  # how long the grasp was held steady
+    unseen: int = 0  # events with no tip on the object at the onset: no fingertip sensor can feel them
+    seen_detected: int = 0  # detected events among the others
+    flag_runs: int = 0  # runs of the hand's flag while the object was held (window_s)
+    unconfirmed: int = 0  # ... of which no slip episode (of any size) starts near: a flag with no slip
+    holding_s: float = 0.0  # window_s's length
+
+
+def flag_runs(flags: list[float], gap_s: float = 0.2) -> list[tuple[float, float]]:
+    """(first, last) capture time of each run of flagged frames (sorted times): flags under gap_s apart
+    are one run."""
+    runs: list[list[float]] = []
+    for tc in flags:
+        if runs and tc - runs[-1][1] <= gap_s:
+            runs[-1][1] = tc
+        else:
+            runs.append([tc, tc])
+    return [(a, b) for a, b in runs]
 
 
 def score_slip_detection(shear_log, episodes, window_s: tuple[float, float], steady: list[tuple[float, float]],
                          frames: float = 2.0, lead_s: float = 0.3, period_s: float = 1.0 / 30.0,
-                         min_mm: float = 1.0) -> SlipDetection:
+                         min_mm: float = 1.0, tip_on_object=None) -> SlipDetection:
     """Score the flags of `shear_log` ((capture time, finger, ShearReading) per frame).
 
     An event is a world slip episode of more than min_mm starting inside window_s (the object held,
     before the release). It is detected when some finger's frame captured from lead_s before its onset to
     `frames` frame periods after it raised the slip flag (a flag ahead of the onset is the point of
-    *incipient* slip detection). A false alarm is a rising edge of the hand's flag (any finger) in a
-    steady interval; flags in one run of frames (gaps under 0.2 s) count once."""
+    *incipient* slip detection). An event is unseen when `tip_on_object(t)` (the world's truth: does any
+    tip press on the object at t) says no tip touched the object at its onset. A false alarm is a rising
+    edge of the hand's flag (any finger) in a steady interval; flags in one run of frames (gaps under
+    0.2 s) count once. A run of flags in window_s is unconfirmed when no slip episode, of any size,
+    starts from `frames` frame periods before the run's first flag to lead_s after its last (no slip it
+    could have detected): what the flag says without a slip (in the turn, the load changing fast)."""
     res = SlipDetection(steady_s=sum(max(0.0, b - a) for a, b in steady))
     flags = [tc for tc, _i, r in shear_log if r.slip]
     t0, t1 = window_s
+    res.holding_s = max(0.0, t1 - t0)
     for ep in episodes:
         if not (t0 <= ep.onset_s < t1) or ep.mm <= min_mm:
             continue
         res.events += 1
+        seen = tip_on_object is None or bool(tip_on_object(ep.onset_s))
+        res.unseen += not seen
         hits = [tc for tc in flags if ep.onset_s - lead_s <= tc <= ep.onset_s + frames * period_s + 1e-9]
         if hits:
             res.detected += 1
+            res.seen_detected += seen
             res.latencies_s.append(min(hits) - ep.onset_s)
     for a, b in steady:
-        last = -math.inf
-        for tc in flags:
-            if a <= tc <= b:
-                if tc - last > 0.2:
-                    res.false_alarms += 1
-                last = tc
+        res.false_alarms += len(flag_runs([tc for tc in flags if a <= tc <= b]))
+    onsets = [ep.onset_s for ep in episodes]
+    for a, b in flag_runs([tc for tc in flags if t0 <= tc <= t1]):
+        res.flag_runs += 1
+        res.unconfirmed += not any(a - frames * period_s - 1e-9 <= on <= b + lead_s for on in onsets)
     return res
+
+
+def tip_on_object_from(trace: dict[str, np.ndarray]):
+    """t -> whether any tip pressed on the object at t, from a trace's on_object masks (world truth)."""
+    t, mask = trace["t"], trace["on_object"]
+
+    def at(ts: float) -> bool:
+        i = min(max(int(np.searchsorted(t, ts, side="right")) - 1, 0), len(t) - 1)
+        return bool(mask[i])
+    return at
 
 
 # ------------------------------------------------------------------------------------- trials ----
@@ -616,6 +650,11 @@ class TrialResult:
     detect_ms: str = ""  # latency of each detected slip, first flag - onset, ms (";"-separated)
     false_alarms: int = 0  # incipient-slip flags during steady holding
     steady_s: float = 0.0
+    gt_unseen: int = 0  # slips with no tip on the object at their onset (no fingertip sensor can feel them)
+    gt_seen_detected: int = 0  # detected slips among the others
+    flag_runs: int = 0  # runs of the hand's slip flag while the object was held
+    unconfirmed_flags: int = 0  # ... with no slip starting near them (the flag without a slip)
+    holding_s: float = 0.0  # how long the object was held (placed to release, or the trial)
     wall_s: float = 0.0
     cpu_s: float = 0.0  # CPU time of the trial (its worker process)
     trace: dict | None = None
@@ -668,7 +707,8 @@ def run_exp1(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
         outcome = "stable"
     on_obj = [fc.on_object for fc in w.finger_contacts()]
     det = score_slip_detection(rig.sensors.shear_log, w.slip_episodes, (0.0, rig.t),
-                               [(t_stable, rig.t)] if t_stable is not None else [])
+                               [(t_stable, rig.t)] if t_stable is not None else [],
+                               tip_on_object=tip_on_object_from(tr))
     return TrialResult(
         experiment="exp1", controller=cfg.grasp, object=spec.id, name=spec.name, category=spec.category, trial=trial,
         seed=seed,
@@ -687,7 +727,8 @@ def run_exp1(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
 def _detection_fields(det: SlipDetection) -> dict:
     return dict(gt_slips=det.events, gt_detected=det.detected,
                 detect_ms=";".join(f"{x * 1e3:.0f}" for x in det.latencies_s), false_alarms=det.false_alarms,
-                steady_s=det.steady_s)
+                steady_s=det.steady_s, gt_unseen=det.unseen, gt_seen_detected=det.seen_detected,
+                flag_runs=det.flag_runs, unconfirmed_flags=det.unconfirmed, holding_s=det.holding_s)
 
 
 def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | None = None,
@@ -788,7 +829,8 @@ def run_exp2(spec: ObjectSpec, seed: int, trial: int = 0, cfg: TrialConfig | Non
     outcome, score = score_handover(w.state, slips, math.isfinite(t_carry), placement != "")
     t_placed = next((ts for ts, k, _d in rig.events if k == "placed"), math.inf)
     steady = [(t_stable, t_carry)] if t_stable is not None and math.isfinite(t_carry) else []
-    det = score_slip_detection(rig.sensors.shear_log, w.slip_episodes, (t_placed, min(t_release, rig.t)), steady)
+    det = score_slip_detection(rig.sensors.shear_log, w.slip_episodes, (t_placed, min(t_release, rig.t)), steady,
+                               tip_on_object=tip_on_object_from(tr))
     return TrialResult(
         experiment="exp2", controller=cfg.grasp, object=spec.id, name=spec.name, category=spec.category, trial=trial,
         seed=seed,

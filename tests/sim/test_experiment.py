@@ -73,6 +73,38 @@ def test_slips_after_the_release_do_not_count():
     assert ex.slip_starts(evs) == 2
 
 
+def _flags(*times: float):
+    from types import SimpleNamespace
+    return [(t, 0, SimpleNamespace(slip=True)) for t in times]
+
+
+def test_slip_detection_scores_events_unseen_slips_and_flags_with_no_slip():
+    from gentlegrasp.sim.world import SlipEpisode
+
+    period = 1 / 30
+    episodes = [SlipEpisode(2.0, mm=5.0), SlipEpisode(4.0, mm=3.0), SlipEpisode(6.0, mm=0.5)]
+    # a run from 1.8 s (incipient: before the 2.0 s onset), nothing at 4.0 s, a run at 8.0 s with no slip,
+    # and one past the window
+    log = _flags(1.8, 1.8 + period, 8.0, 8.0 + period, 8.0 + 2 * period, 11.0)
+    on_object = lambda t: t < 3.0  # noqa: E731  (the tips lose the object before the second slip)
+    d = ex.score_slip_detection(log, episodes, (1.0, 10.0), [(7.5, 9.0)], tip_on_object=on_object)
+    assert (d.events, d.detected, d.unseen, d.seen_detected) == (2, 1, 1, 1)  # 6.0 s is under 1 mm
+    assert d.latencies_s == [pytest.approx(-0.2)]
+    assert (d.flag_runs, d.unconfirmed) == (2, 1)  # the 8.0 s run: no slip from 2 frames before to 0.3 s after
+    assert d.false_alarms == 1 and d.steady_s == pytest.approx(1.5) and d.holding_s == pytest.approx(9.0)
+    # a run that starts long before a slip and lasts into it is that slip's flag, not one without a slip
+    d = ex.score_slip_detection(_flags(*(1.0 + k * period for k in range(30))), episodes[:1], (0.0, 10.0), [])
+    assert (d.events, d.detected, d.flag_runs, d.unconfirmed) == (1, 1, 1, 0)
+    # ... and one that ends before the slip's lead time is not
+    d = ex.score_slip_detection(_flags(1.0, 1.0 + period), episodes[:1], (0.0, 10.0), [])
+    assert (d.events, d.detected, d.flag_runs, d.unconfirmed) == (1, 0, 1, 1)
+
+
+def test_flag_runs_join_flags_under_the_gap():
+    assert ex.flag_runs([1.0, 1.1, 1.25, 2.0, 2.3]) == [(1.0, 1.25), (2.0, 2.0), (2.3, 2.3)]
+    assert ex.flag_runs([]) == []
+
+
 def test_live_world_seed_mapping():
     # procs/sim_world.py: World(spec, seed=args.seed * 1000 + trial), first trial = 1
     assert ex.world_seed(7) == 7001
