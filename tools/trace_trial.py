@@ -7,9 +7,10 @@
 The trial is the one `tools/experiment.py` runs for the same experiment, object, trial, seed, model,
 controller and --set / --hold-s: the same seed, so the same placement and the same outcome. Prints the
 trial's row, the cycle of the peak motor current (each fingertip's Delta, the mean mu, the command, the
-motor), one line per phase (the executive's phases in Exp. 2; before and after the GRASP request in
-Exp. 1), the object's state in the world over time (held, slipping, falling, ...) and which tips
-press on it. --every S adds the trace every S seconds of the trial; --csv writes every cycle.
+motor), one line per phase with the runs of the hand's slip flag in it (the executive's phases in
+Exp. 2; before and after the GRASP request in Exp. 1), the object's state in the world over time
+(held, slipping, falling, ...) and which tips press on it. --every S adds the trace every S seconds
+of the trial; --csv writes every cycle.
 """
 
 from __future__ import annotations
@@ -85,14 +86,17 @@ def report(r: ex.TrialResult, every_s: float = 0.0) -> list[str]:
     k = int(np.argmax(tr["current"]))
     out += ["", "peak motor current:", "  " + cycle_line(tr, names, k)]
     out += ["", "phase        from      to   mu min..max    command min..max   motor max   current max  "
-                "Delta max per finger"]
+                "slip flag runs  Delta max per finger"]
+    flag = tr["slip"] > 0.5
+    starts = flag & ~np.concatenate(([False], flag[:-1]))  # the cycles a run of the hand's flag starts
     for name, a, b in phase_spans(names):
         s = slice(a, b)
         dmax = " ".join(f"{tr[d][s].max():.2f}" for d in DELTAS)
+        runs = int(np.count_nonzero(starts[s]))
         out.append(f"  {name:<10} {tr['t'][a]:6.2f} {tr['t'][b - 1]:7.2f}   "
                    f"{tr['mu'][s].min():.3f}..{tr['mu'][s].max():.3f}   "
                    f"{tr['command'][s].min():6.0f}..{tr['command'][s].max():6.0f}   {tr['position'][s].max():8.0f}   "
-                   f"{tr['current'][s].max():8.0f} mA   {dmax}")
+                   f"{tr['current'][s].max():8.0f} mA   {runs:14d}  {dmax}")
     states = np.array([STATE_NAMES.get(int(x), "?") for x in tr["state"]], dtype=object)
     out += ["", "the object (world truth): " + ", ".join(
         f"{name} from {tr['t'][a]:.2f} s" for name, a, _b in phase_spans(states))]
