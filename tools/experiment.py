@@ -706,8 +706,12 @@ def compare_table(experiment: str, summaries: dict[str, dict], paper: bool = Tru
                                 if v["score"] < s["trials_per_object"]))
         add("PMC during the carry, max", "", lambda s: f"{s['pmc_carry_ma'].get('max', float('nan')):.0f} mA")
     st = "settled within the grasp window" if experiment == "exp2" else "settled"
-    add("settle time, median", "1–3 s", lambda s: f"{s['settle_time_s'].get('median', float('nan')):.2f} s")
+    add("settle time from first contact, median", "1–3 s",
+        lambda s: f"{s['settle_time_s'].get('median', float('nan')):.2f} s")
     add("settle time in 1–3 s", "mostly", lambda s: pct(100 * s["settle_time_s"]["frac_within_1_3_s"]))
+    add("  from the GRASP request: median, in 1–3 s", "",
+        lambda s: f"{s['settle_from_request_s'].get('median', float('nan')):.2f} s, "
+                  f"{pct(100 * s['settle_from_request_s']['frac_within_1_3_s'])}")
     add(st, "", lambda s: f"{s['settle_time_s']['settled']}/{s['trials']}")
     add("PMC (grasp), max", "< 350 mA", lambda s: f"{s['pmc_ma'].get('max', float('nan')):.0f} mA")
     add("PMC below 350 mA", "always", lambda s: pct(100 * s["pmc_ma"]["frac_below_350"]))

@@ -304,6 +304,9 @@ def test_summary_measures_the_settle_also_from_the_grasp_request(exp1_run):
     assert s["approach_s"]["max"] == max(float(r["first_contact_s"]) for r in rows)
     within = sum(1.0 <= x <= 3.0 for x in from_request) / 2
     assert s["settle_from_request_s"]["frac_within_1_3_s"] == within
+    table = tool.compare_table("exp1", {"paper": s, "slip": s})
+    row = f"{s['settle_from_request_s']['median']:.2f} s, {100 * within:.1f} %"
+    assert f"| from the GRASP request: median, in 1–3 s |  | {row} | {row} |" in table.replace("|   ", "| ")
 
 
 def test_summary_again_from_a_trials_csv(exp1_run, capsys):
