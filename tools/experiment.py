@@ -365,6 +365,14 @@ def _stats(v: list[float]) -> dict:
             "max": float(a.max()), "p10": float(np.percentile(a, 10)), "p90": float(np.percentile(a, 90))}
 
 
+def _settle_stats(v: list[float], n_all: int) -> dict:
+    """_stats of settle times, with the share of all n_all trials in 1-3 s and the counts under 1 s and
+    over 3 s (nan: not settled)."""
+    fin = [x for x in v if math.isfinite(x)]
+    return {**_stats(fin), "frac_within_1_3_s": sum(1.0 <= x <= 3.0 for x in fin) / n_all,
+            "under_1_s": sum(x < 1.0 for x in fin), "over_3_s": sum(x > 3.0 for x in fin)}
+
+
 def summarise(experiment: str, results: list[ex.TrialResult], mode: str, extra: dict) -> dict:
     by_obj: dict[int, list[ex.TrialResult]] = defaultdict(list)
     for r in results:
@@ -375,7 +383,6 @@ def summarise(experiment: str, results: list[ex.TrialResult], mode: str, extra: 
     n_all = max(1, len(results))
     # the same settles measured from the GRASP request: the hand's approach to first contact, then the settle
     from_request = [r.first_contact_s + r.settle_time_s for r in results]
-    fin_request = [x for x in from_request if math.isfinite(x)]
     obj_pmc = {o: statistics.mean([r.pmc_ma for r in rs if math.isfinite(r.pmc_ma)] or [math.nan])
                for o, rs in by_obj.items()}
     fin_obj = {o: v for o, v in obj_pmc.items() if math.isfinite(v)}
@@ -384,14 +391,9 @@ def summarise(experiment: str, results: list[ex.TrialResult], mode: str, extra: 
         "experiment": experiment, "mode": mode, "trials": len(results), "objects": len(by_obj),
         "trials_per_object": max((len(v) for v in by_obj.values()), default=0),
         "outcomes": dict(Counter(r.outcome for r in results)),
-        "settle_time_s": {**_stats(settle), "settled": len(fin_settle),
-                          "frac_within_1_3_s": sum(1.0 <= x <= 3.0 for x in fin_settle) / n_all,
-                          "frac_under_3_s": sum(x <= 3.0 for x in fin_settle) / n_all,
-                          "under_1_s": sum(x < 1.0 for x in fin_settle), "over_3_s": sum(x > 3.0 for x in fin_settle)},
-        "settle_from_request_s": {**_stats(from_request),
-                                  "frac_within_1_3_s": sum(1.0 <= x <= 3.0 for x in fin_request) / n_all,
-                                  "under_1_s": sum(x < 1.0 for x in fin_request),
-                                  "over_3_s": sum(x > 3.0 for x in fin_request)},
+        "settle_time_s": {**_settle_stats(settle, n_all), "settled": len(fin_settle),
+                          "frac_under_3_s": sum(x <= 3.0 for x in fin_settle) / n_all},
+        "settle_from_request_s": _settle_stats(from_request, n_all),
         "approach_s": _stats([r.first_contact_s for r in results]),
         "pmc_ma": {**_stats(pmc), "frac_below_350": sum(x < GENTLE_MA for x in pmc if math.isfinite(x)) / n_all,
                    "object_mean_min": min(fin_obj.values(), default=math.nan),

@@ -26,6 +26,7 @@ import numpy as np
 
 from gentlegrasp import ConfigError
 from gentlegrasp.comms.channels import FINGERS
+from gentlegrasp.grasp.control import GRASP
 from gentlegrasp.sim import experiment as ex
 from gentlegrasp.sim.model import MODELS
 from gentlegrasp.sim.objects import load_objects
@@ -38,7 +39,7 @@ def phase_names(experiment: str, tr: dict[str, np.ndarray]) -> np.ndarray:
     """A phase name per cycle: the executive's (Exp. 2), or before / after the GRASP request (Exp. 1)."""
     if experiment == "exp2":
         return np.array([ex.EXEC_PHASES.get(int(p), "start") for p in tr["phase"]], dtype=object)
-    return np.where(tr["mode"] == tr["mode"][-1], "grasp", "placed").astype(object)
+    return np.where(tr["mode"] == GRASP, "grasp", "placed").astype(object)
 
 
 def phase_spans(names: np.ndarray) -> list[tuple[str, int, int]]:
@@ -87,12 +88,12 @@ def report(r: ex.TrialResult, every_s: float = 0.0) -> list[str]:
     out += ["", "peak motor current:", "  " + cycle_line(tr, names, k)]
     out += ["", "phase        from      to   mu min..max    command min..max   motor max   current max  "
                 "slip flag runs  Delta max per finger"]
-    flag = tr["slip"] > 0.5
-    starts = flag & ~np.concatenate(([False], flag[:-1]))  # the cycles a run of the hand's flag starts
+    # the runs of the hand's flag as the detection score counts them (flags under 0.2 s apart are one run)
+    starts = np.array([a for a, _b in ex.flag_runs(tr["t"][tr["slip"] > 0.5].tolist())])
     for name, a, b in phase_spans(names):
         s = slice(a, b)
         dmax = " ".join(f"{tr[d][s].max():.2f}" for d in DELTAS)
-        runs = int(np.count_nonzero(starts[s]))
+        runs = int(np.count_nonzero((starts >= tr["t"][a]) & (starts <= tr["t"][b - 1]))) if starts.size else 0
         out.append(f"  {name:<10} {tr['t'][a]:6.2f} {tr['t'][b - 1]:7.2f}   "
                    f"{tr['mu'][s].min():.3f}..{tr['mu'][s].max():.3f}   "
                    f"{tr['command'][s].min():6.0f}..{tr['command'][s].max():6.0f}   {tr['position'][s].max():8.0f}   "

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -398,6 +399,11 @@ TRACE_FIELDS = ("t", "mu", "d0", "d1", "d2", "d3", "d4", "command", "reference",
 # on_object: the world's truth of which tips press on the object (bit i: finger i), as the cameras see it
 
 
+def _tip_mask(contacts) -> int:
+    """The tips pressing on the object, bit i for finger i (the trace's on_object)."""
+    return sum(1 << i for i, fc in enumerate(contacts) if fc.on_object)
+
+
 class Rig:
     """World + hand link + controller + sensors in lockstep; one tick = dt of simulated time."""
 
@@ -419,6 +425,7 @@ class Rig:
         self.dt = cfg.dt_s
         self.contact_every = max(1, int(round(1.0 / (cfg.tactile.contact_rate_hz * self.dt))))
         self.contacts = self.world.finger_contacts()
+        self.on_object = _tip_mask(self.contacts)
         # what the cameras see lags the world by their exposure latency: keep that much of SIM_CONTACT
         self.history: deque | None = None
         if model.sensor.exposure_latency_s > 0:
@@ -437,6 +444,7 @@ class Rig:
         now = EPOCH_US + int(round(t * 1e6))
         if self.tick % self.contact_every == 0:
             self.contacts = w.finger_contacts()
+            self.on_object = _tip_mask(self.contacts)
             if self.history is not None:
                 self.history.append((t, self.contacts))
         # Hand driver: measure, decide the reference from that measurement and the newest command.
@@ -468,7 +476,7 @@ class Rig:
         if isinstance(self.ctl, SlipController) and self.ctl.last is not None:
             r[16], r[17] = self.ctl.last.floor, self.ctl.last.load
         r[18] = any(sh.slip for sh in s.shear)
-        r[19] = sum(1 << i for i, fc in enumerate(self.contacts) if fc.on_object)
+        r[19] = self.on_object
         self.n += 1
         w.step(self.dt, motion)
         for ev in w.pop_events():
@@ -565,7 +573,7 @@ def flag_runs(flags: list[float], gap_s: float = 0.2) -> list[tuple[float, float
 
 def score_slip_detection(shear_log, episodes, window_s: tuple[float, float], steady: list[tuple[float, float]],
                          frames: float = 2.0, lead_s: float = 0.3, period_s: float = 1.0 / 30.0,
-                         min_mm: float = 1.0, tip_on_object=None) -> SlipDetection:
+                         min_mm: float = 1.0, tip_on_object: Callable[[float], bool] | None = None) -> SlipDetection:
     """Score the flags of `shear_log` ((capture time, finger, ShearReading) per frame).
 
     An event is a world slip episode of more than min_mm starting inside window_s (the object held,
@@ -601,7 +609,7 @@ def score_slip_detection(shear_log, episodes, window_s: tuple[float, float], ste
     return res
 
 
-def tip_on_object_from(trace: dict[str, np.ndarray]):
+def tip_on_object_from(trace: dict[str, np.ndarray]) -> Callable[[float], bool]:
     """t -> whether any tip pressed on the object at t, from a trace's on_object masks (world truth)."""
     t, mask = trace["t"], trace["on_object"]
 
